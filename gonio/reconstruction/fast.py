@@ -1,0 +1,136 @@
+"""gonio's own reconstructor: one global, frequency-weighted l1 problem solved by FISTA.
+
+Why it beats the seed's block-wise SPGL1:
+
+* **One global 3-D DCT** over the whole ``90 x 90 x 180`` log table instead of
+  independent sub-blocks: no block edges, and a region with few samples
+  borrows from its neighbours, so 1 % sampling no longer collapses.
+* **Frequency-weighted l1**: the penalty of a coefficient grows with its
+  frequency (``1 + FREQUENCY_WEIGHT * |f|``).  BRDFs in the log domain are
+  smooth with a few sharp features, so high frequencies must earn their
+  place; plain l1 spends the few samples on noise-like high frequencies.
+* **A smooth warm start**: normalised Gaussian convolution of the samples
+  (nearest-sample fill where the samples are sparse, such as the cells below
+  the horizon that are never measured) gives FISTA an estimate that is
+  already close, so 40 iterations with continuation suffice.
+* **FISTA with continuation**: the penalty falls geometrically from a
+  coarse to a fine level; the sensing operator is a mask after an
+  orthonormal transform, so the step is exactly 1 and nothing is tuned per
+  material.
+* **float32 and ``scipy.fft`` workers**: all three channels in one batched
+  transform.
+
+The cells below the horizon are free variables of the problem: they are
+never measured and never scored, so the solver extends the table smoothly
+into them instead of seeing a cliff that the DCT would ring around.
+
+With noisy samples (``noise > 0``, the relative standard deviation of a
+reading) the final penalty is raised to the noise level and measured cells
+keep the solver's denoised value instead of the reading.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import scipy.fft
+from scipy import ndimage
+
+from .grid import GRID_SHAPE
+
+ITERATIONS = 40
+#: Penalty at the first and last iteration, relative to the mean magnitude of
+#: the warm start's DCT coefficients.
+START_PENALTY = 1.0
+FINAL_PENALTY = 0.01
+FREQUENCY_WEIGHT = 10.0
+#: Width (cells) of the Gaussian of the warm start.
+WARM_START_SIGMA = 1.5
+#: Final penalty per unit of declared noise (log-domain standard deviation).
+NOISE_PENALTY = 1.0
+
+_AXES = (1, 2, 3)
+_EDGE_MODES = ("nearest", "nearest", "wrap")  # phi_d wraps by reciprocity
+
+
+def _workers():
+    return max(1, min(len(os.sched_getaffinity(0)), 8))
+
+
+def _dct(x):
+    return scipy.fft.dctn(x, axes=_AXES, norm="ortho", workers=_workers(), overwrite_x=True)
+
+
+def _idct(c):
+    return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers())
+
+
+def frequency_weights(weight=FREQUENCY_WEIGHT):
+    """Penalty weight of every DCT coefficient: ``1 + weight * |f|``, ``f`` in cycles/cell."""
+    f = [np.arange(n, dtype=np.float32) / np.float32(2 * n) for n in GRID_SHAPE]
+    radius = np.sqrt(f[0][:, None, None] ** 2 + f[1][None, :, None] ** 2 + f[2][None, None, :] ** 2)
+    return (1 + np.float32(2 * weight) * radius).astype(np.float32)
+
+
+def warm_start(measured, logs, sigma=WARM_START_SIGMA):
+    """A smooth first estimate of the log table from its measured cells.
+
+    Normalised convolution (Gaussian-weighted mean of the nearby samples)
+    where samples are dense enough, blended into a blurred nearest-sample
+    fill where they are not.
+    """
+    mask = measured.astype(np.float32)
+    density = ndimage.gaussian_filter(mask, sigma, mode=_EDGE_MODES)
+    _, nearest = ndimage.distance_transform_edt(~measured, return_indices=True)
+    nearest = tuple(nearest)
+    blend = np.clip(density / (0.5 * mask.mean()), 0, 1)
+    out = np.empty(logs.shape, dtype=np.float32)
+    for c in range(logs.shape[0]):
+        sampled = np.where(measured, logs[c], 0).astype(np.float32)
+        smooth = ndimage.gaussian_filter(sampled, sigma, mode=_EDGE_MODES) / np.maximum(density, 1e-12)
+        far = ndimage.gaussian_filter(sampled[nearest], 2 * sigma, mode=_EDGE_MODES)
+        out[c] = np.where(density > 1e-6, smooth, 0) * blend + (1 - blend) * far
+    return out
+
+
+def reconstruct_fast_log(measured, logs, noise=0.0, iterations=ITERATIONS, progress=None):
+    """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
+
+    Parameters
+    ----------
+    measured : bool array of ``GRID_SHAPE``
+    logs : float array ``(3, *GRID_SHAPE)``, read only where ``measured``
+    noise : float
+        Standard deviation of the samples in the log domain (0: exact).
+    iterations : int
+    progress : callable, optional
+        Called with the number of iterations done.
+
+    Returns
+    -------
+    float32 array ``(3, *GRID_SHAPE)``: the estimate everywhere, measured
+    cells included (the caller decides whether to keep the readings).
+    """
+    observed = np.where(measured, logs, 0).astype(np.float32)
+    mask = measured[None]
+    coef = _dct(warm_start(measured, logs))
+    scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
+    final = max(FINAL_PENALTY * scale, NOISE_PENALTY * noise)
+    start = max(START_PENALTY * scale, final)
+    penalties = np.geomspace(start, final, iterations).astype(np.float32)
+    weights = frequency_weights()
+    momentum_point = coef.copy()
+    t = 1.0
+    for n, penalty in enumerate(penalties, start=1):
+        estimate = _idct(momentum_point)
+        residual = np.where(mask, observed - estimate, np.float32(0))
+        gradient_step = momentum_point + _dct(residual)
+        threshold = penalty * weights
+        new = np.sign(gradient_step) * np.maximum(np.abs(gradient_step) - threshold, np.float32(0))
+        t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
+        momentum_point = new + np.float32((t - 1) / t_next) * (new - coef)
+        coef, t = new, t_next
+        if progress is not None:
+            progress(n)
+    return _idct(coef)

@@ -1,0 +1,79 @@
+"""The seed paper's reconstructor, kept as our honest baseline.
+
+Seylan, Ergun and Öztürk recover an isotropic BRDF block by block: the log
+table is cut into sub-blocks, and in each block the DCT coefficients are
+found by basis-pursuit denoising (SPGL1) from the cells measured in that
+block, one colour channel at a time; the block is the inverse DCT of the
+coefficients, and the table is exponentiated.  Nothing is shared between
+blocks or channels, so a block with few samples is recovered poorly, and a
+block with none is left at the channel's mean.  We reproduce that, with the
+block shape as a parameter (see :data:`DEFAULT_PAPER_BLOCK`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import spgl1
+
+from .grid import GRID_SHAPE
+from .transforms import inverse_dct_basis
+
+#: The block shape that served the baseline best on the six seed materials
+#: (``gonio bench paper-blocks``): see benchmarks/results/paper_blocks.md.
+DEFAULT_PAPER_BLOCK = (10, 10, 10)
+
+#: Relative residual allowed to SPGL1 with noise-free samples (basis pursuit
+#: would be exact; a small slack keeps SPGL1 from iterating on round-off).
+NOISE_FREE_SLACK = 1e-3
+
+SPGL1_ITERATIONS = 300
+
+
+def _blocks(block):
+    for h in range(0, GRID_SHAPE[0], block[0]):
+        for d in range(0, GRID_SHAPE[1], block[1]):
+            for p in range(0, GRID_SHAPE[2], block[2]):
+                yield (slice(h, min(h + block[0], GRID_SHAPE[0])),
+                       slice(d, min(d + block[1], GRID_SHAPE[1])),
+                       slice(p, min(p + block[2], GRID_SHAPE[2])))
+
+
+def reconstruct_paper_log(measured, logs, noise=0.0, block=DEFAULT_PAPER_BLOCK, progress=None):
+    """Log table ``(3, *GRID_SHAPE)`` recovered block by block with SPGL1.
+
+    Parameters
+    ----------
+    measured : bool array of ``GRID_SHAPE``
+        The measured cells.
+    logs : float array ``(3, *GRID_SHAPE)``
+        Log values, read only where ``measured``.
+    noise : float
+        Standard deviation of the noise in the log domain; the residual
+        bound of each block's BPDN problem is ``noise * sqrt(m)``.
+    progress : callable, optional
+        Called with the number of blocks done after each block.
+    """
+    out = np.empty(logs.shape, dtype=float)
+    fallback = np.array([logs[c][measured].mean() for c in range(logs.shape[0])])
+    for n_done, where in enumerate(_blocks(block), start=1):
+        sub_measured = measured[where].ravel()
+        shape = measured[where].shape
+        rows = np.flatnonzero(sub_measured)
+        if rows.size == 0:
+            for c in range(logs.shape[0]):
+                out[c][where] = fallback[c]
+        else:
+            sensing = inverse_dct_basis(shape)[rows]
+            for c in range(logs.shape[0]):
+                b = logs[c][where].ravel()[rows]
+                sigma = max(noise * np.sqrt(rows.size), NOISE_FREE_SLACK * np.linalg.norm(b))
+                x, *_ = spgl1.spg_bpdn(sensing, b, sigma, iter_lim=SPGL1_ITERATIONS, verbosity=0)
+                out[c][where] = (inverse_dct_basis(shape) @ x).reshape(shape)
+        if progress is not None:
+            progress(n_done)
+    return out
+
+
+def block_count(block=DEFAULT_PAPER_BLOCK):
+    """How many blocks :func:`reconstruct_paper_log` walks (for progress bars)."""
+    return sum(1 for _ in _blocks(block))

@@ -1,0 +1,105 @@
+"""One entry point for every reconstructor: measured cells in, full table out.
+
+Both methods share the edges: validation of what the user passes, the log
+mapping, and the finishing rules (measured cells keep their readings unless
+noise is declared; cells below the horizon are written as MERL's -1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fast import ITERATIONS, reconstruct_fast_log
+from .geometry import geometric_valid_mask
+from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
+from .paper import DEFAULT_PAPER_BLOCK, block_count, reconstruct_paper_log
+from .transforms import from_log, log_offsets, to_log
+
+METHODS = ("fast", "paper")
+DEFAULT_METHOD = "fast"
+#: Default declared noise: exact samples, kept as measured.
+DEFAULT_NOISE = 0.0
+
+#: What a cell below the horizon holds, in reflectance: -1 in MERL's file units.
+MISSING = -CHANNEL_SCALE
+
+
+def _check(cells, values, valid, method, noise):
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is unknown; choose one of {', '.join(METHODS)}")
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"noise {noise} must be a finite standard deviation >= 0")
+    cells = np.asarray(cells)
+    if cells.ndim != 1 or cells.size == 0 or not np.issubdtype(cells.dtype, np.integer):
+        raise ValueError("cells must be a non-empty 1-D array of integer flat cell indices")
+    if cells.min() < 0 or cells.max() >= N_CELLS:
+        raise ValueError(f"cell indices must lie in [0, {N_CELLS}); got {cells.min()}..{cells.max()}")
+    if np.unique(cells).size != cells.size:
+        raise ValueError("cells are repeated; average repeated readings of a cell before reconstructing")
+    values = np.asarray(values, dtype=float)
+    if values.shape != (cells.size, 3):
+        raise ValueError(f"values must have shape ({cells.size}, 3), one RGB reading per cell; got {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"{np.count_nonzero(~np.isfinite(values))} values are NaN or infinite")
+    valid = geometric_valid_mask() if valid is None else np.asarray(valid, dtype=bool)
+    if valid.shape != GRID_SHAPE:
+        raise ValueError(f"valid mask has shape {valid.shape}, expected {GRID_SHAPE}")
+    outside = np.count_nonzero(~valid.ravel()[cells])
+    if outside:
+        raise ValueError(f"{outside} cells are below the horizon (not valid) and cannot be measured")
+    return cells, values, valid
+
+
+def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, valid=None,
+                progress=None, **options):
+    """Full table ``(90, 90, 180, 3)`` from readings of some of its cells.
+
+    Parameters
+    ----------
+    cells : int array ``(m,)``
+        Flat indices (C order over ``(theta_h, theta_d, phi_d)``) of the
+        measured cells, each once.
+    values : float array ``(m, 3)``
+        Their RGB reflectance.
+    method : {"fast", "paper"}
+        ``fast`` (default) is gonio's global weighted-l1 FISTA solver;
+        ``paper`` is the seed paper's block-wise SPGL1, our baseline.
+    noise : float
+        Relative standard deviation of a reading (0.01 = 1 %).  With 0 (the
+        default) measured cells keep their readings exactly; otherwise they
+        get the reconstruction's denoised value.
+    valid : bool array ``(90, 90, 180)``, optional
+        Cells to fill; default: both directions above the horizon.  The rest
+        come back as MERL's missing value (-1 in file units).
+    progress : callable, optional
+        Called with a fraction in [0, 1] as the work advances.
+    **options
+        ``block`` for ``paper``; ``iterations`` for ``fast``.
+    """
+    cells, values, valid = _check(cells, values, valid, method, noise)
+    eps = log_offsets(values)
+    logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
+    logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
+    measured = np.zeros(N_CELLS, dtype=bool)
+    measured[cells] = True
+    measured = measured.reshape(GRID_SHAPE)
+    # A reading with relative error s moves log(rho + eps) by at most about s.
+    log_noise = float(noise)
+    if method == "fast":
+        iterations = int(options.pop("iterations", ITERATIONS))
+        report = None if progress is None else (lambda n: progress(n / iterations))
+        estimate = reconstruct_fast_log(measured, logs, noise=log_noise, iterations=iterations,
+                                        progress=report, **options)
+    else:
+        block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
+        total = block_count(block)
+        report = None if progress is None else (lambda n: progress(n / total))
+        estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
+                                         progress=report, **options)
+    estimate = np.asarray(estimate, dtype=np.float64)
+    if noise == 0:
+        estimate.reshape(3, -1)[:, cells] = logs.reshape(3, -1)[:, cells]
+    table = from_log(estimate, eps[:, None, None, None]).transpose(1, 2, 3, 0).copy()
+    table[~valid] = MISSING
+    assert table.shape == TABLE_SHAPE
+    return table
