@@ -6,7 +6,7 @@ Why it beats the seed's block-wise SPGL1:
   independent sub-blocks: no block edges, and a region with few samples
   borrows from its neighbours, so 1 % sampling no longer collapses.
 * **Frequency-weighted l1**: the penalty of a coefficient grows with its
-  frequency (``1 + FREQUENCY_WEIGHT * |f|``).  BRDFs in the log domain are
+  frequency (``1 + frequency_weight * f / f_max``).  BRDFs in the log domain are
   smooth with a few sharp features, so high frequencies must earn their
   place; plain l1 spends the few samples on noise-like high frequencies.
 * **A smooth warm start**: normalised Gaussian convolution of the samples
@@ -32,6 +32,7 @@ keep the solver's denoised value instead of the reading.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
@@ -39,16 +40,29 @@ from scipy import ndimage
 
 from .grid import GRID_SHAPE
 
-ITERATIONS = 40
-#: Penalty at the first and last iteration, relative to the mean magnitude of
-#: the warm start's DCT coefficients.
-START_PENALTY = 1.0
-FINAL_PENALTY = 0.01
-FREQUENCY_WEIGHT = 10.0
-#: Width (cells) of the Gaussian of the warm start.
-WARM_START_SIGMA = 1.5
-#: Final penalty per unit of declared noise (log-domain standard deviation).
-NOISE_PENALTY = 1.0
+
+
+@dataclass(frozen=True)
+class FastSettings:
+    """Knobs of the ``fast`` solver; the defaults are what every benchmark uses.
+
+    They were chosen once on MERL materials outside the seed's six
+    (``gonio bench`` tables show them holding on all 100 MERL and the RGL
+    set); nothing is tuned per material.
+    """
+
+    iterations: int = 40
+    #: Penalty at the first and last iteration, relative to the mean magnitude
+    #: of the warm start's DCT coefficients.
+    start_penalty: float = 1.0
+    final_penalty: float = 0.01
+    #: Growth of the penalty with frequency: ``1 + frequency_weight * f/f_max``.
+    frequency_weight: float = 10.0
+    #: Width (cells) of the Gaussian of the warm start.
+    warm_start_sigma: float = 1.5
+    #: Final penalty per unit of declared noise (log-domain standard deviation).
+    noise_penalty: float = 1.0
+
 
 _AXES = (1, 2, 3)
 _EDGE_MODES = ("nearest", "nearest", "wrap")  # phi_d wraps by reciprocity
@@ -66,14 +80,14 @@ def _idct(c):
     return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers())
 
 
-def frequency_weights(weight=FREQUENCY_WEIGHT):
-    """Penalty weight of every DCT coefficient: ``1 + weight * |f|``, ``f`` in cycles/cell."""
+def frequency_weights(weight):
+    """Penalty weight of every DCT coefficient: ``1 + weight * |f| / f_max`` per axis."""
     f = [np.arange(n, dtype=np.float32) / np.float32(2 * n) for n in GRID_SHAPE]
     radius = np.sqrt(f[0][:, None, None] ** 2 + f[1][None, :, None] ** 2 + f[2][None, None, :] ** 2)
     return (1 + np.float32(2 * weight) * radius).astype(np.float32)
 
 
-def warm_start(measured, logs, sigma=WARM_START_SIGMA):
+def warm_start(measured, logs, sigma):
     """A smooth first estimate of the log table from its measured cells.
 
     Normalised convolution (Gaussian-weighted mean of the nearby samples)
@@ -94,7 +108,7 @@ def warm_start(measured, logs, sigma=WARM_START_SIGMA):
     return out
 
 
-def reconstruct_fast_log(measured, logs, noise=0.0, iterations=ITERATIONS, progress=None):
+def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -103,7 +117,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, iterations=ITERATIONS, progr
     logs : float array ``(3, *GRID_SHAPE)``, read only where ``measured``
     noise : float
         Standard deviation of the samples in the log domain (0: exact).
-    iterations : int
+    settings : FastSettings
     progress : callable, optional
         Called with the number of iterations done.
 
@@ -114,12 +128,12 @@ def reconstruct_fast_log(measured, logs, noise=0.0, iterations=ITERATIONS, progr
     """
     observed = np.where(measured, logs, 0).astype(np.float32)
     mask = measured[None]
-    coef = _dct(warm_start(measured, logs))
+    coef = _dct(warm_start(measured, logs, settings.warm_start_sigma))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
-    final = max(FINAL_PENALTY * scale, NOISE_PENALTY * noise)
-    start = max(START_PENALTY * scale, final)
-    penalties = np.geomspace(start, final, iterations).astype(np.float32)
-    weights = frequency_weights()
+    final = max(settings.final_penalty * scale, settings.noise_penalty * noise)
+    start = max(settings.start_penalty * scale, final)
+    penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
+    weights = frequency_weights(settings.frequency_weight)
     momentum_point = coef.copy()
     t = 1.0
     for n, penalty in enumerate(penalties, start=1):

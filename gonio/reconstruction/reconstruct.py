@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fast import ITERATIONS, reconstruct_fast_log
+from .fast import FastSettings, reconstruct_fast_log
 from .geometry import geometric_valid_mask
 from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
 from .paper import DEFAULT_PAPER_BLOCK, block_count, reconstruct_paper_log
@@ -74,7 +74,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     progress : callable, optional
         Called with a fraction in [0, 1] as the work advances.
     **options
-        ``block`` for ``paper``; ``iterations`` for ``fast``.
+        For ``paper``: ``block``.  For ``fast``: ``settings`` (a
+        :class:`~gonio.reconstruction.fast.FastSettings`) or its fields.
     """
     cells, values, valid = _check(cells, values, valid, method, noise)
     eps = log_offsets(values)
@@ -86,10 +87,10 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     # A reading with relative error s moves log(rho + eps) by at most about s.
     log_noise = float(noise)
     if method == "fast":
-        iterations = int(options.pop("iterations", ITERATIONS))
-        report = None if progress is None else (lambda n: progress(n / iterations))
-        estimate = reconstruct_fast_log(measured, logs, noise=log_noise, iterations=iterations,
-                                        progress=report, **options)
+        settings = options.pop("settings", None) or FastSettings(**options)
+        report = None if progress is None else (lambda n: progress(n / settings.iterations))
+        estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
+                                        progress=report)
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
@@ -97,9 +98,9 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
                                          progress=report, **options)
     estimate = np.asarray(estimate, dtype=np.float64)
-    if noise == 0:
-        estimate.reshape(3, -1)[:, cells] = logs.reshape(3, -1)[:, cells]
     table = from_log(estimate, eps[:, None, None, None]).transpose(1, 2, 3, 0).copy()
+    if noise == 0:
+        table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
     table[~valid] = MISSING
     assert table.shape == TABLE_SHAPE
     return table

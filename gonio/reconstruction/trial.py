@@ -1,0 +1,144 @@
+"""One reconstruction trial: sample a reference table, reconstruct it, score it.
+
+This is what ``gonio trial`` and every benchmark run, and what the API can
+call to answer "how well would gonio do on this material at this rate?":
+
+1. the valid cells of the reference (:func:`geometry.valid_mask`) are
+   sampled with :func:`sampling.sample_cells` (exact count
+   ``round(rate * n_valid)``, drawn per block);
+2. optionally, each sampled value is multiplied by ``1 + noise * N(0, 1)``
+   (relative Gaussian noise, drawn by ``numpy.random.default_rng(seed)``)
+   and the reconstructor is told the noise level;
+3. the table is reconstructed on the reference's valid cells and
+   4. scored against the *clean* reference with the three metrics of
+   ``EVALUATION.md`` (:func:`metrics.evaluate`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .geometry import valid_mask
+from .grid import TABLE_SHAPE
+from .metrics import evaluate
+from .paper import DEFAULT_PAPER_BLOCK
+from .reconstruct import DEFAULT_METHOD, DEFAULT_NOISE, METHODS, reconstruct
+from .sampling import DEFAULT_BLOCK, sample_cells
+
+__all__ = ["run_trial", "check_rate", "sample_reference", "format_block"]
+
+
+def check_rate(rate) -> float:
+    """``rate`` as a float in (0, 1]; a :class:`ValueError` naming the accepted range otherwise."""
+    try:
+        value = float(rate)
+    except (TypeError, ValueError):
+        raise ValueError(f"rate {rate!r} is not a number; give a fraction in (0, 1], e.g. 0.05") from None
+    if not (np.isfinite(value) and 0 < value <= 1):
+        raise ValueError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
+    return value
+
+
+def format_block(block) -> str:
+    """``(10, 10, 20)`` -> ``"10x10x20"`` (the spelling :func:`sampling.parse_block` reads)."""
+    return "x".join(str(int(b)) for b in block)
+
+
+def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT_NOISE):
+    """The cells a trial measures and their (optionally noisy) readings.
+
+    Parameters
+    ----------
+    reference : array ``(90, 90, 180, 3)``
+    rate : float in (0, 1]
+    seed : int
+        Seeds the draw of the cells and, separately, of the noise.
+    block : tuple of 3 ints
+        Block shape of the per-block draw.
+    noise : float
+        Relative standard deviation of a reading; 0 reads the table exactly.
+
+    Returns
+    -------
+    valid : bool array ``(90, 90, 180)``
+    cells : int array ``(m,)``
+    values : float array ``(m, 3)``
+    """
+    reference = np.asarray(reference)
+    if reference.shape != TABLE_SHAPE:
+        raise ValueError(f"reference has shape {reference.shape}, expected {TABLE_SHAPE}")
+    rate = check_rate(rate)
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"noise {noise} must be a finite relative standard deviation >= 0")
+    valid = valid_mask(reference)
+    cells = sample_cells(valid, rate, seed=seed, block=block)
+    values = reference.reshape(-1, TABLE_SHAPE[-1])[cells].astype(np.float64)
+    if noise > 0:
+        rng = np.random.default_rng(seed)
+        values *= 1.0 + noise * rng.standard_normal(values.shape)
+    return valid, cells, values
+
+
+def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOISE,
+              block=None, progress=None, **options):
+    """Sample, reconstruct and score one table.
+
+    Parameters
+    ----------
+    reference : array ``(90, 90, 180, 3)``
+        The ground truth, e.g. :func:`merl.read_merl` of a file.
+    rate : float in (0, 1]
+        Fraction of the reference's valid cells that are measured.
+    seed : int
+        Seed of the cell draw and of the noise.
+    method : {"fast", "paper"}
+    noise : float
+        Relative Gaussian noise of each reading (0.01 = 1 %); also declared
+        to the reconstructor.
+    block : tuple of 3 ints, optional
+        Block shape of the per-block sampling (default
+        :data:`sampling.DEFAULT_BLOCK`).  For ``method="paper"`` a block
+        given here is also the reconstruction block, as the seed samples and
+        solves per block; without one, ``paper`` solves on
+        :data:`paper.DEFAULT_PAPER_BLOCK`.
+    progress : callable, optional
+        Called with the fraction of the reconstruction done.
+    **options
+        Passed on to :func:`reconstruct.reconstruct`.
+
+    Returns
+    -------
+    record : dict
+        ``render_psnr``, ``paper_psnr``, ``log_rmse`` (against the clean
+        reference; ``inf`` for a perfect render), ``samples`` (cells
+        measured), ``seconds`` (reconstruction wall time only), ``method``,
+        ``rate``, ``seed``, ``noise``, ``block`` (the sampling block, as
+        ``"10x10x10"``) and, for ``paper``, ``paper_block``.
+    table : array ``(90, 90, 180, 3)``
+        The reconstruction.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is unknown; choose one of {', '.join(METHODS)}")
+    if method == "paper":
+        options.setdefault("block", DEFAULT_PAPER_BLOCK if block is None else block)
+    block = DEFAULT_BLOCK if block is None else tuple(int(b) for b in block)
+    valid, cells, values = sample_reference(reference, rate, seed=seed, block=block, noise=noise)
+    start = time.perf_counter()
+    table = reconstruct(cells, values, method=method, noise=float(noise), valid=valid,
+                        progress=progress, **options)
+    seconds = time.perf_counter() - start
+    record = dict(evaluate(reference, table))
+    record.update(
+        samples=int(cells.size),
+        seconds=seconds,
+        method=method,
+        rate=float(rate),
+        seed=int(seed),
+        noise=float(noise),
+        block=format_block(block),
+    )
+    if method == "paper":
+        record["paper_block"] = format_block(options["block"])
+    return record, table
