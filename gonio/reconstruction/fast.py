@@ -61,7 +61,11 @@ class FastSettings:
     #: Width (cells) of the Gaussian of the warm start.
     warm_start_sigma: float = 1.5
     #: Final penalty per unit of declared noise (log-domain standard deviation).
-    noise_penalty: float = 1.0
+    #: Noise on m of N cells puts about ``sigma * sqrt(m / N)`` (0.2 sigma at
+    #: 5 %) on each DCT coefficient; with the frequency weights on top, 0.1
+    #: removes it without flattening sharp peaks (checked at 1 % and 5 % noise
+    #: on a paint and a near-mirror).
+    noise_penalty: float = 0.1
 
 
 _AXES = (1, 2, 3)
@@ -126,8 +130,8 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     float32 array ``(3, *GRID_SHAPE)``: the estimate everywhere, measured
     cells included (the caller decides whether to keep the readings).
     """
-    observed = np.where(measured, logs, 0).astype(np.float32)
-    mask = measured[None]
+    flat_measured = np.flatnonzero(measured)
+    observed = logs.reshape(logs.shape[0], -1)[:, flat_measured].astype(np.float32)
     coef = _dct(warm_start(measured, logs, settings.warm_start_sigma))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     final = max(settings.final_penalty * scale, settings.noise_penalty * noise)
@@ -135,15 +139,26 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
     momentum_point = coef.copy()
+    threshold = np.empty_like(weights)
     t = 1.0
     for n, penalty in enumerate(penalties, start=1):
-        estimate = _idct(momentum_point)
-        residual = np.where(mask, observed - estimate, np.float32(0))
-        gradient_step = momentum_point + _dct(residual)
-        threshold = penalty * weights
-        new = np.sign(gradient_step) * np.maximum(np.abs(gradient_step) - threshold, np.float32(0))
+        # Gradient step on 0.5 * ||M(idct(c)) - y||^2: only measured cells
+        # carry a residual, so it is gathered and scattered, not masked.
+        estimate = _idct(momentum_point).reshape(logs.shape[0], -1)
+        residual = np.zeros_like(estimate)
+        residual[:, flat_measured] = observed - estimate[:, flat_measured]
+        step = _dct(residual.reshape(momentum_point.shape))
+        step += momentum_point
+        # Weighted soft threshold, in place: sign(x) * max(|x| - t, 0).
+        np.multiply(weights, penalty, out=threshold)
+        new = np.abs(step)
+        new -= threshold
+        np.maximum(new, 0, out=new)
+        np.copysign(new, step, out=new)
         t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
-        momentum_point = new + np.float32((t - 1) / t_next) * (new - coef)
+        np.subtract(new, coef, out=momentum_point)
+        momentum_point *= np.float32((t - 1) / t_next)
+        momentum_point += new
         coef, t = new, t_next
         if progress is not None:
             progress(n)

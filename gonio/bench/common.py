@@ -1,0 +1,373 @@
+"""What the benchmarks share: tables, the machine header, progress and result files.
+
+Results are written as a pair ``NAME.json`` (every trial, machine readable,
+``inf`` as ``null``) and ``NAME.md`` (the report), both replaced atomically
+after every trial, so that an interrupted benchmark still leaves a valid,
+partial report and ``--resume`` can pick up where it stopped.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ..reconstruction.merl import read_merl
+
+#: The seed paper's six materials, in the order of its table.
+SEED_MATERIALS = (
+    "dark-red-paint",
+    "green-fabric",
+    "blue-metallic-paint",
+    "gold-paint",
+    "fruitwood-241",
+    "chrome-steel",
+)
+
+#: The sampling rates of the protocol (EVALUATION.md).
+PROTOCOL_RATES = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5)
+
+#: Databases of ``nbrdf_to_merl.py``.
+DATABASES = ("merl", "rgl", "nielsen")
+
+#: Where results go, relative to the current directory.
+DEFAULT_OUT = Path("benchmarks") / "results"
+
+#: Environment variable naming the folder of the seed materials' tables.
+MERL_DIR_VAR = "GONIO_MERL_DIR"
+#: Environment variable naming the ``shared`` folder (with ``tools/nbrdf_to_merl.py``).
+SHARED_DIR_VAR = "GONIO_SHARED_DIR"
+TOOL_NAME = "nbrdf_to_merl.py"
+
+#: The cache of generated tables; never inside the repository.
+CACHE_ROOT = Path("~/.cache/gonio/merl")
+
+
+class BenchError(ValueError):
+    """A benchmark cannot run as asked (missing tool or table, unknown material...)."""
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def default_merl_dir() -> Path:
+    """Folder of the seed materials' tables: ``$GONIO_MERL_DIR`` or ``~/.cache/gonio/merl``."""
+    value = os.environ.get(MERL_DIR_VAR)
+    return Path(value).expanduser() if value else CACHE_ROOT.expanduser()
+
+
+def _repository_root() -> Path:
+    # gonio/bench/common.py -> the checkout holding the gonio package.
+    return Path(__file__).resolve().parents[2]
+
+
+def find_tool(tools_dir=None) -> Path:
+    """The ``nbrdf_to_merl.py`` script that generates tables.
+
+    Looked for in ``tools_dir`` (the folder of the script, or the ``shared``
+    folder holding ``tools/``), else in ``$GONIO_SHARED_DIR/tools``, else in
+    the ``shared`` folder next to the repository checkout
+    (``../shared/tools``, the layout of EVALUATION.md).
+    """
+    if tools_dir is not None:
+        candidates = [Path(tools_dir).expanduser()]
+        where = f"--tools-dir {tools_dir}"
+    elif os.environ.get(SHARED_DIR_VAR):
+        candidates = [Path(os.environ[SHARED_DIR_VAR]).expanduser()]
+        where = f"{SHARED_DIR_VAR}={os.environ[SHARED_DIR_VAR]}"
+    else:
+        candidates = [_repository_root().parent / "shared"]
+        where = str(candidates[0])
+    for folder in candidates:
+        for path in (folder / TOOL_NAME, folder / "tools" / TOOL_NAME):
+            if path.is_file():
+                return path
+    raise BenchError(
+        f"cannot find {TOOL_NAME} in {where}; pass --tools-dir (the folder holding it) "
+        f"or set {SHARED_DIR_VAR} to the shared folder"
+    )
+
+
+def _run_tool(tool, args):
+    result = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True)
+    if result.returncode != 0:
+        detail = (result.stderr or result.stdout).strip().splitlines()
+        raise BenchError(f"{tool.name} {' '.join(args)} failed: {detail[-1] if detail else 'no output'}")
+    return result.stdout
+
+
+def list_materials(db, tools_dir=None) -> list[str]:
+    """Names of every material of a database, as ``nbrdf_to_merl.py --list`` prints them."""
+    if db not in DATABASES:
+        raise BenchError(f"database {db!r} is unknown; choose from {', '.join(DATABASES)}")
+    return _run_tool(find_tool(tools_dir), ["--db", db, "--list"]).split()
+
+
+def table_path(name, folder, db="merl", tools_dir=None) -> Path:
+    """``folder/<name>.binary``, generated with ``nbrdf_to_merl.py`` first if missing."""
+    folder = Path(folder).expanduser()
+    path = folder / f"{name}.binary"
+    if path.is_file():
+        return path
+    try:
+        tool = find_tool(tools_dir)
+    except BenchError as error:
+        raise BenchError(f"{path} not found, and it cannot be generated: {error}") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    _run_tool(tool, ["--db", db, name, "-o", str(folder)])
+    if not path.is_file():
+        raise BenchError(f"{tool.name} did not write {path}")
+    return path
+
+
+def load_table(name, folder, db="merl", tools_dir=None):
+    """The table of a material (see :func:`table_path`), read by ``read_merl``."""
+    return read_merl(table_path(name, folder, db=db, tools_dir=tools_dir))
+
+
+# --------------------------------------------------------------------------- machine header
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _memory_gb():
+    try:
+        with open("/proc/meminfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return round(int(line.split()[1]) / 1024**2, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _commit():
+    try:
+        result = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_repository_root(),
+                                capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (result.stdout.strip() or None) if result.returncode == 0 else None
+
+
+def machine_header(command, **extra) -> dict:
+    """Who ran what, where and when: goes at the top of every result file."""
+    import numpy
+    import scipy
+
+    from .. import __version__
+
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    header = {
+        "command": command,
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "cores": os.cpu_count(),
+        "usable_cores": usable,
+        "memory_gb": _memory_gb(),
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "gonio": __version__,
+        "commit": _commit(),
+    }
+    header.update(extra)
+    return header
+
+
+def header_markdown(header, runs=()) -> str:
+    """The header as Markdown lines; earlier runs a resumed result builds on are listed too."""
+    lines = [
+        f"Command: `{header['command']}`",
+        "",
+        f"- date: {header['date']}",
+        f"- machine: {header['platform']}; {header['cpu']}; {header['cores']} cores "
+        f"({header['usable_cores']} usable); {header['memory_gb']} GB RAM",
+        f"- software: Python {header['python']}, numpy {header['numpy']}, scipy {header['scipy']}, "
+        f"gonio {header['gonio']}" + (f" (commit {header['commit']})" if header.get("commit") else ""),
+    ]
+    for key, value in header.items():
+        if key not in {"command", "date", "platform", "cpu", "cores", "usable_cores", "memory_gb",
+                       "python", "numpy", "scipy", "gonio", "commit"}:
+            lines.append(f"- {key.replace('_', ' ')}: {value}")
+    earlier = [run for run in runs if run is not header]
+    if earlier:
+        lines.append("- resumed; earlier runs contributed trials: " + "; ".join(
+            f"{run['date']} on {run['cpu']} (`{run['command']}`)" for run in earlier))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- numbers
+
+
+def jsonable(value):
+    """``value`` with every non-finite float replaced by ``None`` (JSON has no inf)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    return value
+
+
+#: Metrics stored as ``null`` in JSON when infinite (a perfect render).
+PSNR_KEYS = ("render_psnr", "paper_psnr")
+
+
+def restore_trial(record) -> dict:
+    """A trial read back from JSON: ``null`` PSNRs become ``inf`` again."""
+    record = dict(record)
+    for key in PSNR_KEYS:
+        if key in record and record[key] is None:
+            record[key] = math.inf
+    return record
+
+
+def fmt(value, spec=".2f", missing="–") -> str:
+    """A number for a Markdown cell: ``inf`` as such, ``None``/NaN as a dash."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return missing
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return format(value, spec)
+
+
+def mean(values):
+    """Mean of a non-empty list (``inf`` propagates), ``None`` for an empty one."""
+    values = list(values)
+    return sum(values) / len(values) if values else None
+
+
+def median(values):
+    """Median of a non-empty list, ``None`` for an empty one."""
+    values = sorted(values)
+    if not values:
+        return None
+    mid = len(values) // 2
+    return values[mid] if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
+
+
+def markdown_table(headers, rows, left=1) -> str:
+    """A GitHub Markdown table; the first ``left`` columns left aligned (names), the others right."""
+    lines = [
+        "| " + " | ".join(headers) + " |",
+        "|" + "|".join(["---"] * left + ["---:"] * (len(headers) - left)) + "|",
+    ]
+    lines.extend("| " + " | ".join(str(cell) for cell in row) + " |" for row in rows)
+    return "\n".join(lines)
+
+
+def percent(rate) -> str:
+    """``0.025`` -> ``"2.5 %"``."""
+    return f"{rate * 100:g} %"
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class ResultFiles:
+    """``NAME.json`` and ``NAME.md`` in an output folder, rewritten together.
+
+    Parameters
+    ----------
+    out : path
+        Folder; created when first written.
+    name : str
+        Base name, e.g. ``"paper_table"``.
+    """
+
+    def __init__(self, out, name):
+        self.out = Path(out)
+        self.json = self.out / f"{name}.json"
+        self.md = self.out / f"{name}.md"
+
+    def load(self) -> dict | None:
+        """The recorded results, or ``None`` when there are none yet."""
+        if not self.json.is_file():
+            return None
+        try:
+            with open(self.json, encoding="utf-8") as f:
+                data = json.load(f)
+        except (OSError, ValueError) as error:
+            raise BenchError(f"{self.json}: cannot resume from it ({error}); "
+                             "move it away or run without --resume") from None
+        if not isinstance(data, dict):
+            raise BenchError(f"{self.json}: not a benchmark result file; move it away or run without --resume")
+        return data
+
+    def write(self, data: dict, markdown: str) -> None:
+        """Replace both files (JSON strictly valid: ``inf`` written as ``null``)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        _write_atomic(self.json, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+        _write_atomic(self.md, markdown.rstrip("\n") + "\n")
+
+
+# --------------------------------------------------------------------------- progress
+
+
+def bars_enabled() -> bool:
+    """Progress bars only on an interactive terminal (never in logs or pipes)."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+def progress_bar(**kwargs):
+    """A tqdm bar on stderr, disabled when stderr is not a terminal."""
+    kwargs.setdefault("file", sys.stderr)
+    kwargs.setdefault("disable", not bars_enabled())
+    kwargs.setdefault("dynamic_ncols", True)
+    return tqdm(**kwargs)
+
+
+@contextmanager
+def fraction_bar(desc, **kwargs):
+    """A 0-100 % bar; yields the ``progress(fraction)`` callback reconstructions take."""
+    kwargs.setdefault("leave", False)
+    bar = progress_bar(total=100, desc=desc, unit="%",
+                       bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}]", **kwargs)
+
+    def progress(fraction):
+        bar.update(max(0.0, min(1.0, float(fraction))) * 100 - bar.n)
+
+    try:
+        yield progress
+    finally:
+        bar.close()
+
+
+def log(message) -> None:
+    """One line of progress to stderr, without breaking a progress bar."""
+    tqdm.write(str(message), file=sys.stderr)

@@ -1,0 +1,436 @@
+"""The ``gonio`` command: a thin layer over the library.
+
+Each subcommand is one ``_add_<name>`` function that registers its parser
+and one ``_cmd_<name>`` function that calls the library and prints; the work
+itself lives in library functions the API calls too
+(:func:`gonio.reconstruction.trial.run_trial`, :mod:`gonio.bench`).
+
+Errors a user can cause (a missing or malformed file, a bad option value, a
+folder that cannot be written) print one line ``gonio: error: ...`` on stderr
+and exit with status 2, never a traceback.  Progress bars go to stderr, and
+only when it is a terminal, so ``--json`` output on stdout stays pure JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+from pathlib import Path
+
+from . import __version__
+from .bench import common
+
+PROG = "gonio"
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+JSON_NOTE = ("With --json, infinite figures (a perfect match: PSNR of identical renders) are "
+             "written as null, since JSON has no infinity.")
+
+
+class UsageError(Exception):
+    """Something the user asked for cannot be done; the message says what and what is accepted."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, ``gonio: error: ...``."""
+
+    def error(self, message):
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+# --------------------------------------------------------------------------- option types
+
+
+def _rate(text):
+    """A sampling rate: a fraction in (0, 1] such as ``0.05``, or a percentage such as ``5%``."""
+    from .reconstruction.trial import check_rate
+
+    t = str(text).strip()
+    try:
+        value = float(t[:-1]) / 100 if t.endswith("%") else float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"rate {text!r} is not a number; give a fraction in (0, 1], e.g. 0.05 (or 5%)") from None
+    try:
+        return check_rate(value)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _block(text):
+    from .reconstruction.sampling import parse_block
+
+    try:
+        return parse_block(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _non_negative_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 0")
+    return value
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 1")
+    return value
+
+
+def _noise(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(
+            f"noise {text!r} is not a relative standard deviation >= 0 (e.g. 0.01 for 1 %)")
+    return value
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_output(path):
+    """Fail now, not after a long reconstruction, if ``path`` cannot be written."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{path}: is a folder; give a file name to write")
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: folder {path.parent} does not exist")
+
+
+def _format_db(value):
+    return "inf dB" if math.isinf(value) else f"{value:.2f} dB"
+
+
+def _metric_lines(values):
+    rows = [
+        ("render PSNR (metric 1)", _format_db(values["render_psnr"])),
+        ("paper PSNR (metric 2)", _format_db(values["paper_psnr"])),
+        ("log RMSE (metric 3)", f"{values['log_rmse']:.4f}"),
+    ]
+    return [f"{label:<22}  {value}" for label, value in rows]
+
+
+def _print_json(obj):
+    print(json.dumps(common.jsonable(obj), allow_nan=False))
+
+
+# --------------------------------------------------------------------------- render
+
+
+def _add_render(sub):
+    p = sub.add_parser("render", help="render a table's three protocol spheres to a PNG",
+                       description="Render the three spheres of the evaluation protocol (lights L1, L2, L3) "
+                                   "of a MERL table side by side, each with its own exposure.")
+    p.add_argument("table", metavar="TABLE.binary", help="MERL .binary table")
+    p.add_argument("-o", "--output", metavar="OUT.png", required=True, help="PNG file to write")
+    p.set_defaults(func=_cmd_render)
+
+
+def _cmd_render(args):
+    from .reconstruction.merl import read_merl
+    from .reconstruction.pictures import render_png
+
+    _check_output(args.output)
+    render_png(read_merl(args.table), args.output)
+    print(f"wrote {args.output}")
+
+
+# --------------------------------------------------------------------------- eval
+
+
+def _add_eval(sub):
+    p = sub.add_parser("eval", help="score a candidate table against a reference (EVALUATION.md)",
+                       description="Print the three metrics of EVALUATION.md: render PSNR (metric 1, the "
+                                   "headline), paper-style 8-bit PSNR (metric 2) and cosine-weighted log "
+                                   "RMSE (metric 3). The exposure comes from the reference.",
+                       epilog=JSON_NOTE)
+    p.add_argument("reference", metavar="REFERENCE.binary")
+    p.add_argument("candidate", metavar="CANDIDATE.binary")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {render_psnr, paper_psnr, log_rmse} (inf as null)")
+    p.set_defaults(func=_cmd_eval)
+
+
+def _cmd_eval(args):
+    from .reconstruction.merl import read_merl
+    from .reconstruction.metrics import evaluate
+
+    values = evaluate(read_merl(args.reference), read_merl(args.candidate))
+    if args.json:
+        _print_json(values)
+    else:
+        print("\n".join(_metric_lines(values)))
+
+
+# --------------------------------------------------------------------------- trial
+
+
+def _add_trial(sub):
+    p = sub.add_parser(
+        "trial", help="sample a reference, reconstruct it and score the result",
+        description="Sample round(RATE x valid cells) cells of a reference table (drawn per block), "
+                    "reconstruct the whole table from them and score it against the reference with the "
+                    "three metrics of EVALUATION.md.",
+        epilog="With --noise SIGMA each sampled value is multiplied by (1 + SIGMA * N(0, 1)) (relative "
+               "Gaussian noise drawn with numpy.random.default_rng(SEED)) and SIGMA is declared to the "
+               "reconstructor; the score is always against the clean reference. " + JSON_NOTE)
+    p.add_argument("reference", metavar="REFERENCE.binary", nargs="?",
+                   help="MERL .binary table to sample (or the name of a built-in material)")
+    p.add_argument("--builtin", metavar="NAME", choices=_builtin_names(),
+                   help="use a built-in analytic material instead of a file: " + ", ".join(_builtin_names()))
+    p.add_argument("--rate", type=_rate, required=True,
+                   help="fraction of the valid cells measured, in (0, 1] (e.g. 0.05 or 5%%)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the draw (default 0)")
+    p.add_argument("--method", choices=("fast", "paper"), default="fast",
+                   help="fast: gonio's global solver (default); paper: the seed's block-wise SPGL1 (slow)")
+    p.add_argument("--noise", type=_noise, default=0.0, metavar="SIGMA",
+                   help="relative Gaussian noise of each reading (default 0: exact readings)")
+    p.add_argument("--block", type=_block, default=None, metavar="AxBxC",
+                   help="block shape of the per-block draw (default 10x10x10); with --method paper "
+                        "also the reconstruction block")
+    p.add_argument("-o", "--output", metavar="OUT.binary", help="write the reconstruction as a MERL table")
+    p.add_argument("--png", metavar="OUT.png", help="write a reference / reconstruction / error picture")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: the three metrics, samples, seconds (reconstruction "
+                        "only), method, rate, seed, noise, block, material")
+    p.set_defaults(func=_cmd_trial)
+
+
+def _builtin_names():
+    from .reconstruction.materials import BUILTIN
+
+    return list(BUILTIN)
+
+
+def _reference(args):
+    """``(table, material name)`` of ``REFERENCE.binary`` or ``--builtin NAME``."""
+    from .reconstruction.materials import BUILTIN, builtin_table
+    from .reconstruction.merl import read_merl
+
+    if (args.reference is None) == (args.builtin is None):
+        raise UsageError("give either REFERENCE.binary or --builtin NAME (see 'gonio trial --help')")
+    name = args.builtin
+    if name is None and args.reference in BUILTIN and not Path(args.reference).exists():
+        name = args.reference
+    if name is not None:
+        return builtin_table(name), name
+    return read_merl(args.reference), Path(args.reference).name.removesuffix(".binary")
+
+
+def _cmd_trial(args):
+    from .reconstruction.merl import write_merl
+    from .reconstruction.pictures import comparison_png
+    from .reconstruction.trial import run_trial
+
+    _check_output(args.output)
+    _check_output(args.png)
+    reference, material = _reference(args)
+    with common.fraction_bar(f"{args.method} {common.percent(args.rate)}") as progress:
+        try:
+            record, table = run_trial(reference, args.rate, seed=args.seed, method=args.method,
+                                      noise=args.noise, block=args.block, progress=progress)
+        except ValueError as error:  # e.g. a table with no valid cell to sample
+            raise UsageError(f"{args.reference or args.builtin}: {error}") from None
+    record["material"] = material
+    if args.output:
+        write_merl(args.output, table)
+    if args.png:
+        noise = f", noise {args.noise:g}" if args.noise else ""
+        title = (f"{material}: {args.method}, {common.percent(args.rate)} sampling "
+                 f"({record['samples']:,} cells, seed {args.seed}{noise})")
+        metrics = {k: record[k] for k in ("render_psnr", "paper_psnr", "log_rmse")}
+        comparison_png(reference, table, args.png, metrics=metrics, title=title)
+    if args.json:
+        _print_json(record)
+        return
+    noise = f", noise {args.noise:g}" if args.noise else ""
+    print(f"{material}: {args.method}, {common.percent(args.rate)} sampling = {record['samples']:,} cells "
+          f"(seed {args.seed}{noise}), reconstructed in {record['seconds']:.2f} s")
+    print("\n".join(_metric_lines(record)))
+    for path in (args.output, args.png):
+        if path:
+            print(f"wrote {path}")
+
+
+# --------------------------------------------------------------------------- bench
+
+
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="run a benchmark and write its report to benchmarks/results/",
+                       description="Reproducible benchmarks. Each writes NAME.json (every trial; inf as "
+                                   "null) and NAME.md (the report) into --out, rewritten after every trial "
+                                   "so an interrupted run leaves a partial report; --resume skips the "
+                                   "trials already recorded. See benchmarks/README.md.")
+    benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks):
+        add(benches)
+
+
+def _common_bench_options(p, tables=True):
+    if tables:
+        p.add_argument("--merl-dir", type=Path, default=None, metavar="DIR",
+                       help="folder of <material>.binary tables; missing ones are generated there "
+                            f"(default ${common.MERL_DIR_VAR} or {common.CACHE_ROOT})")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.add_argument("--resume", action="store_true", help="keep the trials already in the JSON file")
+    p.add_argument("--tools-dir", type=Path, default=None, metavar="DIR",
+                   help=f"folder of {common.TOOL_NAME} (default ${common.SHARED_DIR_VAR}/tools, else "
+                        "../shared/tools next to the gonio checkout)")
+
+
+def _print_outputs(out, name):
+    for suffix in ("md", "json"):
+        print(f"wrote {Path(out) / f'{name}.{suffix}'}")
+
+
+def _add_bench_paper_table(benches):
+    p = benches.add_parser(
+        "paper-table", help="fast vs paper vs the seed's published figures, with the targets",
+        description="For each material, rate and seed: fast and paper on the same samples, the three "
+                    "metrics and the reconstruction time; then a speed check (fast 3 times at 5 % on "
+                    "dark-red-paint against paper) and a memory check (peak RSS of a fresh process running "
+                    "one fast 5 % reconstruction); PASS/FAIL for each target. Slow: paper takes a minute "
+                    "or more per trial.")
+    p.add_argument("--rates", type=_rate, nargs="+", default=list(common.PROTOCOL_RATES), metavar="RATE",
+                   help="sampling rates (default " + " ".join(f"{r:g}" for r in common.PROTOCOL_RATES) + ")")
+    p.add_argument("--seeds", type=_positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="materials (default the seed's six)")
+    _common_bench_options(p)
+    p.set_defaults(func=_cmd_bench_paper_table)
+
+
+def _cmd_bench_paper_table(args):
+    from .bench import paper_table
+
+    data = paper_table.run(merl_dir=args.merl_dir or common.default_merl_dir(), rates=args.rates,
+                           seeds=args.seeds, materials=args.materials, out=args.out, command=args.command,
+                           resume=args.resume, tools_dir=args.tools_dir)
+    for t in data["targets"]:
+        print(f"({t['id']}) {paper_table._status(t['passed'], t['complete'])}: {t['target']}: {t['detail']}")
+    _print_outputs(args.out, paper_table.NAME)
+
+
+def _add_bench_generalisation(benches):
+    p = benches.add_parser(
+        "generalisation", help="fast on every material of the MERL, RGL and Nielsen sets",
+        description="Run fast at one rate (seed 0) on every material of each database, generating missing "
+                    "tables with nbrdf_to_merl.py into the cache; report min / median / max of metric 1, "
+                    "the worst materials, how many fall under 40 dB, and the time per material.")
+    p.add_argument("--db", nargs="+", choices=common.DATABASES, default=list(common.DATABASES),
+                   help="databases (default all three)")
+    p.add_argument("--rate", type=_rate, default=0.05, help="sampling rate (default 0.05)")
+    p.add_argument("--cache", type=Path, default=None, metavar="DIR",
+                   help=f"root of the table cache; tables go to DIR/<db> (default {common.CACHE_ROOT})")
+    p.add_argument("--limit", type=_positive_int, default=None, metavar="N",
+                   help="only the first N materials of each database")
+    _common_bench_options(p, tables=False)
+    p.set_defaults(func=_cmd_bench_generalisation)
+
+
+def _cmd_bench_generalisation(args):
+    from .bench import generalisation
+
+    data = generalisation.run(dbs=args.db, rate=args.rate, cache=args.cache, limit=args.limit, out=args.out,
+                              command=args.command, resume=args.resume, tools_dir=args.tools_dir)
+    for db, s in data["summary"].items():
+        print(f"{db}: {s['materials']} materials, metric 1 min {common.fmt(s['render_psnr_min'])} / median "
+              f"{common.fmt(s['render_psnr_median'])} / max {common.fmt(s['render_psnr_max'])} dB, "
+              f"{s['under_40_db']} under 40 dB; worst: {', '.join(s['worst'])}")
+    _print_outputs(args.out, generalisation.NAME)
+
+
+def _add_bench_paper_blocks(benches):
+    from .bench import paper_blocks
+
+    p = benches.add_parser(
+        "paper-blocks", help="the paper baseline at several block shapes",
+        description="Run the paper method at several block shapes (each used both to draw the samples per "
+                    "block and to reconstruct) and report metrics 1-3 and the time, documenting the "
+                    "baseline's block choice.")
+    p.add_argument("--materials", nargs="+", default=list(paper_blocks.DEFAULT_MATERIALS), metavar="NAME",
+                   help="materials (default " + " ".join(paper_blocks.DEFAULT_MATERIALS) + ")")
+    p.add_argument("--rate", type=_rate, default=paper_blocks.DEFAULT_RATE, help="sampling rate (default 0.05)")
+    p.add_argument("--blocks", type=_block, nargs="+", default=list(paper_blocks.DEFAULT_BLOCKS),
+                   metavar="AxBxC", help="block shapes (default "
+                   + " ".join("x".join(map(str, b)) for b in paper_blocks.DEFAULT_BLOCKS) + ")")
+    p.add_argument("--seeds", type=_positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    _common_bench_options(p)
+    p.set_defaults(func=_cmd_bench_paper_blocks)
+
+
+def _cmd_bench_paper_blocks(args):
+    from .bench import paper_blocks
+
+    paper_blocks.run(merl_dir=args.merl_dir or common.default_merl_dir(), materials=args.materials,
+                     rate=args.rate, blocks=args.blocks, seeds=args.seeds, out=args.out, command=args.command,
+                     resume=args.resume, tools_dir=args.tools_dir)
+    _print_outputs(args.out, paper_blocks.NAME)
+
+
+# --------------------------------------------------------------------------- main
+
+#: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
+COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Sparse BRDF acquisition reconstructed by compressive sensing.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def _error(message) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def main(argv=None) -> int:
+    """Run ``gonio`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    from .reconstruction.merl import MerlFormatError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = None
+    try:
+        args = build_parser().parse_args(argv)
+        args.command = shlex.join([PROG, *argv])
+        args.func(args)
+    except (UsageError, MerlFormatError, common.BenchError) as error:
+        return _error(error)
+    except OSError as error:
+        where = f"{error.filename}: " if error.filename else ""
+        return _error(f"{where}{error.strerror or error}")
+    except KeyboardInterrupt:
+        hint = ""
+        if getattr(args, "bench", None):
+            hint = f"; the results so far are in {args.out}, run the same command with --resume to go on"
+        print(f"{PROG}: interrupted{hint}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
