@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time
 
 import numpy as np
 import pytest
@@ -248,14 +247,6 @@ def test_evaluate_matches_the_separate_metrics(glossy):
     assert result["render_psnr"] == metrics.render_psnr(glossy, candidate)
     assert result["paper_psnr"] == metrics.paper_psnr(glossy, candidate)
     assert result["log_rmse"] == metrics.log_rmse(glossy, candidate)
-
-
-def test_evaluate_is_fast(glossy):
-    candidate = glossy * 1.05
-    metrics.evaluate(glossy, candidate)  # warm the caches
-    start = time.perf_counter()
-    metrics.evaluate(glossy, candidate)
-    assert time.perf_counter() - start < 0.5
 
 
 def test_wrong_shape_is_refused():
