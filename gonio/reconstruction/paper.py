@@ -17,13 +17,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 import spgl1
+from threadpoolctl import threadpool_limits
 
 from .grid import GRID_SHAPE
 from .transforms import inverse_dct_basis
 
 #: The block shape that served the baseline best on the six seed materials
 #: (``gonio bench paper-blocks``): see benchmarks/results/paper_blocks.md.
-DEFAULT_PAPER_BLOCK = (10, 10, 10)
+DEFAULT_PAPER_BLOCK = (15, 15, 15)
 
 #: Relative residual allowed to SPGL1 with noise-free samples (basis pursuit
 #: would be exact; a small slack keeps SPGL1 from iterating on round-off).
@@ -39,6 +40,12 @@ def _blocks(shape, block):
                 yield (slice(h, min(h + block[0], shape[0])),
                        slice(d, min(d + block[1], shape[1])),
                        slice(p, min(p + block[2], shape[2])))
+
+
+def _one_blas_thread():
+    # Each worker solves small dense problems; a multi-threaded BLAS in every
+    # worker oversubscribes the cores and made the baseline 2.7x slower.
+    threadpool_limits(1)
 
 
 def _solve_slab(measured, logs, fallback, noise, block):
@@ -87,7 +94,7 @@ def reconstruct_paper_log(measured, logs, noise=0.0, block=DEFAULT_PAPER_BLOCK, 
     slabs = [slice(h, min(h + block[0], GRID_SHAPE[0])) for h in range(0, GRID_SHAPE[0], block[0])]
     processes = processes or len(os.sched_getaffinity(0))
     out = np.empty(logs.shape, dtype=float)
-    with ProcessPoolExecutor(max_workers=processes) as pool:
+    with ProcessPoolExecutor(max_workers=processes, initializer=_one_blas_thread) as pool:
         futures = {pool.submit(_solve_slab, measured[s], logs[:, s], fallback, noise, block): s
                    for s in slabs}
         for n_done, future in enumerate(as_completed(futures), start=1):
