@@ -105,7 +105,7 @@ def _new_data(header, materials, rates, seeds):
 
 def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED_MATERIALS,
         out=common.DEFAULT_OUT, command="gonio bench paper-table", resume=False, tools_dir=None,
-        trial=None, load=None, memory_probe=None) -> dict:
+        remeasure_speed=False, trial=None, load=None, memory_probe=None) -> dict:
     """Run the benchmark (or what is left of it with ``resume``) and write the report.
 
     Parameters
@@ -123,6 +123,10 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
         Keep the trials (and speed and memory checks) already in the JSON.
     tools_dir : path, optional
         Where ``nbrdf_to_merl.py`` is (see :func:`common.find_tool`).
+    remeasure_speed : bool
+        With ``resume``: time the speed check again, ``paper`` included, on
+        an otherwise idle machine, instead of reusing the table's trials
+        (whose times depend on whatever else ran during a long bench).
     trial, load, memory_probe : callables, optional
         ``trial(reference, rate, seed=, method=, progress=) -> (record, table)``
         (default :func:`run_trial`), ``load(material) -> table`` and
@@ -158,8 +162,8 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
         data["runs"] = list(old.get("runs", [])) + [header]
         data["trials"] = [common.restore_trial(t) for t in old.get("trials", [])
                           if trial_key(t) in wanted]
-        data["speed"] = old.get("speed")
-        data["memory"] = old.get("memory")
+        data["speed"] = None if remeasure_speed else old.get("speed")
+        data["memory"] = None if remeasure_speed else old.get("memory")
     done = {trial_key(t) for t in data["trials"]}
     todo = [(m, r, s, method) for m in materials for r in rates for s in range(seeds)
             for method in METHODS if (m, _rate_key(r), s, method) not in done]
@@ -200,7 +204,7 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
                 bar.update()
             recorded = [t for t in data["trials"]
                         if trial_key(t) == (SPEED_MATERIAL, _rate_key(SPEED_RATE), 0, "paper")]
-            if recorded:
+            if recorded and not remeasure_speed:
                 paper_seconds, source = recorded[0]["seconds"], "the table's trial (seed 0)"
             else:
                 paper_seconds, source = one_trial(SPEED_MATERIAL, SPEED_RATE, 0, "paper")["seconds"], "a run of its own"

@@ -149,16 +149,16 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         residual[:, flat_measured] = observed - estimate[:, flat_measured]
         step = _dct(residual.reshape(momentum_point.shape))
         step += momentum_point
-        # Weighted soft threshold, in place: sign(x) * max(|x| - t, 0).
+        # Weighted soft threshold: x - clip(x, -t, t) is sign(x) * max(|x| - t, 0).
         np.multiply(weights, penalty, out=threshold)
-        new = np.abs(step)
-        new -= threshold
-        np.maximum(new, 0, out=new)
-        np.copysign(new, step, out=new)
+        new = np.clip(step, -threshold, threshold)
+        np.subtract(step, new, out=new)
+        # FISTA momentum: new + f * (new - coef) = (1 + f) * new - f * coef.
         t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
-        np.subtract(new, coef, out=momentum_point)
-        momentum_point *= np.float32((t - 1) / t_next)
-        momentum_point += new
+        f = np.float32((t - 1) / t_next)
+        np.multiply(new, np.float32(1) + f, out=momentum_point)
+        coef *= f
+        momentum_point -= coef
         coef, t = new, t_next
         if progress is not None:
             progress(n)
