@@ -281,7 +281,7 @@ def _add_bench(sub):
                                    "so an interrupted run leaves a partial report; --resume skips the "
                                    "trials already recorded. See benchmarks/README.md.")
     benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
-    for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks):
+    for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks, _add_bench_rig):
         add(benches)
 
 
@@ -316,6 +316,9 @@ def _add_bench_paper_table(benches):
     p.add_argument("--seeds", type=_positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
     p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
                    help="materials (default the seed's six)")
+    p.add_argument("--remeasure-speed", action="store_true",
+                   help="with --resume: time the speed and memory checks again (paper included) "
+                        "instead of reusing the table's trial times")
     _common_bench_options(p)
     p.set_defaults(func=_cmd_bench_paper_table)
 
@@ -325,7 +328,8 @@ def _cmd_bench_paper_table(args):
 
     data = paper_table.run(merl_dir=args.merl_dir or common.default_merl_dir(), rates=args.rates,
                            seeds=args.seeds, materials=args.materials, out=args.out, command=args.command,
-                           resume=args.resume, tools_dir=args.tools_dir)
+                           resume=args.resume, tools_dir=args.tools_dir,
+                           remeasure_speed=args.remeasure_speed)
     for t in data["targets"]:
         print(f"({t['id']}) {paper_table._status(t['passed'], t['complete'])}: {t['target']}: {t['detail']}")
     _print_outputs(args.out, paper_table.NAME)
@@ -388,10 +392,195 @@ def _cmd_bench_paper_blocks(args):
     _print_outputs(args.out, paper_blocks.NAME)
 
 
+def _add_bench_rig(benches):
+    from .bench import rig
+
+    p = benches.add_parser(
+        "rig", help="move + measure round trips per second of SerialRig against the simulator",
+        description="Start a fresh simulator (gonio sim --speed 0) over a socket, then over a pty; connect "
+                    "SerialRig, home, and time N cycles of move_to (alternating reachable poses) + measure. "
+                    f"Target: at least {rig.TARGET:.0f} round trips per second over the socket.")
+    p.add_argument("--round-trips", type=_positive_int, default=rig.DEFAULT_ROUND_TRIPS, metavar="N",
+                   help=f"timed move + measure cycles per transport (default {rig.DEFAULT_ROUND_TRIPS})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {socket_round_trips_per_s, pty_round_trips_per_s, ...}")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=_cmd_bench_rig)
+
+
+def _cmd_bench_rig(args):
+    from .bench import rig
+    from .devices.base import DeviceError
+
+    try:
+        data = rig.run(round_trips=args.round_trips, out=args.out, command=args.command)
+    except DeviceError as error:
+        raise common.BenchError(f"the rig bench failed: {str(error).splitlines()[0]}") from None
+    if args.json:
+        _print_json({"socket_round_trips_per_s": data["socket_round_trips_per_s"],
+                     "pty_round_trips_per_s": data["pty_round_trips_per_s"],
+                     "round_trips": args.round_trips, "target_passed": data["target_passed"]})
+        return
+    for r in data["results"]:
+        print(f"{r['transport']}: {r['round_trips']} round trips in {r['seconds']:.2f} s = "
+              f"{r['round_trips_per_s']:.0f} round trips/s ({r['mean_round_trip_ms']:.3f} ms each)")
+    status = "PASS" if data["target_passed"] else "FAIL"
+    print(f"{status}: at least {rig.TARGET:.0f} round trips/s over the socket")
+    _print_outputs(args.out, rig.NAME)
+
+
+# --------------------------------------------------------------------------- sim
+
+
+def _non_negative_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number >= 0")
+    return value
+
+
+def _positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number > 0")
+    return value
+
+
+def _finite_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    return value
+
+
+def _probability(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a probability in [0, 1]")
+    return value
+
+
+def _add_sim(sub):
+    from .sim.optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
+    from .sim.rig import AXIS_SYMBOLS, HOME_TIME
+
+    p = sub.add_parser(
+        "sim", help="run the simulated rig (protocol v1) on a TCP port or a pty",
+        description="Serve a simulated gonioreflectometer speaking protocol v1 (docs/protocol.md) for a "
+                    "material, one client at a time, until SIGTERM or Ctrl-C. On start it prints one line, "
+                    "'listening on socket://HOST:PORT' (the real port) or 'listening on /dev/pts/N'.",
+        epilog=f"Sensor: counts = dark + gain * exposure_ms * lamp * rho * cos(theta_i) (REF: without rho and "
+               f"cos), dark {DEFAULT_DARK:g} counts, full well {DEFAULT_FULL_WELL:.0f} counts; noise Gaussian "
+               f"with variance gain * signal + read_noise^2 (1 count = 1 electron at gain 1). HOME takes "
+               f"{HOME_TIME:g} rig seconds, a MOVE the rig model's move time; one rig second lasts SPEED "
+               f"wall seconds (0: instant, on a virtual clock that still counts the nominal durations for "
+               f"the lamp drift). All randomness (noise, faults) comes from --seed.")
+    p.add_argument("--material", required=True, metavar="NAME|PATH.binary",
+                   help="a built-in material (" + ", ".join(_builtin_names()) + ") or a MERL .binary table")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--listen", metavar="socket://HOST:PORT",
+                       help="serve on a TCP socket (PORT 0: any free port)")
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml",
+                   help="rig geometry file (default the reference rig, gonio/devices/default_rig.toml)")
+    p.add_argument("--speed", type=_non_negative_float, default=1.0, metavar="S",
+                   help="wall seconds per rig second: 1 real time (default), 0.1 ten times faster, 0 instant")
+    p.add_argument("--seed", type=_non_negative_int, default=0, metavar="N",
+                   help="seed of the noise and the faults; the serial number is SIM-<seed> (default 0)")
+    p.add_argument("--no-noise", action="store_true", help="exact readings (no shot or read noise)")
+    p.add_argument("--read-noise", type=_non_negative_float, default=DEFAULT_READ_NOISE, metavar="COUNTS",
+                   help=f"read noise standard deviation in counts (default {DEFAULT_READ_NOISE:g})")
+    p.add_argument("--drift", type=_finite_float, default=0.0, metavar="FRACTION_PER_HOUR",
+                   help="lamp drift: lamp * (1 + drift * rig hours since start) (default 0)")
+    p.add_argument("--lamp", type=_positive_float, default=DEFAULT_LAMP, metavar="COUNTS_PER_MS",
+                   help=f"lamp level in counts per ms at gain 1, every channel (default {DEFAULT_LAMP:g})")
+    p.add_argument("--corrupt-rate", type=_probability, default=0.0, metavar="P",
+                   help="probability that each reply byte (but the newline) is replaced by another printable one")
+    p.add_argument("--drop-rate", type=_probability, default=0.0, metavar="P",
+                   help="probability that a reply is not sent (the request is still executed and cached)")
+    p.add_argument("--stall-axis", type=str.upper, choices=AXIS_SYMBOLS, metavar="AXIS",
+                   help="inject one stall: the axis (" + ", ".join(AXIS_SYMBOLS) + ") stops halfway through "
+                        "its next move after --stall-after moves; STALL latches until RESET or HOME")
+    p.add_argument("--stall-after", type=_non_negative_int, default=None, metavar="N",
+                   help="accepted moves before the stall (default 0: the first move of that axis)")
+    p.add_argument("--disconnect-after", type=_positive_int, default=None, metavar="N",
+                   help="socket: close each connection after N requests (and accept a new one); pty: go "
+                        "deaf for 0.5 s after every N requests")
+    p.set_defaults(func=_cmd_sim)
+
+
+def _sim_table(material):
+    from .reconstruction.materials import BUILTIN, builtin_table
+    from .reconstruction.merl import read_merl
+
+    if material in BUILTIN and not Path(material).exists():
+        return builtin_table(material)
+    if material.endswith(".binary"):
+        return read_merl(material)
+    raise UsageError(f"unknown material {material!r}: give a built-in ({', '.join(BUILTIN)}) "
+                     "or a MERL file NAME.binary")
+
+
+def _cmd_sim(args):
+    import signal
+
+    from .devices.geometry import RigConfigError, RigModel
+    from .sim import server
+    from .sim.rig import SimulatedRig
+
+    if args.stall_axis is None and args.stall_after is not None:
+        raise UsageError("--stall-after needs --stall-axis (see 'gonio sim --help')")
+    if args.listen is not None:
+        try:
+            host, port = server.parse_listen(args.listen)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+    try:
+        rig = RigModel.default() if args.rig is None else RigModel.load(args.rig)
+    except RigConfigError as error:
+        raise UsageError(str(error)) from None
+    table = _sim_table(args.material)
+    sim = SimulatedRig(table, rig, speed=args.speed, seed=args.seed, noise=not args.no_noise,
+                       read_noise=args.read_noise, drift=args.drift, lamp=args.lamp,
+                       corrupt_rate=args.corrupt_rate, drop_rate=args.drop_rate, stall_axis=args.stall_axis,
+                       stall_after=args.stall_after or 0)
+
+    def announce(address):
+        print(f"listening on {address}", flush=True)
+
+    def shutdown(signum, frame):
+        raise server.Shutdown(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, shutdown) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        if args.listen is not None:
+            server.serve_socket(sim, host, port, announce, args.disconnect_after)
+        else:
+            server.serve_pty(sim, announce, args.disconnect_after)
+    except server.Shutdown:
+        pass
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 # --------------------------------------------------------------------------- main
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
-COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench)
+COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench, _add_sim)
 
 
 def build_parser() -> argparse.ArgumentParser:
