@@ -15,6 +15,8 @@ import sys
 import numpy as np
 import pytest
 
+from gonio.reconstruction.paper import DEFAULT_PAPER_BLOCK
+
 from gonio import cli
 from gonio.bench import common, generalisation, paper_blocks, paper_table
 from gonio.reconstruction.merl import HEADER_BYTES, read_merl, write_merl
@@ -375,12 +377,13 @@ def test_bench_paper_blocks_command_in_process(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(paper_blocks, "run_trial", trial)
     monkeypatch.setattr(common, "table_path", lambda name, folder, **_: folder / f"{name}.binary")
     monkeypatch.setattr(common, "load_table", lambda name, folder, **_: name)
-    status = cli.main(["bench", "paper-blocks", "--materials", "dark-red-paint", "--blocks", "8x8x8", "10x10x10",
+    default = "x".join(map(str, DEFAULT_PAPER_BLOCK))
+    status = cli.main(["bench", "paper-blocks", "--materials", "dark-red-paint", "--blocks", "8x8x8", default,
                        "--merl-dir", str(tmp_path), "--out", str(tmp_path)])
     assert status == 0
-    assert [(c[3], c[4]) for c in trial.calls] == [("paper", (8, 8, 8)), ("paper", (10, 10, 10))]
+    assert [(c[3], c[4]) for c in trial.calls] == [("paper", (8, 8, 8)), ("paper", DEFAULT_PAPER_BLOCK)]
     md = (tmp_path / "paper_blocks.md").read_text()
-    assert "| 10x10x10 (default) |" in md and "| 8x8x8 |" in md
+    assert f"| {default} (default) |" in md and "| 8x8x8 |" in md
     assert len(strict_json((tmp_path / "paper_blocks.json").read_text())["trials"]) == 2
 
 

@@ -138,7 +138,10 @@ def _unframe(line: bytes | str, start: str):
     frame = line[at + 1:]
     body, mark, ck = frame.rpartition(CHECKSUM_MARK)
     fields = body.split(" ")
-    mid = int(fields[0]) if len(fields[0]) == 2 and fields[0].isdigit() else None
+    mid = int(fields[0]) if len(fields[0]) == 2 and fields[0].isascii() and fields[0].isdigit() else None
+    if not frame.isascii():
+        # A damaged byte outside ASCII: the frame cannot be intact.
+        raise ProtocolError(f"non-ASCII byte in {frame!r}", "BADCK", mid)
     if not mark or len(ck) != 2 or any(c not in "0123456789ABCDEF" for c in ck):
         raise ProtocolError(f"no checksum field in {frame!r}", "BADFRAME", mid)
     if checksum(body) != ck:
