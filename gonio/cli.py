@@ -580,7 +580,39 @@ def _cmd_sim(args):
 # --------------------------------------------------------------------------- main
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
-COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench, _add_sim)
+def _add_rig(sub):
+    p = sub.add_parser("rig", help="a rig's axes and which valid cells it cannot reach",
+                       description="Load a rig geometry file (default: the reference rig) and report its axes "
+                                   "and how many valid MERL cells it can reach, and why the others not.")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_rig)
+
+
+def _cmd_rig(args):
+    from .devices.geometry import RigConfigError, RigModel
+
+    try:
+        rig = RigModel.load(args.rig) if args.rig else RigModel.default()
+    except RigConfigError as error:
+        raise UsageError(str(error)) from None
+    report = rig.unreachable_report()
+    if args.json:
+        _print_json({"rig": rig.as_dict(), "cells": report})
+        return
+    print(f"{rig.as_dict().get('name') or 'rig'}: settle {rig.as_dict()['settle_time']:g} s, "
+          f"arms at least {rig.as_dict()['min_arm_angle']:g} deg apart")
+    for name, axis in rig.as_dict()["axes"].items():
+        print(f"  {name:17s} {axis['min']:7.1f} .. {axis['max']:6.1f} deg, "
+              f"{axis['speed']:5.1f} deg/s, {axis['accel']:5.1f} deg/s^2")
+    valid = report["valid"]
+    print(f"valid cells {valid:,}: reachable {report['reachable']:,} ({report['reachable'] / valid:.1%}), "
+          f"unreachable {report['unreachable']:,}")
+    print(f"  beyond the elevation limits (grazing) {report['grazing']:,}; arms too close (shadow) "
+          f"{report['blocked']:,}; azimuth range {report['azimuth_range']:,}")
+
+
+COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench, _add_sim, _add_rig)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -445,3 +445,20 @@ def test_memory_probe_measures_a_fresh_process(merl_file):
     probe = paper_table.measure_peak_memory(merl_file("dark-red-paint"))
     assert 0 < probe["before_reconstruction_rss_bytes"] <= probe["peak_rss_bytes"]
     assert probe["peak_rss_bytes"] < 8e9
+
+
+def test_rig_reports_the_reference_rigs_reach():
+    result = run_gonio("rig", "--json")
+    assert result.returncode == 0, result.stderr
+    cells = strict_json(result.stdout)["cells"]
+    assert cells["valid"] == 1_111_432
+    assert cells["reachable"] + cells["unreachable"] == cells["valid"]
+    assert cells["grazing"] + cells["blocked"] + cells["azimuth_range"] == cells["unreachable"]
+    assert 0 < cells["unreachable"] < cells["valid"]
+
+
+def test_rig_with_a_broken_file_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "rig.toml"
+    bad.write_text('name = "x"\n')
+    result = run_gonio("rig", "--rig", bad)
+    assert_one_line_error(result, "settle_time")
