@@ -571,6 +571,8 @@ class SerialRig(Device):
         ``timeout`` defaults to the rig model's ``move_timeout`` from the last
         known position (twice the predicted time plus one second).
         """
+        if not isinstance(pose, Pose):
+            raise TypeError(f"move_to needs a Pose, got {pose!r} (an unreachable cell has no pose)")
         if timeout is None:
             start = self._position if self._position is not None else self.position()
             timeout = self.rig.move_timeout(start, pose)
