@@ -577,6 +577,308 @@ def _cmd_sim(args):
             signal.signal(s, handler)
 
 
+# --------------------------------------------------------------------------- acquire / demo
+
+
+def _acquire_bar(engine, online, run_id, desc):
+    """Follow a run on a tqdm bar (readings) with the live error estimate; returns the final state."""
+    progress = engine.progress(run_id)
+    bar = common.progress_bar(total=progress["planned"], initial=progress["done"], desc=desc, unit="reading",
+                              leave=False)
+    try:
+        while True:
+            state = engine.wait(run_id, timeout=0.25)
+            progress = engine.progress(run_id)
+            bar.update(progress["done"] - bar.n)
+            last = (online.history or [None])[-1] if online is not None else None
+            postfix = {}
+            if progress["readings_per_s"]:
+                postfix["rate"] = f"{progress['readings_per_s']:.0f}/s"
+            if last and last.get("log_rmse") is not None:
+                psnr = last.get("psnr")
+                postfix["held-out"] = (f"{last['log_rmse']:.3f} log"
+                                       + (f", {psnr:.1f} dB" if psnr is not None else "") + f" (v{last['version']})")
+            if postfix:
+                bar.set_postfix(postfix, refresh=False)
+            if not engine.is_active(run_id) or state == "paused":
+                return state
+    finally:
+        bar.close()
+
+
+def _run_to_end(engine, online, run_id, desc):
+    """Start the run, follow it, pause it on Ctrl-C (then re-raise); returns the final state."""
+    engine.start(run_id)
+    try:
+        return _acquire_bar(engine, online, run_id, desc)
+    except KeyboardInterrupt:
+        if engine.is_active(run_id):
+            try:
+                engine.pause(run_id, timeout=10.0)
+            except Exception:
+                pass
+        raise
+
+
+def _add_acquire(sub):
+    p = sub.add_parser("acquire", help="measure a plan on a rig, reconstructing online",
+                       description="Run a plan on a rig (SerialRig, protocol v1) into a SQLite sample store, "
+                                   "with an online reconstruction and its held-out error estimate on the "
+                                   "progress bar. Ctrl-C pauses the run; --run ID goes on with it later, at "
+                                   "its first unmeasured entry.")
+    p.add_argument("--device", required=True, metavar="URL",
+                   help="the rig's port: socket://HOST:PORT, /dev/ttyUSB0, a pty path")
+    p.add_argument("--plan", type=Path, metavar="PLAN.json", help="the plan to measure (gonio plan)")
+    p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
+    p.add_argument("--run", type=_positive_int, metavar="ID",
+                   help="go on with this run of the store (paused, failed or interrupted) instead of a new one")
+    p.add_argument("--exposure", type=_positive_float, default=None, metavar="MS",
+                   help="exposure of a reading and of the lamp reference in ms (default 100)")
+    p.add_argument("--every", type=_positive_int, default=5000, metavar="K",
+                   help="reconstruct online every K readings (default 5000)")
+    p.add_argument("--reference", metavar="NAME|PATH.binary",
+                   help="ground truth to score the final table against (a built-in material or a table)")
+    p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
+                        "estimate, metrics (with --reference), table")
+    p.set_defaults(func=_cmd_acquire)
+
+
+def _cmd_acquire(args):
+    import time
+
+    from .acquisition.engine import DeviceBusy, EngineError, RunEngine
+    from .acquisition.online import OnlineReconstruction
+    from .acquisition.plan import Plan, PlanError
+    from .acquisition.store import Store
+
+    _check_output(args.output)
+    if (args.plan is None) == (args.run is None):
+        raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")
+    try:
+        plan = Plan.load(args.plan) if args.plan is not None else None
+    except PlanError as error:
+        raise UsageError(f"{args.plan}: {error}") from None
+    store = Store(args.db)
+    store.mark_interrupted()
+    options = {} if args.exposure is None else {"exposure_ms": args.exposure}
+    if args.run is None:
+        plan_id = store.add_plan(plan.to_dict())
+        run_id = store.create_run(plan_id, args.device, reference=args.reference, options=options)
+    else:
+        run_id = args.run
+        run = store.get_run(run_id)
+        if run is None:
+            raise UsageError(f"{args.db}: no run {run_id}")
+    engine = RunEngine(store)
+    online = OnlineReconstruction(store, run_id, every=args.every, output=args.output,
+                                  reference=args.reference).attach(engine).start()
+    t0 = time.perf_counter()
+    try:
+        state = _run_to_end(engine, online, run_id, f"run {run_id}")
+    except (DeviceBusy, EngineError) as error:
+        online.stop()
+        raise UsageError(str(error)) from None
+    except KeyboardInterrupt:
+        online.stop()
+        print(f"{PROG}: run {run_id} paused; go on with: gonio acquire --device {args.device} --db {args.db} "
+              f"--run {run_id}", file=sys.stderr)
+        raise
+    seconds = time.perf_counter() - t0
+    progress = engine.progress(run_id)
+    if state == "completed":
+        online.wait_final()
+    else:
+        online.stop()
+    run = store.get_run(run_id)
+    status = online.status()
+    record = {"run": run_id, "state": state, "reason": run.get("reason"), "readings": progress["done"],
+              "planned": progress["planned"], "seconds": seconds,
+              "readings_per_s": progress["session_readings"] / seconds if seconds > 0 else None,
+              "error_estimate": status["error_estimate"], "metrics": status["metrics"],
+              "table": status["final_path"]}
+    if args.json:
+        _print_json(record)
+    else:
+        print(f"run {run_id}: {state}, {progress['done']:,} of {progress['planned']:,} readings in {seconds:.1f} s")
+        if run.get("reason"):
+            print(f"  reason: {run['reason']}")
+        last = status["error_estimate"]
+        if last and last.get("log_rmse") is not None:
+            print(f"held-out log error {last['log_rmse']:.4f} at {last['readings']:,} readings")
+        if status["metrics"]:
+            print("\n".join(_metric_lines(status["metrics"])))
+        if status["final_path"]:
+            print(f"wrote {status['final_path']}")
+    if state != "completed":
+        raise UsageError(f"run {run_id} ended {state}"
+                         + (f": {run.get('reason')}" if run.get("reason") else ""))
+
+
+def _add_demo(sub):
+    p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
+                       description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
+                                   "run, measure it over the serial protocol into a SQLite store, reconstruct "
+                                   "the table online and write the table, a comparison picture against the "
+                                   "truth and a report to --out; print the metrics against the truth.",
+                       epilog=JSON_NOTE)
+    p.add_argument("--material", default="glossy-plastic", metavar="NAME|PATH",
+                   help="a built-in material (" + ", ".join(_builtin_names()) + ") or a MERL .binary table "
+                        "(default glossy-plastic)")
+    p.add_argument("--rate", type=_rate, default=0.05, help="share of the valid cells to measure (default 0.05)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the plan's draw (default 0)")
+    p.add_argument("--exposure", type=_positive_float, default=None, metavar="MS",
+                   help="exposure of a reading in ms (default the plan's, 10)")
+    p.add_argument("--every", type=_positive_int, default=None, metavar="K",
+                   help="reconstruct online every K readings (default: four times per run)")
+    p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",
+                   help="folder of the store, table, picture and report (default ./gonio-demo)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: render_psnr, paper_psnr, log_rmse, readings, seconds, table, ...")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _demo_report(record, plan_summary, history):
+    lines = [f"# gonio demo: {record['material']}", "",
+             f"Command: `{record['command']}`", "",
+             "## Plan", ""]
+    lines += [f"- {key}: {value}" for key, value in plan_summary.items()]
+    lines += ["", "## Acquisition", "",
+              f"- device: simulator `{record['device']}` (`gonio sim --speed 0`, default noise)",
+              f"- run {record['run']}: {record['state']}, {record['readings']:,} readings of "
+              f"{record['planned']:,} planned, stored in `{Path(record['db']).name}`",
+              f"- acquisition: {record['acquisition_seconds']:.1f} s, "
+              f"{record['readings_per_s']:.0f} readings / s stored end to end",
+              f"- exposure {record['exposure_ms']:g} ms; saturated readings taken again at a quarter of "
+              f"the exposure: {record['saturation_retries']:,} retries",
+              "", "## Online reconstruction", "",
+              "Held-out error estimate (5 % of the measured cells kept out of each intermediate "
+              "reconstruction; no ground truth used):", "",
+              "| version | readings | held-out log RMS | held-out render-like PSNR | seconds |",
+              "|---:|---:|---:|---:|---:|"]
+    for h in history:
+        psnr = "–" if h.get("psnr") is None else f"{h['psnr']:.2f} dB"
+        err = "–" if h.get("log_rmse") is None else f"{h['log_rmse']:.4f}"
+        lines.append(f"| {h['version']} | {h['readings']:,} | {err} | {psnr} | {h['seconds']:.2f} |")
+    lines += ["", f"Final table from all readings: {record['final_reconstruction_seconds']:.1f} s, "
+                  f"`{Path(record['table']).name}`.", "",
+              "## Against the truth (EVALUATION.md)", ""]
+    lines += [f"- {line}" for line in _metric_lines(record)]
+    lines += ["", f"Total: {record['seconds']:.1f} s. Picture: `{Path(record['png']).name}`.", ""]
+    return "\n".join(lines)
+
+
+def _cmd_demo(args):
+    import contextlib
+    import threading
+    import time
+
+    from .acquisition.engine import RunEngine
+    from .acquisition.online import OnlineReconstruction, background
+    from .acquisition.plan import make_plan
+    from .acquisition.store import Store
+    from .devices.geometry import RigModel
+    from .reconstruction.pictures import comparison_png
+    from .sim.launch import SimulatorStartError, start_simulator, stop_simulator
+
+    t_start = time.perf_counter()
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    material = str(args.material)
+    name = Path(material).name.removesuffix(".binary")
+    db = out / "demo.sqlite"
+    for leftover in (db, out / "demo.sqlite-wal", out / "demo.sqlite-shm"):
+        leftover.unlink(missing_ok=True)
+    table_path, png_path, report_path = out / f"{name}.binary", out / "comparison.png", out / "report.md"
+
+    # The simulator builds its table while we plan; the truth is built in the background of the run.
+    results = {}
+
+    def in_background(key, function, low_priority=False):
+        def target():
+            try:
+                with (background() if low_priority else contextlib.nullcontext()):
+                    results[key] = function()
+            except BaseException as error:
+                results[key + "_error"] = error
+        thread = threading.Thread(target=target, daemon=True)
+        thread.start()
+        return thread
+
+    def truth_table():
+        truth_thread.join()
+        if "truth_error" in results:
+            raise results["truth_error"]
+        return results["truth"]
+
+    if material.endswith(".binary") and not Path(material).is_file():
+        raise UsageError(f"{material}: no such file")
+    sim_thread = in_background("sim", lambda: start_simulator(material, "--speed", "0"))
+    rig = RigModel.default()
+    plan_options = {} if args.exposure is None else {"exposure_ms": args.exposure}
+    plan = make_plan(args.rate, args.seed, rig=rig, **plan_options)
+    exposure = plan.exposure_ms
+    sim_thread.join()
+    if "sim_error" in results:
+        if isinstance(results["sim_error"], SimulatorStartError):
+            raise UsageError(f"the simulator did not start: {results['sim_error']}")
+        raise results["sim_error"]
+    proc, url = results["sim"]
+    try:
+        store = Store(db)
+        plan_id = store.add_plan(plan.to_dict())
+        run_id = store.create_run(plan_id, url, reference=material)
+        planned = len(plan)
+        every = args.every or max(1000, -(-planned // 4))
+        engine = RunEngine(store, rig=rig)
+        # no last held-out estimate at the end (a preview's time more): the truth scores the final table
+        online = OnlineReconstruction(store, run_id, every=every, output=table_path, reference=truth_table,
+                                      final_estimate=False).attach(engine).start()
+        truth_thread = in_background("truth", lambda: _sim_table(material), low_priority=True)
+        t_acquire = time.perf_counter()
+        state = _run_to_end(engine, online, run_id, f"demo {name}")
+        acquisition_seconds = time.perf_counter() - t_acquire
+        progress = engine.progress(run_id)
+    finally:
+        stop_simulator(proc)
+    if state != "completed":
+        online.stop()
+        run = store.get_run(run_id)
+        raise UsageError(f"the demo run ended {state}: {run.get('reason')}")
+    t_final = time.perf_counter()
+    table = online.wait_final()
+    t_picture = time.perf_counter()
+    metrics = online.metrics
+    title = (f"{name}: online fast reconstruction, {common.percent(args.rate)} plan "
+             f"({progress['done']:,} readings from the simulated rig)")
+    comparison_png(truth_table(), table, png_path, metrics=metrics, title=title)
+    seconds = time.perf_counter() - t_start
+    timings = {"setup": t_acquire - t_start, "acquisition": acquisition_seconds,
+               "final_reconstruction": t_picture - t_final, "picture": time.perf_counter() - t_picture}
+    record = {**metrics, "readings": progress["done"], "seconds": seconds, "table": str(table_path),
+              "png": str(png_path), "report": str(report_path), "db": str(db), "run": run_id,
+              "state": state, "planned": planned, "material": name, "rate": args.rate, "seed": args.seed,
+              "device": url, "acquisition_seconds": acquisition_seconds,
+              "readings_per_s": progress["session_readings"] / acquisition_seconds,
+              "final_reconstruction_seconds": online.final_seconds,
+              "exposure_ms": exposure,
+              "saturation_retries": progress["saturation_retries"],
+              "error_estimate": (online.history or [None])[-1], "timings": timings, "command": args.command}
+    plan_summary = plan.summary() if hasattr(plan, "summary") else {"entries": planned}
+    report_path.write_text(_demo_report(record, plan_summary, online.history), encoding="utf-8")
+    if args.json:
+        _print_json(record)
+        return
+    print(f"{name}: {progress['done']:,} readings ({common.percent(args.rate)} plan) in {acquisition_seconds:.1f} s "
+          f"({record['readings_per_s']:.0f}/s), total {seconds:.1f} s")
+    print("\n".join(_metric_lines(metrics)))
+    for path in (table_path, png_path, report_path):
+        print(f"wrote {path}")
+
+
 # --------------------------------------------------------------------------- main
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
@@ -612,7 +914,73 @@ def _cmd_rig(args):
           f"{report['blocked']:,}; azimuth range {report['azimuth_range']:,}")
 
 
-COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench, _add_sim, _add_rig)
+# --------------------------------------------------------------------------- plan
+
+
+def _add_plan(sub):
+    from .acquisition.plan import DEFAULT_EXPOSURE_MS, READOUT_MS
+
+    p = sub.add_parser(
+        "plan", help="plan a sparse measurement run: cells, order, arm angles, duration",
+        description="Draw round(RATE x valid cells) cells per block, drop the ones the rig cannot reach (the "
+                    "reconstruction fills them in), order the rest to cut arm travel, give each its arm angles "
+                    "and write the plan file (JSON, documented in gonio/acquisition/plan.py; a person may edit "
+                    "it). Prints the cells planned and unreachable, the estimated duration of the plan and of "
+                    "measuring every reachable cell on the same rig, and the travel the ordering saves against "
+                    "a random order.",
+        epilog=f"Duration = moves from the home pose (rig model move times, settle included) + (exposure + "
+               f"{READOUT_MS:g} ms readout) per reading; homing and calibration not included.")
+    p.add_argument("--rate", type=_rate, required=True,
+                   help="fraction of the valid cells to measure, in (0, 1] (e.g. 0.05 or 5%%)")
+    p.add_argument("--block", type=_block, default=None, metavar="AxBxC",
+                   help="block shape of the per-block draw (default 10x10x10)")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the draw (default 0)")
+    p.add_argument("--exposure", type=_positive_float, default=DEFAULT_EXPOSURE_MS, metavar="MS",
+                   help=f"exposure of each reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
+    p.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: the plan without its entries, and the file written")
+    p.set_defaults(func=_cmd_plan)
+
+
+def _cmd_plan(args):
+    from .acquisition.plan import DEFAULT_BLOCK, format_duration, make_plan
+    from .devices.geometry import RigConfigError, RigModel
+
+    _check_output(args.output)
+    try:
+        rig = RigModel.load(args.rig) if args.rig else RigModel.default()
+    except RigConfigError as error:
+        raise UsageError(str(error)) from None
+    block = args.block or DEFAULT_BLOCK
+    try:
+        plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, exposure_ms=args.exposure)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    plan.save(args.output)
+    if args.json:
+        summary = plan.summary()
+        summary["output"] = str(args.output)
+        _print_json(summary)
+        return
+    c, t = plan.counts, plan.travel_saved
+    moves = t["planned_seconds"]
+    print(f"{rig.name}: {common.percent(args.rate)} of {c['valid']:,} valid cells = {c['sampled']:,} sampled "
+          f"(seed {args.seed}, blocks {'x'.join(map(str, block))})")
+    print(f"cells planned      {c['planned']:,}")
+    print(f"cells unreachable  {c['unreachable']:,} ({c['unreachable'] / c['sampled']:.1%} of the sampled; "
+          "the reconstruction fills them in)")
+    print(f"estimated duration {format_duration(plan.estimated_seconds)} (moves {format_duration(moves)}, "
+          f"readings {format_duration(plan.estimated_seconds - moves)} at {plan.reading_seconds() * 1000:g} ms each)")
+    print(f"full-grid run      {format_duration(plan.full_grid_seconds)} (every reachable valid cell, serpentine "
+          f"order, same rig; {plan.full_grid_seconds / plan.estimated_seconds:.0f}x the plan)")
+    print(f"travel saved       {format_duration(t['seconds'])} of moves ({t['fraction']:.0%}) against a random "
+          f"order of the same cells ({format_duration(t['random_order_seconds'])} of moves)")
+    print(f"wrote {args.output}")
+
+
+COMMANDS = (_add_render, _add_eval, _add_trial, _add_bench, _add_sim, _add_rig, _add_plan, _add_acquire, _add_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,525 @@
+"""Online reconstruction: a table estimate that improves while a run measures.
+
+::
+
+    online = OnlineReconstruction(store, run_id, every=5000, output="table.binary").attach(engine)
+    online.start()                 # a worker thread; acquisition never waits for it
+    engine.start(run_id)
+    ...
+    online.current()               # {"version", "readings", "table", ...} of the latest estimate
+    online.history                 # the held-out error estimate of every version
+    online.wait_final()            # the final table, once the run completed
+
+A worker thread watches the run in the store (woken by the engine's reading
+events when attached, polling ``store.reading_count`` otherwise, so it also
+follows a run another process measures) and re-runs the ``fast``
+reconstruction every ``every`` new readings, and once more when the run
+completes.  Neither the engine nor an API request waits for it: they read
+the latest finished estimate.
+
+**Held-out error estimate** (no ground truth needed): a fixed random share
+(``holdout``, 5 %) of the cells -- chosen by a hash of the cell index and
+``seed``, so a cell is held out in every version whatever the order of the
+readings -- is kept out of the intermediate reconstructions, and the estimate
+is scored at those cells against their readings:
+
+* ``log_rmse``: RMS over the held-out cells and the three channels of
+  ``log(rho_hat + eps) - log(rho + eps)``, the solver's own log domain
+  (``eps`` is 1 % of each channel's median reading).  It includes the
+  readings' own noise, so it levels off at the noise floor.
+* ``psnr``: a render-like figure, the PSNR of tone-mapped radiance
+  ``(rho cos theta_i / e) ** (1 / 2.2)`` at the held-out cells (``e`` the
+  99th percentile of the held-out readings' radiance, as the protocol's
+  renders expose by the reference), peak 1.
+
+Held-out readings still go into every published table (written over the
+estimate at their cells); the **final** table is a fresh cold ``fast``
+reconstruction from all readings (exactly
+:func:`gonio.reconstruction.reconstruct.reconstruct`), preceded by a last
+held-out estimate at the final number of readings, written as MERL
+``.binary`` when ``output`` is given and scored with
+:func:`gonio.reconstruction.metrics.evaluate` when a reference table is known
+(``reference=`` or the run's ``reference``: a built-in material name or a
+``.binary`` path).
+
+**Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
+solve cut to :data:`PREVIEW_SETTINGS` (12 iterations instead of 40: about
+a third of the time, within about 1 dB of render PSNR of the full solve on
+a 5 % glossy-plastic run), and while the run is still measuring it runs on
+one core (the thread's CPU affinity, which ``scipy.fft``'s worker count
+follows) and at a lower priority, leaving the rest to the acquisition.  A warm start from the
+previous version was measured and left out: plans are ordered as a tour, so
+each new batch of readings lies mostly where the previous estimate was an
+extrapolation, and a short solve from it came out worse than the cold
+preview (held-out log RMS 0.10 against 0.025 at the same readings).
+
+The held-out cells lie where readings are, so with a tour-ordered plan an
+early version is scored on the part of the table measured so far; cells the
+rig cannot reach (grazing angles) are never scored, so the estimate says
+nothing about how well they are filled in.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+import contextlib
+import os
+
+from ..reconstruction.fast import FastSettings, reconstruct_fast_log
+from ..reconstruction.geometry import geometric_valid_mask, incoming_cosine
+from ..reconstruction.grid import GRID_SHAPE, N_CELLS
+from ..reconstruction.reconstruct import MISSING, reconstruct
+from ..reconstruction.transforms import from_log, log_offsets, to_log
+
+log = logging.getLogger(__name__)
+
+#: Re-run the reconstruction after this many new readings.
+DEFAULT_EVERY = 5000
+#: Share of the cells held out of the intermediate reconstructions.
+DEFAULT_HOLDOUT = 0.05
+#: No estimate before this many readings.
+MIN_READINGS = 100
+#: The intermediate (preview) solve: the cold fast solve, cut short.
+PREVIEW_SETTINGS = FastSettings(iterations=12)
+#: Seconds between looks at the store when nothing woke the worker.
+POLL_INTERVAL = 0.5
+#: Display gamma and exposure percentile of the held-out render-like PSNR (as EVALUATION.md).
+GAMMA = 2.2
+EXPOSURE_PERCENTILE = 99.0
+
+_STATES_WITHOUT_MORE = ("aborted",)
+
+
+def held_out(cells, share, seed=0):
+    """Bool mask over ``cells``: the cells kept out of the intermediate reconstructions.
+
+    A hash (splitmix64) of the cell index and the seed, so the choice of a
+    cell never changes while readings accumulate, in any order.
+    """
+    if share <= 0:
+        return np.zeros(np.shape(cells), dtype=bool)
+    with np.errstate(over="ignore"):
+        z = np.asarray(cells, dtype=np.uint64) + np.uint64((int(seed) * 0x9E3779B97F4A7C15 + 1) % 2**64)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(2**53) < share
+
+
+def unique_readings(cells, values):
+    """Cells once each, repeated readings of a cell averaged; rows with a missing value dropped."""
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+    values = np.asarray(values, dtype=float).reshape(-1, 3)
+    keep = np.isfinite(values).all(axis=1)
+    cells, values = cells[keep], values[keep]
+    unique, inverse, counts = np.unique(cells, return_inverse=True, return_counts=True)
+    if unique.size == cells.size:
+        order = np.argsort(cells, kind="stable")
+        return cells[order], values[order]
+    sums = np.zeros((unique.size, 3))
+    np.add.at(sums, inverse, values)
+    return unique, sums / counts[:, None]
+
+
+def _cosines():
+    cos = np.clip(incoming_cosine(), 0.0, 1.0).reshape(-1)
+    return cos
+
+
+class OnlineReconstruction:
+    """Re-runs the reconstruction of a run as its readings arrive, in a worker thread.
+
+    Parameters
+    ----------
+    store : gonio.acquisition.store.Store
+    run_id
+    every : int
+        Readings between two intermediate reconstructions.
+    holdout : float
+        Share of the cells kept out of the intermediate reconstructions for
+        the error estimate (0: no estimate).
+    seed : int
+        Seed of the held-out choice.
+    reference : table ``(90, 90, 180, 3)``, str, Path or callable, optional
+        Ground truth to score the final table against (a built-in material
+        name, a MERL file, or a function returning the table, called when
+        the final table is scored); default the run's ``reference``, if any.
+    output : path, optional
+        Where the final table is written (MERL ``.binary``).
+    noise : float
+        Declared relative noise of a reading for the final reconstruction
+        (0: measured cells keep their readings).
+    one_core : bool
+        Run intermediate reconstructions in the background while the run
+        measures: on one core, at a lower priority (``nice`` + 10).
+    final_estimate : bool
+        Make a last held-out estimate at the final number of readings
+        before the final table (a preview reconstruction's time more).
+    track_reference : bool
+        Also score every intermediate version against the reference (about a
+        second each; for tests and benchmarks).
+    """
+
+    def __init__(self, store, run_id, *, every=DEFAULT_EVERY, holdout=DEFAULT_HOLDOUT, seed=0, reference=None,
+                 output=None, noise=0.0, one_core=True, final_estimate=True, track_reference=False,
+                 min_readings=MIN_READINGS,
+                 poll_interval=POLL_INTERVAL, record_events=True):
+        if every < 1:
+            raise ValueError(f"every {every!r} must be at least 1 reading")
+        if not 0 <= holdout < 0.5:
+            raise ValueError(f"holdout {holdout!r} must be a share in [0, 0.5)")
+        self.store = store
+        self.run_id = run_id
+        self.every = int(every)
+        self.holdout = float(holdout)
+        self.seed = int(seed)
+        self.output = None if output is None else Path(output)
+        self.noise = float(noise)
+        self.one_core = bool(one_core)
+        self.final_estimate = bool(final_estimate)
+        self.track_reference = bool(track_reference)
+        self.min_readings = int(min_readings)
+        self.poll_interval = float(poll_interval)
+        self.record_events = bool(record_events)
+        self._reference_source = reference
+        lazy = reference is None or callable(reference) or isinstance(reference, (str, Path))
+        self._reference = None if lazy else np.asarray(reference)
+        self._valid = geometric_valid_mask()
+        self._condition = threading.Condition()
+        self._woken = False
+        self._stop = False
+        self._thread = None
+        self._lock = threading.Lock()
+        self._table = None
+        self._version = 0
+        self._readings_in_estimate = 0
+        self._history = []
+        self.final_table = None
+        self.final_path = None
+        self.metrics = None
+        self.final_seconds = None
+        self.error = None
+        self.done = threading.Event()
+        self._engine = None
+
+    # ------------------------------------------------------------------ wiring
+
+    def attach(self, engine):
+        """Be woken by ``engine``'s events of this run (instead of waiting for the next poll)."""
+        self._engine = engine
+        engine.add_listener(self._on_event)
+        return self
+
+    def detach(self):
+        if self._engine is not None:
+            self._engine.remove_listener(self._on_event)
+            self._engine = None
+
+    def _on_event(self, event):
+        if event.get("run_id") != self.run_id:
+            return
+        if event.get("kind") == "reading":
+            done = event.get("done", 0)
+            if done - self._readings_in_estimate < self.every:
+                return
+        self.wake()
+
+    def wake(self):
+        with self._condition:
+            self._woken = True
+            self._condition.notify_all()
+
+    def start(self):
+        """Start the worker thread; returns self."""
+        if self._thread is not None:
+            raise RuntimeError("the online reconstruction is already started")
+        self._thread = threading.Thread(target=self._loop, name=f"gonio-online-{self.run_id}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout=None):
+        """Stop the worker (after the reconstruction in progress)."""
+        with self._condition:
+            self._stop = True
+            self._condition.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self.detach()
+
+    def wait_final(self, timeout=None):
+        """Wait for the final table (the run completed and was reconstructed); None on timeout.
+
+        Re-raises an error of the worker.
+        """
+        self.done.wait(timeout)
+        if self.error is not None:
+            raise self.error
+        return self.final_table
+
+    # ------------------------------------------------------------------ what it exposes
+
+    @property
+    def version(self):
+        """Number of estimates published so far (0: none yet)."""
+        return self._version
+
+    @property
+    def estimate(self):
+        """The latest table estimate ``(90, 90, 180, 3)`` (read only), or None."""
+        return self._table
+
+    def current(self):
+        """``{"version", "readings", "table", "final"}`` of the latest estimate (table None before one)."""
+        with self._lock:
+            return {"version": self._version, "readings": self._readings_in_estimate, "table": self._table,
+                    "final": self.final_table is not None}
+
+    @property
+    def history(self):
+        """One dict per version: ``version, readings, training, held_out, log_rmse, psnr, seconds, time``
+        (and ``render_psnr``... when tracking a reference; ``final`` on the final table's entry)."""
+        with self._lock:
+            return [dict(h) for h in self._history]
+
+    def status(self):
+        """A JSON-able summary (no table): for the API and the CLI."""
+        with self._lock:
+            last = dict(self._history[-1]) if self._history else None
+            return {"run_id": self.run_id, "version": self._version, "readings": self._readings_in_estimate,
+                    "error_estimate": last, "final": self.final_table is not None,
+                    "final_path": None if self.final_path is None else str(self.final_path),
+                    "metrics": self.metrics, "error": None if self.error is None else str(self.error)}
+
+    # ------------------------------------------------------------------ the worker
+
+    def _loop(self):
+        try:
+            while True:
+                with self._condition:
+                    if not self._stop and not self._woken:
+                        self._condition.wait(self.poll_interval)
+                    self._woken = False
+                    if self._stop:
+                        return
+                run = self.store.get_run(self.run_id)
+                state = run["state"] if run else None
+                count = self.store.reading_count(self.run_id)
+                if state == "completed":
+                    self.finish()
+                    return
+                if state in _STATES_WITHOUT_MORE:
+                    return
+                if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
+                    self.update(one_core=self.one_core and state == "running")
+        except BaseException as error:  # reported by wait_final / status
+            log.exception("online reconstruction of run %s failed", self.run_id)
+            self.error = error
+        finally:
+            self.done.set()
+
+    def _load(self):
+        arrays = self.store.reading_arrays(self.run_id)
+        cells, values = unique_readings(arrays["cells"], arrays["reflectance"])
+        inside = self._valid.reshape(-1)[cells]
+        return cells[inside], values[inside], int(np.asarray(arrays["cells"]).size)
+
+    def _solve(self, cells, values):
+        """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
+        eps = log_offsets(values)
+        logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
+        logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
+        measured = np.zeros(N_CELLS, dtype=bool)
+        measured[cells] = True
+        measured = measured.reshape(GRID_SHAPE)
+        estimate = reconstruct_fast_log(measured, logs, settings=PREVIEW_SETTINGS)
+        return estimate, eps
+
+    def _error_estimate(self, estimate, eps, cells, values):
+        """Held-out ``log_rmse`` and render-like ``psnr`` of a log estimate at cells not used in it."""
+        if cells.size == 0:
+            return None, None
+        predicted_log = estimate.reshape(3, -1)[:, cells].T.astype(np.float64)
+        diff = predicted_log - to_log(values, eps)
+        log_rmse = float(np.sqrt(np.mean(diff * diff)))
+        cos = _cosines()[cells][:, None]
+        predicted = from_log(predicted_log, eps)
+        radiance, predicted_radiance = np.maximum(values, 0.0) * cos, predicted * cos
+        e = float(np.percentile(radiance, EXPOSURE_PERCENTILE))
+        psnr = None
+        if e > 0:
+            t = np.clip(radiance / e, 0, 1) ** (1 / GAMMA)
+            t_hat = np.clip(predicted_radiance / e, 0, 1) ** (1 / GAMMA)
+            mse = float(np.mean((t - t_hat) ** 2))
+            psnr = float("inf") if mse == 0 else float(10 * np.log10(1.0 / mse))
+        return log_rmse, psnr
+
+    def _table_of(self, estimate, eps, cells, values):
+        table = from_log(np.asarray(estimate, dtype=np.float64), eps[:, None, None, None])
+        table = table.transpose(1, 2, 3, 0).copy()
+        table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
+        table[~self._valid] = MISSING
+        return table
+
+    def _reference_table(self):
+        if self._reference is not None:
+            return self._reference
+        source = self._reference_source
+        if callable(source):
+            table = source()
+            self._reference = None if table is None else np.asarray(table)
+            return self._reference
+        if source is None:
+            run = self.store.get_run(self.run_id) or {}
+            source = run.get("reference")
+        if not source:
+            return None
+        from ..reconstruction.materials import BUILTIN, builtin_table
+        from ..reconstruction.merl import read_merl
+
+        source = str(source)
+        if source in BUILTIN and not Path(source).exists():
+            self._reference = builtin_table(source)
+        else:
+            self._reference = read_merl(source)
+        return self._reference
+
+    def update(self, one_core=False):
+        """One intermediate reconstruction from the readings stored now (also callable directly)."""
+        t0 = time.perf_counter()
+        cells, values, count = self._load()
+        if cells.size < 2:
+            return None
+        out = held_out(cells, self.holdout, self.seed)
+        if out.all() or not out.any():
+            out = np.zeros_like(out)
+        train_cells, train_values = cells[~out], values[~out]
+        with (background() if one_core else contextlib.nullcontext()):
+            estimate, eps = self._solve(train_cells, train_values)
+        log_rmse, psnr = self._error_estimate(estimate, eps, cells[out], values[out])
+        table = self._table_of(estimate, eps, cells, values)
+        table.setflags(write=False)
+        record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
+                  "log_rmse": log_rmse, "psnr": psnr,
+                  "seconds": time.perf_counter() - t0, "time": time.time()}
+        if self.track_reference:
+            reference = self._reference_table()
+            if reference is not None:
+                from ..reconstruction.metrics import evaluate
+
+                record.update(evaluate(reference, table))
+        with self._lock:
+            self._version += 1
+            record["version"] = self._version
+            self._table = table
+            self._readings_in_estimate = count
+            self._history.append(record)
+        self._record("estimate", record)
+        return record
+
+    def finish(self):
+        """The final table from all readings (after a last held-out estimate); writes and scores it."""
+        cells, values, count = self._load()
+        if self.final_estimate and (count > self._readings_in_estimate or not self._history):
+            if self.holdout > 0 and cells.size >= 2:
+                self.update()
+        t0 = time.perf_counter()
+        table = reconstruct(cells, values, method="fast", noise=self.noise)
+        self.final_seconds = time.perf_counter() - t0
+        table.setflags(write=False)
+        metrics = None
+        reference = self._reference_table()
+        if reference is not None:
+            from ..reconstruction.metrics import evaluate
+
+            metrics = evaluate(reference, table)
+        path = None
+        if self.output is not None:
+            from ..reconstruction.merl import write_merl
+
+            write_merl(self.output, table)
+            path = self.output
+        with self._lock:
+            self._version += 1
+            self._table = table
+            self.final_table = table
+            self.final_path = path
+            self.metrics = metrics
+            self._readings_in_estimate = count
+            if self._history:
+                self._history[-1]["final_version"] = self._version
+        self._record("reconstruction", {"version": self._version, "readings": count,
+                                        "seconds": self.final_seconds,
+                                        "path": None if path is None else str(path), "metrics": metrics})
+        return table
+
+    def _record(self, kind, data):
+        if not self.record_events:
+            return
+        try:
+            self.store.add_event(self.run_id, kind, _jsonable(data))
+        except Exception:
+            log.exception("could not store the %s event of run %s", kind, self.run_id)
+
+
+#: How much the background work's thread is niced.
+BACKGROUND_NICE = 10
+
+
+@contextlib.contextmanager
+def background():
+    """Run the calling thread's work in the background: one CPU and ``nice`` + 10, both restored after.
+
+    On Linux affinity and nice are per thread, so only this thread is
+    affected (``scipy.fft`` follows the thread's affinity for its worker
+    count).  Restoring the priority needs the right to raise it again; without
+    it the thread stays niced.  Elsewhere a no-op.
+    """
+    saved_cpus = saved_nice = None
+    tid = threading.get_native_id()
+    try:
+        cpus = os.sched_getaffinity(0)
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, {max(cpus)})
+            saved_cpus = cpus
+    except (AttributeError, OSError):
+        pass
+    try:
+        saved_nice = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, saved_nice + BACKGROUND_NICE))
+    except (AttributeError, OSError):
+        saved_nice = None
+    try:
+        yield
+    finally:
+        if saved_nice is not None:
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, saved_nice)
+            except OSError:
+                pass
+        if saved_cpus is not None:
+            try:
+                os.sched_setaffinity(0, saved_cpus)
+            except OSError:
+                pass
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, np.generic):
+        return _jsonable(value.item())
+    return value
+
+
+__all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "OnlineReconstruction", "PREVIEW_SETTINGS", "background", "held_out",
+           "unique_readings"]
