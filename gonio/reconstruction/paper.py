@@ -23,9 +23,9 @@ from .grid import GRID_SHAPE
 from .transforms import inverse_dct_basis
 
 #: The block shape that serves the baseline best: larger blocks share samples
-#: over more cells, up to 15^3; 18^3 was worse again (``gonio bench
-#: paper-blocks`` on dark-red-paint and chrome-steel at 5 %, see
-#: benchmarks/results/paper_blocks.md).
+#: over more cells, up to 15^3; 18^3 was worse again on both materials tried
+#: (``gonio bench paper-blocks`` on dark-red-paint and chrome-steel at 5 %,
+#: see benchmarks/results/paper_blocks.md).
 DEFAULT_PAPER_BLOCK = (15, 15, 15)
 
 #: Relative residual allowed to SPGL1 with noise-free samples (basis pursuit
