@@ -814,8 +814,14 @@ def _cmd_demo(args):
             raise results["truth_error"]
         return results["truth"]
 
-    if material.endswith(".binary") and not Path(material).is_file():
-        raise UsageError(f"{material}: no such file")
+    from .reconstruction.materials import BUILTIN
+
+    if material.endswith(".binary"):
+        if not Path(material).is_file():
+            raise UsageError(f"{material}: no such file")
+    elif material not in BUILTIN:
+        raise UsageError(f"unknown material {material!r}: give a built-in ({', '.join(BUILTIN)}) "
+                         "or a MERL file NAME.binary")
     sim_thread = in_background("sim", lambda: start_simulator(material, "--speed", "0"))
     rig = RigModel.default()
     plan_options = {} if args.exposure is None else {"exposure_ms": args.exposure}

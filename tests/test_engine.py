@@ -17,7 +17,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -25,10 +24,12 @@ import numpy as np
 import pytest
 
 from gonio.acquisition.engine import ALLOWED, DeviceBusy, InvalidTransition, RunEngine
+from gonio.acquisition import online as online_module
 from gonio.acquisition.online import OnlineReconstruction, held_out
 from gonio.acquisition.plan import make_plan
 from gonio.acquisition.store import Store
 from gonio.devices.geometry import RigModel
+from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import write_merl
 from gonio.sim.launch import start_simulator, stop_simulator
@@ -60,9 +61,14 @@ def sims(tmp_path_factory, truth):
 
     with ThreadPoolExecutor(len(SIMULATORS)) as pool:
         started = dict(pool.map(start, SIMULATORS.items()))
-    yield {name: url for name, (_, url) in started.items()}
-    for proc, _ in started.values():
-        stop_simulator(proc)
+    try:
+        yield {name: url for name, (_, url) in started.items()}
+    finally:
+        for proc, _ in started.values():
+            try:
+                stop_simulator(proc)
+            except Exception:  # keep stopping the others
+                proc.kill()
 
 
 @pytest.fixture(scope="module")
@@ -318,7 +324,9 @@ def test_held_out_cells_do_not_depend_on_order():
     assert not np.array_equal(held_out(cells, 0.05, seed=4), mask)
 
 
-def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base_plan, rig, truth, tmp_path):
+def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base_plan, rig, truth, tmp_path,
+                                                              monkeypatch):
+    monkeypatch.setattr(online_module, "PREVIEW_SETTINGS", FastSettings(iterations=6))  # quicker previews
     plan = cut(base_plan, 3600, shuffle=0)  # a random order: every prefix is a uniform draw
     run_id = new_run(store, plan, sims["main"])
     engine = RunEngine(store, rig=rig)
@@ -338,7 +346,9 @@ def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base
     engine.start(run_id)
     pauses = 0
     while engine.wait(run_id, 0.01) != "completed":
-        if engine.state(run_id) != "paused":
+        # Act once per pause the listener asked for (pause_at["n"] is None until we resume): the
+        # state may still read "paused" for a moment after resume().
+        if pause_at["n"] is not None or engine.state(run_id) != "paused":
             continue
         wait_for(lambda: online.history and online.history[-1]["readings"] >= pause_at["asked"])
         assert online.current()["table"].shape == (90, 90, 180, 3)
@@ -350,6 +360,9 @@ def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base
     counts = [h["readings"] for h in history]
     assert len(counts) == pauses + 1 >= 3 and counts[0] >= 1200 and counts[-1] == 3600, counts
     errors = [h["log_rmse"] for h in history]
+    print(f"\nheld-out log RMS at {counts} readings: {[round(e, 4) for e in errors]}; held-out PSNR "
+          f"{[round(h['psnr'], 2) for h in history]} dB; final render PSNR {online.metrics['render_psnr']:.2f} dB "
+          f"(preview seconds {[round(h['seconds'], 2) for h in history]}, final {online.final_seconds:.2f})")
     assert all(a > b for a, b in zip(errors, errors[1:])), f"held-out error did not fall: {errors}"
     assert history[-1]["psnr"] > history[0]["psnr"]
     assert all(h["held_out"] > 0 and h["training"] + h["held_out"] <= h["readings"] for h in history)

@@ -135,6 +135,11 @@ def _cosines():
 class OnlineReconstruction:
     """Re-runs the reconstruction of a run as its readings arrive, in a worker thread.
 
+    The worker ends after the final table of a completed run, or when the
+    run is aborted; a paused, failed or interrupted run may go on, so it
+    keeps watching until :meth:`stop`.  ``update()`` and ``finish()`` can
+    also be called directly (without :meth:`start`).
+
     Parameters
     ----------
     store : gonio.acquisition.store.Store
@@ -253,9 +258,10 @@ class OnlineReconstruction:
         self.detach()
 
     def wait_final(self, timeout=None):
-        """Wait for the final table (the run completed and was reconstructed); None on timeout.
+        """Wait for the final table (the run completed and was reconstructed).
 
-        Re-raises an error of the worker.
+        None on timeout, or when the run was aborted (the worker then ends
+        without a final table).  Re-raises an error of the worker.
         """
         self.done.wait(timeout)
         if self.error is not None:
@@ -282,8 +288,9 @@ class OnlineReconstruction:
 
     @property
     def history(self):
-        """One dict per version: ``version, readings, training, held_out, log_rmse, psnr, seconds, time``
-        (and ``render_psnr``... when tracking a reference; ``final`` on the final table's entry)."""
+        """One dict per intermediate version: ``version, readings, training, held_out, log_rmse, psnr,
+        seconds, time`` (the three metrics against the reference under ``reference`` when
+        tracking one; ``final_version`` on the last one once the final table is out)."""
         with self._lock:
             return [dict(h) for h in self._history]
 
@@ -412,7 +419,7 @@ class OnlineReconstruction:
             if reference is not None:
                 from ..reconstruction.metrics import evaluate
 
-                record.update(evaluate(reference, table))
+                record["reference"] = evaluate(reference, table)  # the true figures, beside the estimate
         with self._lock:
             self._version += 1
             record["version"] = self._version
