@@ -85,9 +85,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -95,6 +93,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import write_atomic
 from ..devices.geometry import RigConfigError, RigModel
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS
@@ -113,7 +112,6 @@ __all__ = [
     "full_grid_seconds",
     "make_plan",
     "order_cells",
-    "write_atomic",
 ]
 
 FORMAT = "gonio-plan"
@@ -167,41 +165,6 @@ class PlanError(ValueError):
 
 # --------------------------------------------------------------------------- helpers
 
-
-def write_atomic(path, data) -> None:
-    """Write ``data`` (str or bytes, or a callable taking a binary file) to ``path`` atomically.
-
-    The data goes to a temporary file in the same folder, is flushed to disk
-    and replaces ``path`` in one rename, so a reader sees the old file or the
-    new one, never half of one, and a crash leaves the old file.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            if callable(data):
-                data(f)
-            else:
-                f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:  # make the rename itself durable (best effort; not every platform can open a folder)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
 
 
 def format_duration(seconds) -> str:

@@ -54,7 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .plan import Plan, PlanError, write_atomic
+from ..files import write_atomic
+from .plan import Plan, PlanError
 
 __all__ = [
     "BUSY_TIMEOUT_S",

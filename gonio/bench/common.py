@@ -20,6 +20,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ..files import write_atomic
 from ..reconstruction.merl import read_merl
 
 #: The seed paper's six materials, in the order of its table.
@@ -287,15 +288,6 @@ def percent(rate) -> str:
 # --------------------------------------------------------------------------- files
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class ResultFiles:
     """``NAME.json`` and ``NAME.md`` in an output folder, rewritten together.
 
@@ -329,8 +321,8 @@ class ResultFiles:
     def write(self, data: dict, markdown: str) -> None:
         """Replace both files (JSON strictly valid: ``inf`` written as ``null``)."""
         self.out.mkdir(parents=True, exist_ok=True)
-        _write_atomic(self.json, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
-        _write_atomic(self.md, markdown.rstrip("\n") + "\n")
+        write_atomic(self.json, json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+        write_atomic(self.md, markdown.rstrip("\n") + "\n")
 
 
 # --------------------------------------------------------------------------- progress

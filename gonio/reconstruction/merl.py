@@ -33,12 +33,12 @@ values to within a few ulps).  Any problem with a file is reported as a
 from __future__ import annotations
 
 import os
-import secrets
 import stat
 from pathlib import Path
 
 import numpy as np
 
+from ..files import write_atomic
 from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
 
 __all__ = [
@@ -281,35 +281,10 @@ def write_merl(path, table) -> None:
         raise IsADirectoryError(21, "is a directory, cannot write a MERL table over it", str(path))
 
     header = np.array(MERL_DIMENSIONS, dtype=_HEADER_DTYPE)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    # os.open with mode 0o666 lets the umask decide the permissions, as for
-    # any ordinary file (tempfile.mkstemp would leave the table 0600).
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header.tobytes())
-            f.write(memoryview(stored).cast("B"))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_folder(path.parent)
 
+    def write(f):
+        f.write(header.tobytes())
+        f.write(memoryview(stored).cast("B"))
 
-def _fsync_folder(folder):
-    """Make the rename durable where the platform allows it (best effort)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    write_atomic(path, write)
+
