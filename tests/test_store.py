@@ -68,11 +68,11 @@ def running_run(store, plan):
 
 def test_wal_mode_and_schema(tmp_path, store):
     assert store.journal_mode() == "wal"
-    assert store.schema_version() == SCHEMA_VERSION == 1
+    assert store.schema_version() == SCHEMA_VERSION == 2
     conn = sqlite3.connect(tmp_path / "gonio.db")
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"  # persistent in the file
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    assert {"meta", "plans", "runs", "readings", "events", "calibrations"} <= tables
+    assert {"meta", "plans", "runs", "readings", "events", "calibrations", "devices"} <= tables
     conn.close()
     assert store._conn().execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
     assert store._conn().execute("PRAGMA busy_timeout").fetchone()[0] > 0
@@ -82,11 +82,43 @@ def test_newer_schema_is_refused(tmp_path):
     path = tmp_path / "new.db"
     Store(path).close()
     conn = sqlite3.connect(path)
-    conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
-    with pytest.raises(StoreError, match=r"schema version 2.*version 1"):
+    with pytest.raises(StoreError, match=r"schema version 3.*version 2"):
         Store(path)
+
+
+def test_version_1_file_is_migrated_with_its_runs_kept(tmp_path, plan):
+    path = tmp_path / "v1.db"
+    with Store(path) as store:
+        run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
+    conn = sqlite3.connect(path)  # make it the file a version 1 gonio wrote
+    conn.execute("DROP TABLE devices")
+    conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    conn.commit()
+    conn.close()
+    with Store(path) as store:
+        assert store.schema_version() == 2
+        assert store.get_run(run_id)["device"] == "socket://127.0.0.1:1"
+        assert store.list_devices() == []
+        device = store.add_device("port", {"url": "socket://127.0.0.1:1"})
+        assert store.get_device(device)["spec"] == {"url": "socket://127.0.0.1:1"}
+
+
+def test_devices_are_validated_and_listed(store):
+    port = store.add_device("port", {"url": "/dev/ttyUSB0"})
+    sim = store.add_device("simulator", {"material": "glossy-plastic", "noise": True, "speed": 0})
+    assert [d["id"] for d in store.list_devices()] == [port, sim]
+    assert store.get_device(sim)["kind"] == "simulator"
+    with pytest.raises(NotFound, match="no device with id 99"):
+        store.get_device(99)
+    with pytest.raises(InvalidInput, match="kind 'usb'"):
+        store.add_device("usb", {"url": "x"})
+    with pytest.raises(InvalidInput, match="'url'"):
+        store.add_device("port", {"path": "/dev/ttyUSB0"})
+    with pytest.raises(InvalidInput, match="JSON object"):
+        store.add_device("port", "/dev/ttyUSB0")
 
 
 def test_files_that_are_not_stores(tmp_path):

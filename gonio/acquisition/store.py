@@ -1,4 +1,4 @@
-"""The sample store: plans, runs, readings, calibrations and events in one SQLite file.
+"""The sample store: plans, runs, readings, calibrations, events and devices in one SQLite file.
 
 Every reading is committed to disk (``journal_mode=WAL``,
 ``synchronous=FULL``) before :meth:`Store.add_reading` returns, so whatever
@@ -30,6 +30,12 @@ Schema (version :data:`SCHEMA_VERSION`, in table ``meta``)::
            kind TEXT, data TEXT)                           -- data: JSON
     calibrations(id INTEGER PRIMARY KEY, run_id -> runs, time REAL, exposure_ms REAL,
                  gain INTEGER, ref_r, ref_g, ref_b REAL, dark REAL)
+    devices(id INTEGER PRIMARY KEY, created REAL, kind TEXT ('port' | 'simulator'),
+            spec TEXT)                                     -- spec: JSON object (since version 2)
+
+Version 2 added ``devices`` (the rigs a service has registered, so that a
+restarted service knows them again); a version 1 file is migrated when it is
+opened (the table is created, nothing else changes).
 
 Times are Unix seconds (``time.time()``).  Run states and the changes
 allowed between them are :data:`STATES` and :data:`TRANSITIONS`; every
@@ -59,6 +65,7 @@ from .plan import Plan, PlanError
 
 __all__ = [
     "BUSY_TIMEOUT_S",
+    "DEVICE_KINDS",
     "DuplicateReading",
     "FINAL_STATES",
     "InvalidInput",
@@ -71,7 +78,10 @@ __all__ = [
     "TRANSITIONS",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+
+#: Kinds of registered device: a port URL pyserial opens, or a simulator the service launches.
+DEVICE_KINDS = ("port", "simulator")
 
 #: Seconds a writer waits for another writer (thread or process) before giving up.
 BUSY_TIMEOUT_S = 30.0
@@ -106,6 +116,18 @@ READING_STATES = ("running", "paused")
 
 _READING_COLUMNS = ("id", "run_id", "entry", "cell", "la", "le", "sa", "se", "r", "g", "b", "dark", "full_well",
                     "exposure_ms", "gain", "flags", "time", "reflectance_r", "reflectance_g", "reflectance_b")
+
+_DEVICES_SCHEMA = """
+CREATE TABLE devices (
+    id INTEGER PRIMARY KEY,
+    created REAL NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('port', 'simulator')),
+    spec TEXT NOT NULL
+);
+"""
+
+#: ``version -> script`` that migrates a file of that version to the next one.
+_MIGRATIONS = {1: _DEVICES_SCHEMA}
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -161,7 +183,7 @@ CREATE TABLE calibrations (
     dark REAL NOT NULL
 );
 CREATE INDEX calibrations_run ON calibrations(run_id, id);
-"""
+""" + _DEVICES_SCHEMA
 
 
 class StoreError(Exception):
@@ -351,6 +373,10 @@ class Store:
                                  f"{SCHEMA_VERSION} this gonio reads; upgrade gonio")
             if version < 1:
                 raise StoreError(f"store {self.path}: schema version {version} is not one gonio wrote")
+            while version < SCHEMA_VERSION:  # in the same transaction: all steps or none
+                conn.executescript_in_transaction(_MIGRATIONS[version])
+                version += 1
+                conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
 
     def schema_version(self) -> int:
         """The schema version recorded in the file."""
@@ -418,6 +444,44 @@ class Store:
             entries = {int(e["entry"]): int(e["cell"]) for e in data["entries"]}
             self._plan_entries[plan_id] = entries
         return entries
+
+    # -- devices --------------------------------------------------------------
+
+    def add_device(self, kind, spec) -> int:
+        """Register a device and return its id.
+
+        ``kind`` is one of :data:`DEVICE_KINDS`; ``spec`` a JSON object: for
+        ``"port"`` at least ``{"url": "socket://HOST:PORT" | "/dev/ttyUSB0" | ...}``,
+        for ``"simulator"`` at least ``{"material": NAME | PATH}`` (the
+        service adds its launch options).  Raises :class:`InvalidInput`.
+        """
+        if kind not in DEVICE_KINDS:
+            raise InvalidInput(f"device kind {kind!r} is not one of {', '.join(DEVICE_KINDS)}")
+        text = _json_text(spec, "device spec", require_object=True)
+        required = "url" if kind == "port" else "material"
+        _text(spec.get(required), f"device spec {required!r}")
+        with self._write() as conn:
+            cursor = conn.execute("INSERT INTO devices (created, kind, spec) VALUES (?, ?, ?)",
+                                  (_time.time(), kind, text))
+            return cursor.lastrowid
+
+    @staticmethod
+    def _device_dict(row):
+        return {"id": row[0], "created": row[1], "kind": row[2], "spec": json.loads(row[3])}
+
+    def get_device(self, device_id) -> dict:
+        """Device ``device_id`` as ``{"id", "created", "kind", "spec"}``; :class:`NotFound` if there is none."""
+        device_id = _row_id(device_id, "device id")
+        row = self._conn().execute("SELECT id, created, kind, spec FROM devices WHERE id = ?",
+                                   (device_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"no device with id {device_id}")
+        return self._device_dict(row)
+
+    def list_devices(self) -> list[dict]:
+        """Every registered device (as :meth:`get_device`), by id."""
+        rows = self._conn().execute("SELECT id, created, kind, spec FROM devices ORDER BY id").fetchall()
+        return [self._device_dict(row) for row in rows]
 
     # -- runs -----------------------------------------------------------------
 
