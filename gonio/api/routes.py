@@ -1,0 +1,268 @@
+"""The endpoints: thin wrappers that validate, call :class:`gonio.api.service.Service` and shape the answer.
+
+Blocking work (SQLite, planning, the engine's pause and abort, writing a
+table, rendering) runs in a worker thread: plain ``def`` endpoints (FastAPI
+runs them in its thread pool) or ``run_in_threadpool``.  The progress poll
+``GET /runs/{id}`` is ``async`` and answers from memory when it can, so it
+stays fast while the event loop's workers are busy.
+
+Mutating routes carry the bearer scheme for OpenAPI; the token itself is
+checked by :class:`gonio.api.auth.BearerTokenMiddleware` before the body is
+read.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Header, Path, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, StreamingResponse
+from starlette.background import BackgroundTask
+
+from .. import __version__
+from .auth import bearer_scheme
+from .events import event_stream, parse_cursor
+from .schemas import (MAX_PAGE, AbortRequest, DeviceCreate, DeviceOut, EventsPage, PlanCreate, PlanSummary,
+                      ReadingsPage, RunCreate, RunOut)
+from .service import Service, ServiceError
+
+router = APIRouter()
+
+#: Dependencies of a route that changes the service (documents the bearer token in OpenAPI).
+MUTATING = [Depends(bearer_scheme)]
+
+RunId = Annotated[int, Path(ge=1, description="a run id (GET /runs lists them)")]
+PlanId = Annotated[int, Path(ge=1, description="a plan id (GET /plans lists them)")]
+DeviceId = Annotated[int, Path(ge=1, description="a device id (GET /devices lists them)")]
+After = Annotated[int, Query(ge=0, description="only items with an id greater than this (the cursor)")]
+Limit = Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"items per page, 1..{MAX_PAGE}")]
+
+
+def service_of(request: Request) -> Service:
+    return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(service_of)]
+
+
+# --------------------------------------------------------------------------- service
+
+
+@router.get("/", tags=["service"], summary="what this service is and where its documentation is")
+def index(request: Request):
+    return {"service": "gonio", "version": __version__, "docs": "/docs", "openapi": "/openapi.json",
+            "auth": "POST, PUT, PATCH and DELETE need 'Authorization: Bearer TOKEN'; GETs are open",
+            "store": str(request.app.state.service.db_path)}
+
+
+# --------------------------------------------------------------------------- devices
+
+
+@router.get("/devices", tags=["devices"], response_model=list[DeviceOut])
+def list_devices(service: ServiceDep):
+    return service.list_devices()
+
+
+@router.post("/devices", tags=["devices"], status_code=201, response_model=DeviceOut, dependencies=MUTATING,
+             summary="register a rig by its port URL, or launch a simulator the service owns")
+def add_device(body: DeviceCreate, service: ServiceDep):
+    simulator = body.simulator.model_dump() if body.simulator is not None else None
+    return service.add_device(url=body.url, simulator=simulator)
+
+
+@router.get("/devices/{device_id}", tags=["devices"], response_model=DeviceOut)
+def get_device(device_id: DeviceId, service: ServiceDep):
+    return service.get_device(device_id)
+
+
+# --------------------------------------------------------------------------- plans
+
+
+@router.get("/plans", tags=["plans"], response_model=list[PlanSummary])
+def list_plans(service: ServiceDep):
+    return service.list_plans()
+
+
+@router.post("/plans", tags=["plans"], status_code=201, response_model=PlanSummary, dependencies=MUTATING,
+             summary="plan a sparse run (as gonio plan) or store a plan file")
+def create_plan(body: PlanCreate, service: ServiceDep):
+    if body.file is not None:
+        return service.create_plan(file=body.file)
+    return service.create_plan(rate=body.rate, block=body.block, seed=body.seed, rig=body.rig,
+                               exposure_ms=body.exposure_ms, note=body.note)
+
+
+@router.get("/plans/{plan_id}", tags=["plans"], summary="a plan's summary; ?entries=true adds its entries")
+def get_plan(plan_id: PlanId, service: ServiceDep,
+             entries: Annotated[bool, Query(description="include the entries (large: ~50,000 at 5 %)")] = False):
+    summary = dict(service.get_plan(plan_id))
+    if entries:
+        summary["entries"] = service.plan_entries(plan_id)
+    return summary
+
+
+@router.get("/plans/{plan_id}/entries", tags=["plans"], summary="a plan's entries in measurement order")
+def get_plan_entries(plan_id: PlanId, service: ServiceDep):
+    return service.plan_entries(plan_id)
+
+
+# --------------------------------------------------------------------------- runs
+
+
+@router.get("/runs", tags=["runs"], response_model=list[RunOut])
+def list_runs(service: ServiceDep):
+    return service.list_runs()
+
+
+@router.post("/runs", tags=["runs"], status_code=201, response_model=RunOut, dependencies=MUTATING,
+             summary="a new run of a plan on a device (state created; POST /runs/{id}/start starts it)")
+def create_run(body: RunCreate, service: ServiceDep):
+    return service.create_run(body.plan_id, body.device_id, reference=body.reference,
+                              exposure_ms=body.exposure_ms, every=body.every)
+
+
+@router.get("/runs/{run_id}", tags=["runs"], response_model=RunOut,
+            summary="a run with its progress, rate, ETA, held-out error estimate and reference metrics")
+async def get_run(run_id: RunId, service: ServiceDep):
+    view = service.cached_run_view(run_id)
+    if view is None:
+        view = await run_in_threadpool(service.run_view, run_id)
+    return view
+
+
+@router.post("/runs/{run_id}/start", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
+             summary="start a created run, or go on with a paused, failed or interrupted one")
+def start_run(run_id: RunId, service: ServiceDep):
+    return service.start_run(run_id)
+
+
+@router.post("/runs/{run_id}/pause", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
+             summary="pause once the current entry is stored")
+def pause_run(run_id: RunId, service: ServiceDep):
+    return service.pause_run(run_id)
+
+
+@router.post("/runs/{run_id}/resume", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
+             summary="go on at the first unmeasured entry")
+def resume_run(run_id: RunId, service: ServiceDep):
+    return service.resume_run(run_id)
+
+
+@router.post("/runs/{run_id}/abort", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
+             summary="stop for good (optional body {\"reason\": ...})")
+def abort_run(run_id: RunId, service: ServiceDep, body: AbortRequest | None = None):
+    return service.abort_run(run_id, reason=body.reason if body is not None else None)
+
+
+# --------------------------------------------------------------------------- readings
+
+
+@router.get("/runs/{run_id}/readings", tags=["readings"], response_model=ReadingsPage,
+            summary="readings by id, paged: ?after=CURSOR&limit=N")
+def get_readings(run_id: RunId, service: ServiceDep, after: After = 0, limit: Limit = 1000):
+    return service.readings_page(run_id, after, limit)
+
+
+def _export(service, run_id, kind, media_type):
+    path = service.export(run_id, kind)
+    return FileResponse(path, media_type=media_type, filename=f"run-{run_id}-readings.{kind}",
+                        background=BackgroundTask(path.unlink, missing_ok=True))
+
+
+@router.get("/runs/{run_id}/readings.csv", tags=["readings"], response_class=FileResponse,
+            summary="every reading as CSV (the store's export)")
+def readings_csv(run_id: RunId, service: ServiceDep):
+    return _export(service, run_id, "csv", "text/csv")
+
+
+@router.get("/runs/{run_id}/readings.npz", tags=["readings"], response_class=FileResponse,
+            summary="every reading as NumPy arrays (.npz)")
+def readings_npz(run_id: RunId, service: ServiceDep):
+    return _export(service, run_id, "npz", "application/octet-stream")
+
+
+# --------------------------------------------------------------------------- events
+
+
+def existing_run(run_id: RunId, service: ServiceDep) -> int:
+    """404 before a stream starts (once streaming, the status line is gone)."""
+    service.store.get_run(run_id)
+    return run_id
+
+
+def cursor(after: Annotated[int | None, Query(ge=0, description="stream events after this id "
+                                                                 "(default: Last-Event-ID, else 0)")] = None,
+           last_event_id: Annotated[str | None, Header(description="resume after this event id")] = None) -> int:
+    try:
+        return parse_cursor(after, last_event_id)
+    except ValueError as error:
+        raise ServiceError(422, str(error)) from None
+
+
+@router.get("/runs/{run_id}/events", tags=["events"], response_model=EventsPage,
+            summary="a run's stored events, paged: ?after=CURSOR&limit=N")
+def get_events(run_id: RunId, service: ServiceDep, after: After = 0, limit: Limit = 1000):
+    service.store.get_run(run_id)
+    return service.events_page(run_id, after, limit)
+
+
+#: OpenAPI description of an event stream's answer.
+SSE_RESPONSES = {200: {"content": {"text/event-stream": {}},
+                       "description": "server-sent events: id, event (the kind), data (the stored event as "
+                                      "JSON); progress events without id; ': heartbeat' comments"}}
+
+
+def _stream(request, run_id, after):
+    state = request.app.state
+    return StreamingResponse(event_stream(state.service, state.hub, run_id, after, state.heartbeat_s),
+                             media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+@router.get("/runs/{run_id}/events/stream", tags=["events"], response_class=StreamingResponse,
+            responses=SSE_RESPONSES, summary="a run's events as server-sent events (Last-Event-ID resumes)")
+async def stream_run_events(request: Request, run_id: Annotated[int, Depends(existing_run)],
+                            after: Annotated[int, Depends(cursor)]):
+    return _stream(request, run_id, after)
+
+
+@router.get("/events", tags=["events"], response_class=StreamingResponse, responses=SSE_RESPONSES,
+            summary="every run's events as server-sent events (Last-Event-ID resumes)")
+async def stream_events(request: Request, after: Annotated[int, Depends(cursor)]):
+    return _stream(request, None, after)
+
+
+# --------------------------------------------------------------------------- tables and renders
+
+
+def _estimate_headers(info):
+    return {"X-Gonio-Estimate-Version": "final" if info["final"] else str(info["version"]),
+            "X-Gonio-Estimate-Readings": str(info["readings"]),
+            "X-Gonio-Estimate-Final": "true" if info["final"] else "false",
+            "Cache-Control": "no-store"}
+
+
+@router.get("/runs/{run_id}/table", tags=["tables"], response_class=FileResponse,
+            summary="the reconstructed MERL .binary: the current estimate while running, the final one after")
+def get_table(run_id: RunId, service: ServiceDep):
+    path, info = service.table_file(run_id)
+    return FileResponse(path, media_type="application/octet-stream", headers=_estimate_headers(info),
+                        filename=f"run-{run_id}{'' if info['final'] else '-estimate'}.binary")
+
+
+@router.get("/runs/{run_id}/render.png", tags=["tables"], response_class=FileResponse,
+            summary="the current estimate's three sphere renders")
+def get_render(run_id: RunId, service: ServiceDep):
+    path, info = service.render_file(run_id)
+    return FileResponse(path, media_type="image/png", headers=_estimate_headers(info))
+
+
+@router.get("/runs/{run_id}/comparison.png", tags=["tables"], response_class=FileResponse,
+            summary="reference / estimate / error picture (runs with a reference)")
+def get_comparison(run_id: RunId, service: ServiceDep):
+    path, info = service.comparison_file(run_id)
+    return FileResponse(path, media_type="image/png", headers=_estimate_headers(info))
+
+
+__all__ = ["router"]

@@ -1,0 +1,112 @@
+"""Run the service under uvicorn: ``gonio serve``.
+
+:class:`Server` is uvicorn's server with two changes for a service that
+holds long-lived event streams and a rig: the moment it is asked to stop
+(SIGINT, SIGTERM or ``should_exit``), it tells the service, so the streams
+end at once instead of holding the shutdown open; and after a signal it
+returns normally instead of re-raising the signal, so ``gonio serve`` exits
+0 once its runs are left interrupted (resumable) and its simulators are
+stopped.  The listening socket is bound before the server starts, so
+``--port 0`` serves on a free port and the line printed names the real one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import sys
+import threading
+
+import uvicorn
+
+from .app import create_app
+
+#: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
+LISTENING = "gonio serve: listening on "
+
+
+class Server(uvicorn.Server):
+    """uvicorn's server that ends the service's event streams as soon as it is asked to stop."""
+
+    def __init__(self, config, announce=None):
+        super().__init__(config)
+        self.announce = announce
+
+    async def startup(self, sockets=None):
+        await super().startup(sockets=sockets)
+        if self.started and self.announce is not None and not self.should_exit:
+            self.announce()
+
+    async def on_tick(self, counter):
+        should_exit = await super().on_tick(counter)
+        if should_exit:
+            app = self.config.app
+            service = getattr(getattr(app, "state", None), "service", None)
+            if service is not None:
+                service.begin_shutdown()
+        return should_exit
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        handled = (signal.SIGINT, signal.SIGTERM)
+        previous = {sig: signal.signal(sig, self.handle_exit) for sig in handled}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+
+def bind(host, port):
+    """A listening TCP socket on ``host:port`` (0: a free port), IPv6 when the host is one."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
+
+
+def url_of(sock):
+    host, port = sock.getsockname()[:2]
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
+def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning", access_log=False, out=None,
+          **app_options):
+    """Serve the store at ``db_path`` until SIGINT or SIGTERM; prints the URL (and a new token) to ``out``."""
+    out = sys.stdout if out is None else out
+    sock = bind(host, port)
+    app = create_app(db_path, token=token, **app_options)
+    if app.state.token_generated:
+        token_file = app.state.token_source
+        print(f"gonio serve: new token, saved in {token_file} (mode 0600; send it as 'Authorization: Bearer "
+              f"TOKEN'): {open(token_file, encoding='utf-8').read().strip()}", file=out, flush=True)
+    else:
+        print(f"gonio serve: token from {app.state.token_source}", file=out, flush=True)
+    try:
+        app.state.service.open()
+    except BaseException:
+        sock.close()
+        raise
+    url = url_of(sock)
+
+    def announce():
+        print(f"{LISTENING}{url} (API documentation at {url}/docs)", file=out, flush=True)
+
+    config = uvicorn.Config(app, log_level=log_level, access_log=access_log, lifespan="on",
+                            timeout_graceful_shutdown=10, timeout_keep_alive=30)
+    server = Server(config, announce=announce)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0
+
+
+__all__ = ["LISTENING", "Server", "bind", "serve", "url_of"]
