@@ -100,15 +100,19 @@ def warm_start(measured, logs, sigma):
     """
     mask = measured.astype(np.float32)
     density = ndimage.gaussian_filter(mask, sigma, mode=_EDGE_MODES)
-    _, nearest = ndimage.distance_transform_edt(~measured, return_indices=True)
-    nearest = tuple(nearest)
+    # Flat index of every cell's nearest sample: one gather per channel
+    # instead of three index arrays.
+    nearest = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
+    nearest = np.ravel_multi_index(tuple(nearest), measured.shape)
     blend = np.clip(density / (0.5 * mask.mean()), 0, 1)
+    inverse_density = np.where(density > 1e-6, 1 / np.maximum(density, 1e-12), 0).astype(np.float32)
+    sharp = inverse_density * blend
     out = np.empty(logs.shape, dtype=np.float32)
     for c in range(logs.shape[0]):
         sampled = np.where(measured, logs[c], 0).astype(np.float32)
-        smooth = ndimage.gaussian_filter(sampled, sigma, mode=_EDGE_MODES) / np.maximum(density, 1e-12)
-        far = ndimage.gaussian_filter(sampled[nearest], 2 * sigma, mode=_EDGE_MODES)
-        out[c] = np.where(density > 1e-6, smooth, 0) * blend + (1 - blend) * far
+        smooth = ndimage.gaussian_filter(sampled, sigma, mode=_EDGE_MODES)
+        far = ndimage.gaussian_filter(sampled.ravel()[nearest], 2 * sigma, mode=_EDGE_MODES)
+        out[c] = smooth * sharp + (1 - blend) * far
     return out
 
 
@@ -129,37 +133,49 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     -------
     float32 array ``(3, *GRID_SHAPE)``: the estimate everywhere, measured
     cells included (the caller decides whether to keep the readings).
+
+    Notes
+    -----
+    FISTA on the coefficients ``c`` of ``min 0.5 ||M idct(c) - y||^2 +
+    penalty * ||w c||_1`` with step 1.  Because the transform is orthonormal
+    and ``M`` only picks cells, the gradient step ``c + dct(M (y - idct(c)))``
+    equals ``dct(x)`` where ``x`` is ``idct(c)`` with the measured cells
+    replaced by their readings.  The loop therefore keeps the momentum point
+    in the table domain: each iteration is one scatter, one forward and one
+    inverse transform, and a few in-place passes, with no gather, no
+    residual array and no fresh allocations beyond the transforms' outputs.
     """
+    channels = logs.shape[0]
     flat_measured = np.flatnonzero(measured)
-    observed = logs.reshape(logs.shape[0], -1)[:, flat_measured].astype(np.float32)
+    observed = logs.reshape(channels, -1)[:, flat_measured].astype(np.float32)
     coef = _dct(warm_start(measured, logs, settings.warm_start_sigma))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     final = max(settings.final_penalty * scale, settings.noise_penalty * noise)
     start = max(settings.start_penalty * scale, final)
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
-    momentum_point = coef.copy()
-    threshold = np.empty_like(weights)
+    estimate = _idct(coef)        # idct(c), exact up to rounding
+    momentum_point = estimate.copy()
+    upper, lower = np.empty_like(weights), np.empty_like(weights)
+    shrunk = np.empty_like(estimate)
     t = 1.0
     for n, penalty in enumerate(penalties, start=1):
-        # Gradient step on 0.5 * ||M(idct(c)) - y||^2: only measured cells
-        # carry a residual, so it is gathered and scattered, not masked.
-        estimate = _idct(momentum_point).reshape(logs.shape[0], -1)
-        residual = np.zeros_like(estimate)
-        residual[:, flat_measured] = observed - estimate[:, flat_measured]
-        step = _dct(residual.reshape(momentum_point.shape))
-        step += momentum_point
+        momentum_point.reshape(channels, -1)[:, flat_measured] = observed
+        step = _dct(momentum_point)  # may reuse momentum_point's memory
         # Weighted soft threshold: x - clip(x, -t, t) is sign(x) * max(|x| - t, 0).
-        np.multiply(weights, penalty, out=threshold)
-        new = np.clip(step, -threshold, threshold)
-        np.subtract(step, new, out=new)
-        # FISTA momentum: new + f * (new - coef) = (1 + f) * new - f * coef.
+        np.multiply(weights, penalty, out=upper)
+        np.negative(upper, out=lower)
+        np.clip(step, lower, upper, out=shrunk)
+        np.subtract(step, shrunk, out=step)
+        new_estimate = _idct(step)  # a fresh array: estimate and step stay intact
+        # FISTA momentum, in the table domain (idct is linear):
+        # new + f * (new - old).
         t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
         f = np.float32((t - 1) / t_next)
-        np.multiply(new, np.float32(1) + f, out=momentum_point)
-        coef *= f
-        momentum_point -= coef
-        coef, t = new, t_next
+        np.subtract(new_estimate, estimate, out=momentum_point)
+        momentum_point *= f
+        momentum_point += new_estimate
+        estimate, t = new_estimate, t_next
         if progress is not None:
             progress(n)
-    return _idct(coef)
+    return estimate
