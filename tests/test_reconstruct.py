@@ -126,3 +126,20 @@ def test_fast_beats_paper_on_a_measured_material(merl_table):
     assert fast["paper_psnr"] > paper["paper_psnr"] + 3
     assert fast["log_rmse"] < paper["log_rmse"]
     assert fast["render_psnr"] > 40
+
+
+def test_fast_log_offset_is_not_dug_out_by_a_few_zeros():
+    from gonio.reconstruction.transforms import log_offsets
+
+    rng = np.random.default_rng(3)
+    values = 0.3 + 0.02 * rng.standard_normal((20000, 3))
+    values[rng.random(20000) < 0.02] = 0.0  # 2 % exact zeros, as in some RGL tables
+    plain, robust = log_offsets(values, robust=False), log_offsets(values)
+    assert np.allclose(plain, 0.003, rtol=0.05)
+    assert np.all(robust > 0.1) and np.all(robust < 0.15)  # half the 5th percentile (~0.27)
+    # Both rules scale with the material: a brighter copy gets a proportional eps.
+    assert np.allclose(log_offsets(10 * values), 10 * robust)
+    # A near-mirror, a fifth of it at zero and a wide dark tail: the percentile is tiny.
+    mirror = np.exp(rng.uniform(np.log(1e-6), np.log(1.0), (20000, 3)))
+    mirror[rng.random(20000) < 0.2] = 0.0
+    assert np.allclose(log_offsets(mirror), log_offsets(mirror, robust=False))

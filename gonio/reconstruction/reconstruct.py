@@ -78,7 +78,7 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         :class:`~gonio.reconstruction.fast.FastSettings`) or its fields.
     """
     cells, values, valid = _check(cells, values, valid, method, noise)
-    eps = log_offsets(values)
+    eps = log_offsets(values, robust=(method == "fast"))
     logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
     logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
     measured = np.zeros(N_CELLS, dtype=bool)
