@@ -247,9 +247,10 @@ def _paper_table(tmp_path, trial, resume=False, **kwargs):
 def test_paper_table_writes_both_files_and_checks_targets(tmp_path):
     trial = FakeTrial()
     data = _paper_table(tmp_path, trial)
-    # 2 materials x 2 rates x 2 methods, then 3 fast runs of the speed check
-    # (paper's 5 % dark-red-paint time is the table's own trial).
-    assert len(trial.calls) == 8 + 3
+    # 2 materials x 2 rates x 2 methods, then the speed check: 3 runs of each
+    # method, alternating.
+    assert len(trial.calls) == 8 + 6
+    assert [c[3] for c in trial.calls[8:]] == ["fast", "paper"] * 3
     saved = strict_json((tmp_path / "results" / "paper_table.json").read_text())
     assert len(saved["trials"]) == 8
     assert saved["runs"][0]["command"] == "gonio bench paper-table (test)"
@@ -277,7 +278,7 @@ def test_paper_table_interrupted_then_resumed(tmp_path):
 
     trial = FakeTrial()
     data = _paper_table(tmp_path, trial, resume=True)
-    assert len(trial.calls) == 5 + 3  # only what was left, and the speed check
+    assert len(trial.calls) == 5 + 6  # only what was left, and the speed check
     assert len(data["trials"]) == 8 and len(data["runs"]) == 2
     assert len({paper_table.trial_key(t) for t in data["trials"]}) == 8
 

@@ -3,8 +3,8 @@
 For every material, rate and seed, both methods reconstruct from the same
 samples (the same seed draws the same cells) and are scored with the three
 metrics of EVALUATION.md.  Metric 2 is set beside the seed's published
-figures (:data:`PUBLISHED`).  Then a speed check (``fast`` three times at
-5 % on dark-red-paint, median, against ``paper``'s time there) and a memory
+figures (:data:`PUBLISHED`).  Then a speed check (``fast`` and ``paper``
+three times each at 5 % on dark-red-paint, alternating, medians) and a memory
 check (peak resident memory of a fresh process running one ``fast`` 5 %
 reconstruction).  The report ends with the project's targets, each PASS or
 FAIL (:func:`check_targets`).
@@ -172,7 +172,7 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
         data["targets"] = check_targets(data)
         files.write(data, render_markdown(data))
 
-    extra_steps = (data["speed"] is None) * (SPEED_REPEATS + 1) + (data["memory"] is None)
+    extra_steps = (data["speed"] is None) * SPEED_REPEATS * len(METHODS) + (data["memory"] is None)
     references = {}
 
     def reference(name):
@@ -198,25 +198,22 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
             bar.update()
 
         if data["speed"] is None:
-            fast_seconds = []
+            # Both methods timed in the same stretch, alternating, so a change
+            # in the machine's load falls on both rather than on one.
+            seconds = {"fast": [], "paper": []}
             for _ in range(SPEED_REPEATS):
-                fast_seconds.append(one_trial(SPEED_MATERIAL, SPEED_RATE, 0, "fast")["seconds"])
-                bar.update()
-            recorded = [t for t in data["trials"]
-                        if trial_key(t) == (SPEED_MATERIAL, _rate_key(SPEED_RATE), 0, "paper")]
-            if recorded and not remeasure_speed:
-                paper_seconds, source = recorded[0]["seconds"], "the table's trial (seed 0)"
-            else:
-                paper_seconds, source = one_trial(SPEED_MATERIAL, SPEED_RATE, 0, "paper")["seconds"], "a run of its own"
-            bar.update()
+                for method in METHODS:
+                    seconds[method].append(one_trial(SPEED_MATERIAL, SPEED_RATE, 0, method)["seconds"])
+                    bar.update()
             data["speed"] = {
                 "material": SPEED_MATERIAL,
                 "rate": SPEED_RATE,
-                "fast_seconds": fast_seconds,
-                "fast_median_seconds": median(fast_seconds),
-                "paper_seconds": paper_seconds,
-                "paper_source": source,
-                "speedup": paper_seconds / median(fast_seconds),
+                "fast_seconds": seconds["fast"],
+                "fast_median_seconds": median(seconds["fast"]),
+                "paper_seconds_runs": seconds["paper"],
+                "paper_seconds": median(seconds["paper"]),
+                "paper_source": f"median of {SPEED_REPEATS} runs, alternating with fast",
+                "speedup": median(seconds["paper"]) / median(seconds["fast"]),
             }
             save()
 
@@ -465,7 +462,9 @@ def render_markdown(data) -> str:
         out.append(f"`fast` at {percent(speed['rate'])} on {speed['material']}, {len(speed['fast_seconds'])} runs: "
                    + ", ".join(f"{s:.2f}" for s in speed["fast_seconds"])
                    + f" s (median {speed['fast_median_seconds']:.2f} s); `paper` there: "
-                   f"{speed['paper_seconds']:.1f} s ({speed['paper_source']}); speed-up {speed['speedup']:.1f}x.")
+                   + ("".join(f"{s:.1f}, " for s in speed["paper_seconds_runs"])[:-2] + " s, "
+                      if speed.get("paper_seconds_runs") else "")
+                   + f"{speed['paper_seconds']:.1f} s ({speed['paper_source']}); speed-up {speed['speedup']:.1f}x.")
     else:
         out.append("Not measured yet.")
     memory = data.get("memory")
