@@ -281,7 +281,8 @@ def _add_bench(sub):
                                    "so an interrupted run leaves a partial report; --resume skips the "
                                    "trials already recorded. See benchmarks/README.md.")
     benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
-    for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks, _add_bench_rig):
+    for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks, _add_bench_rig,
+                _add_bench_service):
         add(benches)
 
 
@@ -428,6 +429,49 @@ def _cmd_bench_rig(args):
     status = "PASS" if data["target_passed"] else "FAIL"
     print(f"{status}: at least {rig.TARGET:.0f} round trips/s over the socket")
     _print_outputs(args.out, rig.NAME)
+
+
+def _add_bench_service(benches):
+    from .bench import service
+
+    p = benches.add_parser(
+        "service", help="readings per second through the REST API, and progress-poll latency",
+        description="Start gonio serve and a simulator (--speed 0, socket), create and start a run through the HTTP "
+                    "API, and poll GET /runs/ID from several threads while it measures and reconstructs online. "
+                    f"Targets: at least {service.TARGET_READINGS_PER_S:.0f} readings stored per second end to end, "
+                    f"poll p99 under {service.TARGET_POLL_P99_MS:.0f} ms.")
+    p.add_argument("--material", default=service.DEFAULT_MATERIAL, metavar="NAME|PATH",
+                   help=f"the simulator's material (default {service.DEFAULT_MATERIAL})")
+    p.add_argument("--rate", type=_rate, default=service.DEFAULT_RATE, help="the plan's rate (default 0.05)")
+    p.add_argument("--pollers", type=_positive_int, default=service.DEFAULT_POLLERS, metavar="N",
+                   help=f"polling threads (default {service.DEFAULT_POLLERS})")
+    p.add_argument("--interval", type=_non_negative_float, default=service.DEFAULT_INTERVAL, metavar="S",
+                   help=f"seconds between two polls of a thread (default {service.DEFAULT_INTERVAL:g})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {readings_per_s, poll_p50_ms, poll_p99_ms, ...}")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=_cmd_bench_service)
+
+
+def _cmd_bench_service(args):
+    from .bench import service
+
+    data = service.run(material=args.material, rate=args.rate, pollers=args.pollers, interval=args.interval,
+                       out=args.out, command=args.command)
+    keys = ("readings_per_s", "poll_p50_ms", "poll_p99_ms", "poll_p99_reconstructing_ms", "poll_p99_final_ms",
+            "readings", "acquisition_seconds", "polls_acquiring", "poll_failures", "metrics", "target_passed")
+    if args.json:
+        _print_json({key: data[key] for key in keys})
+        return
+    print(f"{data['readings']:,} readings in {data['acquisition_seconds']:.1f} s = {data['readings_per_s']:.0f} "
+          f"readings/s stored end to end ({'PASS' if data['readings_passed'] else 'FAIL'}: >= "
+          f"{service.TARGET_READINGS_PER_S:.0f})")
+    print(f"{data['polls_acquiring']:,} polls during the acquisition: p50 {common.fmt(data['poll_p50_ms'], '.1f')} ms, "
+          f"p99 {common.fmt(data['poll_p99_ms'], '.1f')} ms ({'PASS' if data['poll_passed'] else 'FAIL'}: < "
+          f"{service.TARGET_POLL_P99_MS:.0f} ms); p99 while reconstructing "
+          f"{common.fmt(data['poll_p99_reconstructing_ms'], '.1f')} ms")
+    _print_outputs(args.out, service.NAME)
 
 
 # --------------------------------------------------------------------------- sim

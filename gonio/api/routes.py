@@ -107,6 +107,12 @@ def get_plan_entries(plan_id: PlanId, service: ServiceDep):
     return service.plan_entries(plan_id)
 
 
+@router.get("/plans/{plan_id}/file", tags=["plans"],
+            summary="the plan file as stored (format gonio-plan): edit it and POST it back as {\"file\": ...}")
+def get_plan_file(plan_id: PlanId, service: ServiceDep):
+    return service.store.get_plan(plan_id)
+
+
 # --------------------------------------------------------------------------- runs
 
 

@@ -13,6 +13,7 @@ stopped.  The listening socket is bound before the server starts, so
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import socket
 import sys
@@ -21,6 +22,13 @@ import threading
 import uvicorn
 
 from .app import create_app
+
+#: The GIL switch interval of the service process (Python's default is 5 ms).  The run engine's
+#: threads run Python flat out (a reading every 1-2 ms); the event loop lets go of the GIL at every
+#: socket call of a request and, at the default, waits up to 5 ms each time to get it back, so a
+#: progress poll of a few microseconds of work took 40-120 ms.  At 0.5 ms it takes a few ms and
+#: the engine loses little (measured with ``gonio bench service``).
+SWITCH_INTERVAL = 0.0005
 
 #: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
 LISTENING = "gonio serve: listening on "
@@ -62,9 +70,15 @@ class Server(uvicorn.Server):
 
 
 def bind(host, port):
-    """A listening TCP socket on ``host:port`` (0: a free port), IPv6 when the host is one."""
+    """A listening TCP socket on ``host:port`` (0: a free port), IPv6 when the host is one.
+
+    ``IPPROTO_TCP`` is named explicitly: asyncio turns Nagle's algorithm off
+    (``TCP_NODELAY``) only on sockets whose protocol says TCP, and with it on,
+    every answer after the first on a keep-alive connection waited 40 ms for
+    the client's delayed ACK between its header and body segments.
+    """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     sock.listen(2048)
@@ -78,9 +92,17 @@ def url_of(sock):
 
 
 def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning", access_log=False, out=None,
-          **app_options):
-    """Serve the store at ``db_path`` until SIGINT or SIGTERM; prints the URL (and a new token) to ``out``."""
+          switch_interval=None, **app_options):
+    """Serve the store at ``db_path`` until SIGINT or SIGTERM; prints the URL (and a new token) to ``out``.
+
+    ``switch_interval`` (seconds, default :data:`SWITCH_INTERVAL` or
+    ``$GONIO_SWITCH_INTERVAL``): how long a thread waiting for the GIL waits
+    before the running one must let go (:func:`sys.setswitchinterval`).
+    """
     out = sys.stdout if out is None else out
+    if switch_interval is None:
+        switch_interval = float(os.environ.get("GONIO_SWITCH_INTERVAL", SWITCH_INTERVAL))
+    sys.setswitchinterval(switch_interval)
     sock = bind(host, port)
     app = create_app(db_path, token=token, **app_options)
     if app.state.token_generated:

@@ -55,6 +55,7 @@ MIN_EVERY = 1000
 #: How long a pause request waits for the run to stop (the current entry is stored first).
 PAUSE_WAIT_S = 15.0
 ABORT_WAIT_S = 30.0
+RESUME_WAIT_S = 5.0
 DEVICE_PREFIX = "device:"
 
 
@@ -437,8 +438,9 @@ class Service:
         run_id = row["id"]
         state, done, planned = row["state"], row["readings"], row["planned"]
         rate = eta = None
-        if run_id in self._engine_runs:
-            progress = self.engine.progress(run_id)  # memory only: the engine's live counters
+        if run_id in self._engine_runs and self.engine.is_active(run_id):
+            # memory only: the engine's live counters (once its thread has ended, the store's row is the truth)
+            progress = self.engine.progress(run_id)
             state, done, planned = progress["state"], progress["done"], progress["planned"]
             rate, eta = progress["readings_per_s"], progress["eta_s"]
         if eta is None and done >= planned:
@@ -529,13 +531,27 @@ class Service:
             self._generation[run_id] = self._generation.get(run_id, 0) + 1
             return online
 
+    def _settle(self, run_id):
+        """Wait for a run's thread that has recorded its end state but not yet let go of the device.
+
+        Without it, an action in that moment would be refused (or lost) by
+        the engine although the state already allows it.
+        """
+        if self.engine.is_active(run_id) and self.engine.state(run_id) not in ("running", "paused"):
+            self.engine.wait(run_id, timeout=ABORT_WAIT_S)
+
     def _act(self, run_id, action, *args):
         run = self.store.get_run(run_id)  # NotFound -> 404
         self._run_devices[run_id] = run["device"]
+        self._settle(run_id)
         getattr(self.engine, action)(run_id, *args)
         if action in ("start", "resume"):
             self._engine_runs.add(run_id)
             self._ensure_online(run)
+            # a paused run's thread takes up again by itself: answer once it has, not with "paused"
+            deadline = time.monotonic() + RESUME_WAIT_S
+            while self.engine.state(run_id) == "paused" and time.monotonic() < deadline:
+                time.sleep(0.005)
         self._rows.pop(run_id, None)
         return self.run_view(run_id)
 
@@ -550,6 +566,7 @@ class Service:
 
     def abort_run(self, run_id, reason=None):
         self.store.get_run(run_id)
+        self._settle(run_id)
         self.engine.abort(run_id, reason=reason or "aborted through the API", timeout=ABORT_WAIT_S)
         self._rows.pop(run_id, None)
         return self.run_view(run_id)
