@@ -12,13 +12,15 @@ Why it beats the seed's block-wise SPGL1:
 * **A smooth warm start**: normalised Gaussian convolution of the samples
   (nearest-sample fill where the samples are sparse, such as the cells below
   the horizon that are never measured) gives FISTA an estimate that is
-  already close, so 40 iterations with continuation suffice.
+  already close, so 32 iterations with continuation suffice.
 * **FISTA with continuation**: the penalty falls geometrically from a
   coarse to a fine level; the sensing operator is a mask after an
-  orthonormal transform, so the step is exactly 1 and nothing is tuned per
-  material.
-* **float32 and ``scipy.fft`` workers**: all three channels in one batched
-  transform.
+  orthonormal transform, so the natural step is exactly 1, over-relaxed to
+  1.8 for exact readings, and nothing is tuned per material.
+* **A robust log offset** (:func:`~.transforms.log_offsets`): a few zeros in
+  a bright table do not dig holes in the log domain.
+* **float32, ``scipy.fft`` workers and threaded in-place passes**: all
+  three channels in one batched transform, every core busy.
 
 The cells below the horizon are free variables of the problem: they are
 never measured and never scored, so the solver extends the table smoothly
@@ -32,6 +34,7 @@ keep the solver's denoised value instead of the reading.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,7 +54,7 @@ class FastSettings:
     set); nothing is tuned per material.
     """
 
-    iterations: int = 40
+    iterations: int = 32
     #: Penalty at the first and last iteration, relative to the mean magnitude
     #: of the warm start's DCT coefficients.
     start_penalty: float = 1.0
@@ -66,6 +69,14 @@ class FastSettings:
     #: removes it without flattening sharp peaks (checked at 1 % and 5 % noise
     #: on a paint and a near-mirror).
     noise_penalty: float = 0.1
+    #: Over-relaxation of the data step for exact readings: each iteration
+    #: moves the measured cells this far towards their readings (1 is plain
+    #: FISTA).  1.8 reaches in 32 iterations the quality plain FISTA reaches
+    #: in 40 (same mean render PSNR on the tuning set at 1 % and 5 %).  With
+    #: declared noise the readings are not to be met exactly and the step
+    #: stays 1: over-relaxed, it weakens the denoising (1.5 dB lost at 5 %
+    #: noise on diffuse materials).
+    relaxation: float = 1.8
 
 
 _AXES = (1, 2, 3)
@@ -82,6 +93,35 @@ def _dct(x):
 
 def _idct(c):
     return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers())
+
+
+class _RowPool:
+    """Runs an in-place elementwise pass on bands of theta_h rows in parallel.
+
+    numpy releases the GIL in its loops, so the memory-bound passes between
+    the transforms (a third of the solver's time in one thread) use every
+    core as the transforms already do.
+    """
+
+    def __init__(self):
+        workers = _workers()
+        edges = np.linspace(0, GRID_SHAPE[0], workers + 1).round().astype(int)
+        self._bands = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+        self._pool = ThreadPoolExecutor(workers) if workers > 1 else None
+
+    def map(self, function, *args):
+        if self._pool is None:
+            function(self._bands[0], *args)
+            return
+        for done in [self._pool.submit(function, band, *args) for band in self._bands]:
+            done.result()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self._pool is not None:
+            self._pool.shutdown()
 
 
 def frequency_weights(weight):
@@ -140,7 +180,8 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     penalty * ||w c||_1`` with step 1.  Because the transform is orthonormal
     and ``M`` only picks cells, the gradient step ``c + dct(M (y - idct(c)))``
     equals ``dct(x)`` where ``x`` is ``idct(c)`` with the measured cells
-    replaced by their readings.  The loop therefore keeps the momentum point
+    replaced by their readings (moved past them by ``settings.relaxation``
+    for exact readings, a longer step along the same direction).  The loop therefore keeps the momentum point
     in the table domain: each iteration is one scatter, one forward and one
     inverse transform, and a few in-place passes, with no gather, no
     residual array and no fresh allocations beyond the transforms' outputs.
@@ -154,28 +195,40 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     start = max(settings.start_penalty * scale, final)
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
+    relaxation = np.float32(settings.relaxation if noise == 0 else 1.0)
     estimate = _idct(coef)        # idct(c), exact up to rounding
     momentum_point = estimate.copy()
     upper, lower = np.empty_like(weights), np.empty_like(weights)
     shrunk = np.empty_like(estimate)
     t = 1.0
-    for n, penalty in enumerate(penalties, start=1):
-        momentum_point.reshape(channels, -1)[:, flat_measured] = observed
-        step = _dct(momentum_point)  # may reuse momentum_point's memory
+
+    def shrink(rows, step, penalty):
         # Weighted soft threshold: x - clip(x, -t, t) is sign(x) * max(|x| - t, 0).
-        np.multiply(weights, penalty, out=upper)
-        np.negative(upper, out=lower)
-        np.clip(step, lower, upper, out=shrunk)
-        np.subtract(step, shrunk, out=step)
-        new_estimate = _idct(step)  # a fresh array: estimate and step stay intact
-        # FISTA momentum, in the table domain (idct is linear):
-        # new + f * (new - old).
-        t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
-        f = np.float32((t - 1) / t_next)
-        np.subtract(new_estimate, estimate, out=momentum_point)
-        momentum_point *= f
-        momentum_point += new_estimate
-        estimate, t = new_estimate, t_next
-        if progress is not None:
-            progress(n)
+        np.multiply(weights[rows], penalty, out=upper[rows])
+        np.negative(upper[rows], out=lower[rows])
+        np.clip(step[:, rows], lower[rows], upper[rows], out=shrunk[:, rows])
+        np.subtract(step[:, rows], shrunk[:, rows], out=step[:, rows])
+
+    def extrapolate(rows, new_estimate, estimate, f):
+        # FISTA momentum, in the table domain (idct is linear): new + f * (new - old).
+        np.subtract(new_estimate[:, rows], estimate[:, rows], out=momentum_point[:, rows])
+        momentum_point[:, rows] *= f
+        momentum_point[:, rows] += new_estimate[:, rows]
+
+    with _RowPool() as rows:
+        for n, penalty in enumerate(penalties, start=1):
+            at_cells = momentum_point.reshape(channels, -1)
+            if relaxation == 1:
+                at_cells[:, flat_measured] = observed
+            else:
+                here = at_cells[:, flat_measured]
+                at_cells[:, flat_measured] = here + relaxation * (observed - here)
+            step = _dct(momentum_point)  # may reuse momentum_point's memory
+            rows.map(shrink, step, penalty)
+            new_estimate = _idct(step)  # a fresh array: estimate and step stay intact
+            t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
+            rows.map(extrapolate, new_estimate, estimate, np.float32((t - 1) / t_next))
+            estimate, t = new_estimate, t_next
+            if progress is not None:
+                progress(n)
     return estimate

@@ -97,8 +97,11 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         report = None if progress is None else (lambda n: progress(n / total))
         estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
                                          progress=report, **options)
-    estimate = np.asarray(estimate, dtype=np.float64)
-    table = from_log(estimate, eps[:, None, None, None]).transpose(1, 2, 3, 0).copy()
+    # exp in the solver's float32 (its values carry float32 error anyway),
+    # straight into the float64 table's channel planes.
+    table = np.empty(TABLE_SHAPE)
+    for c in range(3):
+        table[..., c] = from_log(estimate[c], estimate.dtype.type(eps[c]))
     if noise == 0:
         table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
     table[~valid] = MISSING
