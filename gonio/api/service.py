@@ -165,6 +165,8 @@ class Service:
         self._engine_runs = set()
         self._run_devices: dict[int, str] = {}
         self._rows: dict[int, dict] = {}
+        self._row_versions: dict[int, int] = {}  # bumped by every state change: a row read before it is stale
+        self._rows_lock = threading.Lock()
         self._plans: dict[int, dict] = {}
         self._references: dict[str, object] = {}
         self._reference_lock = threading.Lock()
@@ -231,8 +233,14 @@ class Service:
 
     def _on_engine_event(self, event):
         if event.get("kind") == "state":
-            self._rows.pop(event["run_id"], None)  # reloaded from the store by the next request
+            self._forget_row(event["run_id"])
             self.notify_streams()
+
+    def _forget_row(self, run_id):
+        """Drop a run's cached row (reloaded from the store by the next request)."""
+        with self._rows_lock:
+            self._row_versions[run_id] = self._row_versions.get(run_id, 0) + 1
+            self._rows.pop(run_id, None)
 
     # ------------------------------------------------------------------ devices
 
@@ -423,6 +431,7 @@ class Service:
 
     def _load_row(self, run_id):
         """A run's store row plus the last estimate and metrics recorded (for runs no reconstruction follows)."""
+        version = self._row_versions.get(run_id, 0)
         row = self.store.get_run(run_id)
         estimate = metrics = None
         for event in self.store.events(run_id, limit=100_000):
@@ -431,7 +440,9 @@ class Service:
             elif event["kind"] == "reconstruction":
                 metrics = (event["data"] or {}).get("metrics")
         row["_estimate"], row["_metrics"] = estimate, metrics
-        self._rows[run_id] = row
+        with self._rows_lock:
+            if self._row_versions.get(run_id, 0) == version:  # no state change while we read it
+                self._rows[run_id] = row
         return row
 
     def _view(self, row):
@@ -552,7 +563,7 @@ class Service:
             deadline = time.monotonic() + RESUME_WAIT_S
             while self.engine.state(run_id) == "paused" and time.monotonic() < deadline:
                 time.sleep(0.005)
-        self._rows.pop(run_id, None)
+        self._forget_row(run_id)
         return self.run_view(run_id)
 
     def start_run(self, run_id):
@@ -568,7 +579,7 @@ class Service:
         self.store.get_run(run_id)
         self._settle(run_id)
         self.engine.abort(run_id, reason=reason or "aborted through the API", timeout=ABORT_WAIT_S)
-        self._rows.pop(run_id, None)
+        self._forget_row(run_id)
         return self.run_view(run_id)
 
     # ------------------------------------------------------------------ readings and events
