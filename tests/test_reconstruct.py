@@ -143,3 +143,16 @@ def test_fast_log_offset_is_not_dug_out_by_a_few_zeros():
     mirror = np.exp(rng.uniform(np.log(1e-6), np.log(1.0), (20000, 3)))
     mirror[rng.random(20000) < 0.2] = 0.0
     assert np.allclose(log_offsets(mirror), log_offsets(mirror, robust=False))
+
+
+def test_fast_stays_stable_when_half_the_cells_are_measured():
+    # The over-relaxed data step diverged at high rates before it was capped
+    # by the momentum's stability bound: on this rough table (texture no
+    # sparse model holds) some cells ran to 15x the largest reading.
+    rng = np.random.default_rng(0)
+    table = _synthetic_table() * np.exp(0.3 * rng.standard_normal(TABLE_SHAPE))
+    table[~VALID] = MISSING
+    cells = sample_cells(VALID, 0.5, seed=0)
+    out = reconstruct(cells, table.reshape(-1, 3)[cells], valid=VALID)
+    assert np.all(np.isfinite(out))
+    assert out[VALID].max() <= 1.01 * table[VALID].max()

@@ -43,7 +43,7 @@ held-out estimate at the final number of readings, written as MERL
 ``.binary`` path).
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
-solve cut to :data:`PREVIEW_SETTINGS` (12 iterations instead of 40: about
+solve cut to :data:`PREVIEW_SETTINGS` (12 iterations instead of 36: about
 a third of the time, within about 1 dB of render PSNR of the full solve on
 a 5 % glossy-plastic run), and while the run is still measuring it runs on
 one core (the thread's CPU affinity, which ``scipy.fft``'s worker count

@@ -12,11 +12,11 @@ Why it beats the seed's block-wise SPGL1:
 * **A smooth warm start**: normalised Gaussian convolution of the samples
   (nearest-sample fill where the samples are sparse, such as the cells below
   the horizon that are never measured) gives FISTA an estimate that is
-  already close, so 32 iterations with continuation suffice.
+  already close, so 36 iterations with continuation suffice.
 * **FISTA with continuation**: the penalty falls geometrically from a
   coarse to a fine level; the sensing operator is a mask after an
-  orthonormal transform, so the natural step is exactly 1, over-relaxed to
-  1.8 for exact readings, and nothing is tuned per material.
+  orthonormal transform, so the natural step is exactly 1 (over-relaxed as
+  far as stays stable for exact readings), and nothing is tuned per material.
 * **A robust log offset** (:func:`~.transforms.log_offsets`): a few zeros in
   a bright table do not dig holes in the log domain.
 * **float32, ``scipy.fft`` workers and threaded in-place passes**: all
@@ -54,7 +54,7 @@ class FastSettings:
     set); nothing is tuned per material.
     """
 
-    iterations: int = 32
+    iterations: int = 36
     #: Penalty at the first and last iteration, relative to the mean magnitude
     #: of the warm start's DCT coefficients.
     start_penalty: float = 1.0
@@ -69,16 +69,24 @@ class FastSettings:
     #: removes it without flattening sharp peaks (checked at 1 % and 5 % noise
     #: on a paint and a near-mirror).
     noise_penalty: float = 0.1
-    #: Over-relaxation of the data step for exact readings: each iteration
-    #: moves the measured cells this far towards their readings (1 is plain
-    #: FISTA).  1.8 reaches in 32 iterations the quality plain FISTA reaches
-    #: in 40 (same mean render PSNR on the tuning set at 1 % and 5 %).  With
-    #: declared noise the readings are not to be met exactly and the step
-    #: stays 1: over-relaxed, it weakens the denoising (1.5 dB lost at 5 %
-    #: noise on diffuse materials).
-    relaxation: float = 1.8
+    #: Largest over-relaxation of the data step for exact readings: each
+    #: iteration moves the measured cells this far towards their readings (1
+    #: is plain FISTA).  On the measured cells the error follows
+    #: ``e <- (1 - a) * ((1 + f) * e - f * e_previous)`` with FISTA's momentum
+    #: ``f``, which is stable only for ``a < 1 + 1 / (1 + 2 f)``; the step is
+    #: capped at 95 % of that bound, so it is long while the momentum is
+    #: small and falls towards 4/3 as it grows (uncapped, 1.8 diverged at
+    #: 50 % sampling).  36 iterations so relaxed match plain FISTA's 40 on
+    #: the tuning set (mean render PSNR +0.2 dB at 1 % and 5 %, worst
+    #: material within 0.1 dB).  With declared noise the
+    #: readings are not to be met exactly and the step stays 1: over-relaxed,
+    #: it weakens the denoising (1.5 dB lost at 5 % noise on diffuse
+    #: materials).
+    relaxation: float = 1.95
 
 
+#: Share of the stability bound of the over-relaxed step that is used.
+_STABLE_SHARE = 0.95
 _AXES = (1, 2, 3)
 _EDGE_MODES = ("nearest", "nearest", "wrap")  # phi_d wraps by reciprocity
 
@@ -180,8 +188,9 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     penalty * ||w c||_1`` with step 1.  Because the transform is orthonormal
     and ``M`` only picks cells, the gradient step ``c + dct(M (y - idct(c)))``
     equals ``dct(x)`` where ``x`` is ``idct(c)`` with the measured cells
-    replaced by their readings (moved past them by ``settings.relaxation``
-    for exact readings, a longer step along the same direction).  The loop therefore keeps the momentum point
+    replaced by their readings (moved past them, for exact readings, by an
+    over-relaxed step along the same direction: see
+    :attr:`FastSettings.relaxation`).  The loop therefore keeps the momentum point
     in the table domain: each iteration is one scatter, one forward and one
     inverse transform, and a few in-place passes, with no gather, no
     residual array and no fresh allocations beyond the transforms' outputs.
@@ -200,7 +209,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     momentum_point = estimate.copy()
     upper, lower = np.empty_like(weights), np.empty_like(weights)
     shrunk = np.empty_like(estimate)
-    t = 1.0
+    t, momentum = 1.0, np.float32(0)
 
     def shrink(rows, step, penalty):
         # Weighted soft threshold: x - clip(x, -t, t) is sign(x) * max(|x| - t, 0).
@@ -218,16 +227,18 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     with _RowPool() as rows:
         for n, penalty in enumerate(penalties, start=1):
             at_cells = momentum_point.reshape(channels, -1)
-            if relaxation == 1:
+            step_length = min(relaxation, np.float32(1 + _STABLE_SHARE / (1 + 2 * momentum)))
+            if step_length <= 1:
                 at_cells[:, flat_measured] = observed
             else:
                 here = at_cells[:, flat_measured]
-                at_cells[:, flat_measured] = here + relaxation * (observed - here)
+                at_cells[:, flat_measured] = here + step_length * (observed - here)
             step = _dct(momentum_point)  # may reuse momentum_point's memory
             rows.map(shrink, step, penalty)
             new_estimate = _idct(step)  # a fresh array: estimate and step stay intact
             t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
-            rows.map(extrapolate, new_estimate, estimate, np.float32((t - 1) / t_next))
+            momentum = np.float32((t - 1) / t_next)
+            rows.map(extrapolate, new_estimate, estimate, momentum)
             estimate, t = new_estimate, t_next
             if progress is not None:
                 progress(n)
