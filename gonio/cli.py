@@ -282,7 +282,7 @@ def _add_bench(sub):
                                    "trials already recorded. See benchmarks/README.md.")
     benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
     for add in (_add_bench_paper_table, _add_bench_generalisation, _add_bench_paper_blocks, _add_bench_rig,
-                _add_bench_service):
+                _add_bench_service, _add_bench_sim_quality):
         add(benches)
 
 
@@ -308,8 +308,8 @@ def _add_bench_paper_table(benches):
     p = benches.add_parser(
         "paper-table", help="fast vs paper vs the seed's published figures, with the targets",
         description="For each material, rate and seed: fast and paper on the same samples, the three "
-                    "metrics and the reconstruction time; then a speed check (fast 3 times at 5 % on "
-                    "dark-red-paint against paper) and a memory check (peak RSS of a fresh process running "
+                    "metrics and the reconstruction time; then a speed check (fast and paper 3 times "
+                    "each at 5 % on dark-red-paint, alternating) and a memory check (peak RSS of a fresh process running "
                     "one fast 5 % reconstruction); PASS/FAIL for each target. Slow: paper takes a minute "
                     "or more per trial.")
     p.add_argument("--rates", type=_rate, nargs="+", default=list(common.PROTOCOL_RATES), metavar="RATE",
@@ -391,6 +391,37 @@ def _cmd_bench_paper_blocks(args):
                      rate=args.rate, blocks=args.blocks, seeds=args.seeds, out=args.out, command=args.command,
                      resume=args.resume, tools_dir=args.tools_dir)
     _print_outputs(args.out, paper_blocks.NAME)
+
+
+def _add_bench_sim_quality(benches):
+    from .bench import sim_quality
+
+    p = benches.add_parser(
+        "sim-quality", help="gonio demo on the six seed materials, scored against the clean tables",
+        description="For each material, one gonio demo --material TABLE in a fresh process (simulator with "
+                    "its default noise, a plan on the reference rig, acquisition over the serial protocol "
+                    "into SQLite, online fast reconstruction), scored against the clean table. Target: "
+                    f"Metric 1 of {sim_quality.TARGET_MATERIAL} at 5 % >= {sim_quality.TARGET_DB:g} dB.")
+    p.add_argument("--rate", type=_rate, default=sim_quality.DEFAULT_RATE,
+                   help=f"share of the valid cells to plan (default {sim_quality.DEFAULT_RATE:g})")
+    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="materials (default the seed's six)")
+    _common_bench_options(p)
+    p.set_defaults(func=_cmd_bench_sim_quality)
+
+
+def _cmd_bench_sim_quality(args):
+    from .bench import sim_quality
+
+    data = sim_quality.run(merl_dir=args.merl_dir or common.default_merl_dir(), rate=args.rate,
+                           materials=args.materials, out=args.out, command=args.command, resume=args.resume,
+                           tools_dir=args.tools_dir)
+    for r in data["results"]:
+        print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB, metric 2 "
+              f"{common.fmt(r['paper_psnr'])} dB, metric 3 {common.fmt(r['log_rmse'], '.4f')}")
+    target = data["target"]
+    print(f"{target['target']}: {'PASS' if target['passed'] else 'FAIL'}")
+    _print_outputs(args.out, sim_quality.NAME)
 
 
 def _add_bench_rig(benches):

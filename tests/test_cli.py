@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -463,3 +464,35 @@ def test_rig_with_a_broken_file_is_a_one_line_error(tmp_path):
     bad.write_text('name = "x"\n')
     result = run_gonio("rig", "--rig", bad)
     assert_one_line_error(result, "settle_time")
+
+
+def test_sim_quality_reports_the_target_and_resumes(tmp_path):
+    from gonio.bench import sim_quality
+
+    calls = []
+
+    def runner(table, rate):
+        calls.append(Path(table).name)
+        psnr = 41.5 if "dark-red" in str(table) else 38.0
+        return {"render_psnr": psnr, "paper_psnr": psnr + 1, "log_rmse": 0.05, "readings": 100, "planned": 120,
+                "seconds": 50.0, "readings_per_s": 800.0}
+
+    for name in ("dark-red-paint", "chrome-steel"):
+        (tmp_path / f"{name}.binary").write_bytes(b"")  # table_path only checks the file is there
+    options = dict(merl_dir=tmp_path, materials=["chrome-steel", "dark-red-paint"], out=tmp_path / "results",
+                   command="gonio bench sim-quality (test)", runner=runner)
+    data = sim_quality.run(**options)
+    assert calls == ["chrome-steel.binary", "dark-red-paint.binary"]
+    assert data["target"]["passed"] is True and data["target"]["value"] == 41.5
+    md = (tmp_path / "results" / "sim_quality.md").read_text()
+    assert "| dark-red-paint | 100 / 120 | 41.50 |" in md and "PASS (41.50 dB)" in md
+    calls.clear()
+    sim_quality.run(**options, resume=True)
+    assert calls == []  # both recorded already
+
+
+def test_sim_quality_target_fails_below_40_db(tmp_path):
+    from gonio.bench import sim_quality
+
+    data = {"config": {"rate": 0.05}, "results": [{"material": "dark-red-paint", "render_psnr": 39.9}]}
+    assert sim_quality.check_target(data)["passed"] is False

@@ -1,0 +1,112 @@
+"""``gonio bench sim-quality``: the whole pipeline on the six seed materials, scored against the truth.
+
+Where ``paper-table`` samples a table directly, this runs what a user runs:
+``gonio demo --material TABLE`` for each seed material (a simulator process
+with its default noise, a 5 % plan on the reference rig, acquisition over
+the serial protocol into a SQLite store, online reconstruction), in a fresh
+process each, and scores the final table against the clean one.  The rig
+cannot reach every cell (grazing angles beyond its elevation limits, arms
+too close), so these figures sit below the paper table's: they are what a
+lab gets, not what the solver can do.
+
+Target (the service issue): render PSNR (Metric 1) of dark-red-paint at
+5 % of at least 40 dB.
+
+Results go to ``sim_quality.json`` / ``sim_quality.md``; ``resume`` keeps
+the materials already recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from . import common
+from .common import fmt, markdown_table, percent
+
+NAME = "sim_quality"
+TARGET_MATERIAL = "dark-red-paint"
+TARGET_DB = 40.0
+DEFAULT_RATE = 0.05
+
+
+def demo_run(table, rate, seed=0, workdir=None) -> dict:
+    """One ``gonio demo --json`` on ``table`` in a fresh process; its JSON record."""
+    with tempfile.TemporaryDirectory(dir=workdir) as out:
+        command = [sys.executable, "-m", "gonio", "demo", "--material", str(table), "--rate", str(rate),
+                   "--seed", str(seed), "--out", out, "--json"]
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode != 0:
+            tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+            raise common.BenchError(f"gonio demo on {table} failed (status {done.returncode}): "
+                                    + " | ".join(tail))
+        record = json.loads(done.stdout.strip().splitlines()[-1])
+    keep = ("render_psnr", "paper_psnr", "log_rmse", "readings", "planned", "seconds", "acquisition_seconds",
+            "readings_per_s", "final_reconstruction_seconds", "saturation_retries")
+    return {key: record.get(key) for key in keep}
+
+
+def run(*, merl_dir, rate=DEFAULT_RATE, materials=common.SEED_MATERIALS, out=common.DEFAULT_OUT,
+        command="gonio bench sim-quality", resume=False, tools_dir=None, runner=demo_run) -> dict:
+    """Run the demo on every material and write the report; returns the data."""
+    materials = list(materials)
+    paths = {name: common.table_path(name, merl_dir, tools_dir=tools_dir) for name in materials}
+    files = common.ResultFiles(out, NAME)
+    header = common.machine_header(command, rate=rate)
+    data = {"bench": "sim-quality", "runs": [header], "config": {"rate": rate, "materials": materials},
+            "results": []}
+    if resume and (old := files.load()) is not None:
+        data["runs"] = list(old.get("runs", [])) + [header]
+        data["results"] = [r for r in old.get("results", []) if r.get("material") in materials
+                           and r.get("rate") == rate]
+    done = {r["material"] for r in data["results"]}
+    files.write(data, render_markdown(data))
+    with common.progress_bar(total=len(materials), initial=len(done), desc="sim-quality", unit="run") as bar:
+        for name in materials:
+            if name in done:
+                continue
+            record = dict(runner(paths[name], rate), material=name, rate=rate)
+            data["results"].append(common.restore_trial(record))
+            common.log(f"{name}: metric 1 {fmt(record['render_psnr'])} dB from {record['readings']:,} readings "
+                       f"in {record['seconds']:.0f} s")
+            files.write(data, render_markdown(data))
+            bar.update()
+    data["target"] = check_target(data)
+    files.write(data, render_markdown(data))
+    return data
+
+
+def check_target(data) -> dict:
+    result = next((r for r in data["results"] if r["material"] == TARGET_MATERIAL), None)
+    value = None if result is None else result["render_psnr"]
+    return {"target": f"Metric 1 of {TARGET_MATERIAL} at {percent(data['config']['rate'])} through the "
+                      f"simulator >= {TARGET_DB:g} dB",
+            "value": value, "passed": None if value is None else value >= TARGET_DB}
+
+
+def render_markdown(data) -> str:
+    rows = [(r["material"], f"{r['readings']:,} / {r['planned']:,}", fmt(r["render_psnr"]), fmt(r["paper_psnr"]),
+             fmt(r["log_rmse"], ".4f"), fmt(r["readings_per_s"], ".0f"), fmt(r["seconds"], ".0f"))
+            for r in data["results"]]
+    target = check_target(data)
+    verdict = "not measured" if target["passed"] is None else (
+        f"{'PASS' if target['passed'] else 'FAIL'} ({target['value']:.2f} dB)")
+    return "\n".join([
+        "# The pipeline on the six seed materials, against the truth",
+        "",
+        common.header_markdown(data["runs"][-1], data["runs"]),
+        "",
+        f"Each row is one `gonio demo --material TABLE --rate {data['config']['rate']:g}` in a fresh process: "
+        "a simulator replaying the table with its default noise (`gonio sim --speed 0`), a plan on the "
+        "reference rig (cells it cannot reach are dropped and filled in by the reconstruction), acquisition "
+        "over the serial protocol into SQLite, online `fast` reconstruction; scored against the clean table "
+        "as in EVALUATION.md. Readings: stored of planned.",
+        "",
+        markdown_table(["material", "readings", "Metric 1 (dB)", "Metric 2 (dB)", "Metric 3",
+                        "readings / s", "seconds"], rows),
+        "",
+        f"Target: {target['target']}: {verdict}.",
+    ])
