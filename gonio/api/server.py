@@ -13,7 +13,6 @@ stopped.  The listening socket is bound before the server starts, so
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import socket
 import sys
@@ -22,13 +21,6 @@ import threading
 import uvicorn
 
 from .app import create_app
-
-#: The GIL switch interval of the service process (Python's default is 5 ms).  The run engine's
-#: threads run Python flat out (a reading every 1-2 ms); the event loop lets go of the GIL at every
-#: socket call of a request and, at the default, waits up to 5 ms each time to get it back, so a
-#: progress poll of a few microseconds of work took 40-120 ms.  At 0.5 ms it takes a few ms and
-#: the engine loses little (measured with ``gonio bench service``).
-SWITCH_INTERVAL = 0.0005
 
 #: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
 LISTENING = "gonio serve: listening on "
@@ -92,17 +84,12 @@ def url_of(sock):
 
 
 def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning", access_log=False, out=None,
-          switch_interval=None, **app_options):
-    """Serve the store at ``db_path`` until SIGINT or SIGTERM; prints the URL (and a new token) to ``out``.
-
-    ``switch_interval`` (seconds, default :data:`SWITCH_INTERVAL` or
-    ``$GONIO_SWITCH_INTERVAL``): how long a thread waiting for the GIL waits
-    before the running one must let go (:func:`sys.setswitchinterval`).
-    """
+          **app_options):
+    """Serve the store at ``db_path`` until SIGINT or SIGTERM; prints the URL (and a new token) to ``out``."""
     out = sys.stdout if out is None else out
-    if switch_interval is None:
-        switch_interval = float(os.environ.get("GONIO_SWITCH_INTERVAL", SWITCH_INTERVAL))
-    sys.setswitchinterval(switch_interval)
+    from ..acquisition.store import Store
+
+    Store(db_path).close()  # a file that is not a store fails here, before a token file is written beside it
     sock = bind(host, port)
     app = create_app(db_path, token=token, **app_options)
     if app.state.token_generated:

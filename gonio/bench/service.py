@@ -7,9 +7,9 @@ serial link, the engine, the store and the service) are started.  Through
 the HTTP API the bench registers the simulator's port as a device, plans a
 run at ``rate`` (5 %: about 44,000 readings), creates it with the material
 as its reference and starts it; the service reconstructs online (every
-fifth of the plan) while it measures.  Meanwhile ``pollers`` threads poll
-``GET /runs/{id}`` in a loop, ``interval`` seconds apart each, timing every
-answer.
+fifth of the plan) while it measures.  Meanwhile ``pollers`` concurrent pollers (tasks of one
+asyncio thread) poll ``GET /runs/{id}`` in a loop, ``interval`` seconds
+apart each, timing every answer.
 
 Figures: ``readings_per_s`` -- readings stored / acquisition wall time
 (from the answer to ``POST /runs/{id}/start`` to the first poll that sees
@@ -57,27 +57,58 @@ def percentile(values, q):
     return values[rank]
 
 
-class _Poller(threading.Thread):
-    def __init__(self, url, run_id, interval, stop):
+class _Pollers(threading.Thread):
+    """``count`` pollers as tasks of one asyncio loop in a thread of their own.
+
+    One thread, not one per poller: threads of this process would wait for
+    each other's GIL after every answer, which adds milliseconds to the
+    latency measured that the service has nothing to do with.
+    """
+
+    def __init__(self, url, run_id, count, interval):
         super().__init__(daemon=True)
-        self.url, self.run_id, self.interval, self.stop = url, run_id, interval, stop
+        self.url, self.run_id, self.count, self.interval = url, run_id, count, interval
         self.samples = []  # (monotonic start, seconds, status)
-        self.errors = 0
+        self._stopping = None
+        self._loop = None
+        self.ready = threading.Event()
 
     def run(self):
+        import asyncio
+
+        asyncio.run(self._main())
+
+    async def _main(self):
+        import asyncio
+
         import httpx
 
-        with httpx.Client(base_url=self.url, timeout=30.0) as http:
-            while not self.stop.is_set():
-                t0 = time.monotonic()
-                try:
-                    status = http.get(f"/runs/{self.run_id}").status_code
-                except httpx.HTTPError:
-                    self.errors += 1
-                    status = None
-                self.samples.append((t0, time.monotonic() - t0, status))
-                if self.interval:
-                    time.sleep(self.interval)
+        self._loop = asyncio.get_running_loop()
+        self._stopping = asyncio.Event()
+        limits = httpx.Limits(max_connections=self.count, max_keepalive_connections=self.count)
+        async with httpx.AsyncClient(base_url=self.url, timeout=30.0, limits=limits) as http:
+            async def poll():
+                while not self._stopping.is_set():
+                    t0 = time.monotonic()
+                    try:
+                        status = (await http.get(f"/runs/{self.run_id}")).status_code
+                    except httpx.HTTPError:
+                        status = None
+                    self.samples.append((t0, time.monotonic() - t0, status))
+                    if self.interval:
+                        try:
+                            await asyncio.wait_for(self._stopping.wait(), self.interval)
+                        except asyncio.TimeoutError:
+                            pass
+
+            tasks = [asyncio.create_task(poll()) for _ in range(self.count)]
+            self.ready.set()
+            await asyncio.gather(*tasks)
+
+    def stop(self):
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._stopping.set)
+        self.join(30)
 
 
 def _start_server(db, token):
@@ -134,10 +165,9 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
             run = _checked(http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"],
                                                     "reference": material}), "POST /runs")
             run_id = run["id"]
-            stop = threading.Event()
-            threads = [_Poller(url, run_id, interval, stop) for _ in range(pollers)]
-            for thread in threads:
-                thread.start()
+            polling = _Pollers(url, run_id, pollers, interval)
+            polling.start()
+            polling.ready.wait(30)
             time.sleep(0.5)  # pollers connected
             _checked(http.post(f"/runs/{run_id}/start"), "POST /runs/{id}/start")
             t_start = time.monotonic()
@@ -155,15 +185,13 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
             else:
                 raise common.BenchError(f"the run did not finish within {RUN_TIMEOUT:g} s")
             t_final = time.monotonic()
-            stop.set()
-            for thread in threads:
-                thread.join(30)
+            polling.stop()
             events = _checked(http.get(f"/runs/{run_id}/events", params={"limit": 10000}), "GET events")["events"]
         # online reconstruction intervals, on this clock: an estimate event's time is when it ended
         offset = time.time() - time.monotonic()
         busy = [(e["data"]["time"] - offset - e["data"]["seconds"], e["data"]["time"] - offset)
                 for e in events if e["kind"] == "estimate" and e["data"].get("seconds") is not None]
-        samples = [s for thread in threads for s in thread.samples]
+        samples = list(polling.samples)
         acquiring = [s[1] for s in samples if t_start <= s[0] <= t_acquired]
         reconstructing = [s[1] for s in samples if t_start <= s[0] <= t_acquired
                           and any(a <= s[0] <= b for a, b in busy)]
@@ -245,7 +273,7 @@ def render_markdown(data) -> str:
         f"{data['plan_seconds']:.1f} s), the simulator's port as the device, a run with the material as its "
         f"reference, started; the service reconstructs online while it measures "
         f"({data['online_reconstructions']} online reconstructions, {data['online_reconstruction_seconds']:.1f} s "
-        f"in all). {data['pollers']} pollers in the bench process poll `GET /runs/{{id}}` in a loop, "
+        f"in all). {data['pollers']} concurrent pollers in the bench process poll `GET /runs/{{id}}` in a loop, "
         f"{data['interval_s'] * 1000:g} ms apart each: {data['polls_acquiring']:,} polls during the acquisition "
         f"({data['polls_reconstructing']:,} of them while an online reconstruction ran), "
         f"{data['poll_failures']} failed.",
