@@ -19,9 +19,10 @@ the next start, and killed at the next start if a crash left it behind
 (its pid is kept in ``DB.d/simulators.json``).
 
 Files the service writes live in ``DB.d/`` next to the store: the final
-table of each run (``run-ID.binary``), the estimate and render of the latest
-version (``run-ID-estimate.binary``, ``run-ID-render.png``,
-``run-ID-comparison.png``), and exports while they are sent.
+table of each run (``run-ID.binary``), the estimate table and renders of the
+latest two estimate versions (``run-ID-estimate-VERSION.binary``,
+``run-ID-render-VERSION.png``, ``run-ID-comparison-VERSION.png``), and
+exports while they are sent.
 """
 
 from __future__ import annotations
