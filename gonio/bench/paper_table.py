@@ -16,6 +16,7 @@ every trial; ``resume=True`` keeps the trials already recorded.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -201,6 +202,7 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
             # Both methods timed in the same stretch, alternating, so a change
             # in the machine's load falls on both rather than on one.
             seconds = {"fast": [], "paper": []}
+            load_before = os.getloadavg()[0]
             for _ in range(SPEED_REPEATS):
                 for method in METHODS:
                     seconds[method].append(one_trial(SPEED_MATERIAL, SPEED_RATE, 0, method)["seconds"])
@@ -214,6 +216,8 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
                 "paper_seconds": median(seconds["paper"]),
                 "paper_source": f"median of {SPEED_REPEATS} runs, alternating with fast",
                 "speedup": median(seconds["paper"]) / median(seconds["fast"]),
+                # paper's worker processes suffer more from other work than fast's threads
+                "load_average": [load_before, os.getloadavg()[0]],
             }
             save()
 
@@ -464,7 +468,10 @@ def render_markdown(data) -> str:
                    + f" s (median {speed['fast_median_seconds']:.2f} s); `paper` there: "
                    + ("".join(f"{s:.1f}, " for s in speed["paper_seconds_runs"])[:-2] + " s, "
                       if speed.get("paper_seconds_runs") else "")
-                   + f"{speed['paper_seconds']:.1f} s ({speed['paper_source']}); speed-up {speed['speedup']:.1f}x.")
+                   + f"{speed['paper_seconds']:.1f} s ({speed['paper_source']}); speed-up {speed['speedup']:.1f}x."
+                   + (" Load average (1 min) before and after: {:.2f}, {:.2f}; other work on the machine slows "
+                      "paper's worker processes more than fast.".format(*speed["load_average"])
+                      if speed.get("load_average") else ""))
     else:
         out.append("Not measured yet.")
     memory = data.get("memory")
