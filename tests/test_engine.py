@@ -182,8 +182,15 @@ def test_created_run_refuses_pause_and_resume_and_aborts(store, sims, base_plan,
             action(run_id)
 
 
+#: Entries of the plans that are paused or aborted mid-run.  The request is
+#: made when a reading is committed, which under load can lag the
+#: measuring by a few hundred readings, so the plan must be long enough not
+#: to be finished by then.
+LONG_PLAN = 1500
+
+
 def test_pause_resume_from_running_and_paused(store, sims, base_plan, rig):
-    plan = cut(base_plan, 300)
+    plan = cut(base_plan, LONG_PLAN)
     run_id = new_run(store, plan, sims["main"])
     engine = RunEngine(store, rig=rig)
     at_reading(engine, run_id, 40, lambda: engine.pause(run_id, wait=False))
@@ -191,7 +198,7 @@ def test_pause_resume_from_running_and_paused(store, sims, base_plan, rig):
     wait_for(lambda: engine.state(run_id) == "paused")
     assert store.get_run(run_id)["state"] == "paused"
     done = store.reading_count(run_id)
-    assert 40 <= done < 300
+    assert 40 <= done < LONG_PLAN
     time.sleep(0.2)
     assert store.reading_count(run_id) == done, "a paused run went on measuring"
     with pytest.raises(InvalidTransition, match="is paused: cannot pause it; a paused run allows start, resume, abort"):
@@ -208,13 +215,13 @@ def test_pause_resume_from_running_and_paused(store, sims, base_plan, rig):
 
 def test_abort_from_running_and_from_paused(store, sims, base_plan, rig):
     engine = RunEngine(store, rig=rig)
-    plan = cut(base_plan, 300)
+    plan = cut(base_plan, LONG_PLAN)
     running = new_run(store, plan, sims["main"])
     at_reading(engine, running, 30, lambda: engine.abort(running, reason="enough", wait=False))
     engine.start(running)
     assert engine.wait(running, TIMEOUT) == "aborted"
     run = store.get_run(running)
-    assert run["reason"] == "enough" and 30 <= run["readings"] < 300
+    assert run["reason"] == "enough" and 30 <= run["readings"] < LONG_PLAN
     with pytest.raises(InvalidTransition, match="is aborted"):
         engine.start(running)
 
