@@ -204,6 +204,8 @@ def test_pause_resume_from_running_and_paused(store, sims, base_plan, rig):
     with pytest.raises(InvalidTransition, match="is paused: cannot pause it; a paused run allows start, resume, abort"):
         engine.pause(run_id)
     engine.resume(run_id)
+    # resume returns once the run is running again, not merely asked to
+    assert store.get_run(run_id)["state"] != "paused" and engine.progress(run_id)["state"] != "paused"
     assert engine.wait(run_id, TIMEOUT) == "completed"
     check_readings(store, run_id, plan)
     states = [e["data"]["state"] for e in store.events(run_id) if e["kind"] == "state"]
@@ -273,6 +275,7 @@ def test_device_fault_fails_the_run_with_the_reason(store, sims, base_plan, rig)
     assert len({r["entry"] for r in readings}) == len(readings)
     with pytest.raises(InvalidTransition, match="is failed: cannot pause it; a failed run allows start, resume, abort"):
         engine.pause(run_id)
+    assert engine.progress(run_id)["state"] == "failed"
     # the cause is gone (the stall was injected once; homing clears it): start goes on where it stopped
     engine.start(run_id)
     assert engine.wait(run_id, TIMEOUT) == "completed"
@@ -401,3 +404,17 @@ def test_demo_json_on_glossy_plastic(tmp_path):
     for key in ("table", "png", "report", "db"):
         assert os.path.isfile(record[key]), key
     assert "render PSNR" in open(record["report"], encoding="utf-8").read()
+
+
+def test_progress_of_a_finished_run_follows_the_store(store, base_plan, rig):
+    # A failed run aborted afterwards: the engine's record of the run's
+    # thread still says failed, the store says aborted, and progress must
+    # say what the store says.  (Nothing listens on port 1: the run fails
+    # at connecting.)
+    run_id = new_run(store, cut(base_plan, 10), "socket://127.0.0.1:1")
+    engine = RunEngine(store, rig=rig)
+    engine.start(run_id)
+    assert engine.wait(run_id, TIMEOUT) == "failed"
+    engine.abort(run_id)
+    progress = engine.progress(run_id)
+    assert progress["state"] == "aborted" and progress["done"] == 0

@@ -380,6 +380,10 @@ class RunEngine:
         that rate (0 once done, None while unknown).
         """
         live = self._runs.get(run_id)
+        if live is not None and live.finished.is_set():
+            # The thread has ended: the store has the last word on the state
+            # (a failed run may since have been aborted), the counters stay.
+            return dict(self._live_progress(live), state=self._get_run(run_id)["state"])
         if live is None:
             run = self._get_run(run_id)
             planned, done = run["planned"], run["readings"]
@@ -387,13 +391,17 @@ class RunEngine:
                     "fraction": done / planned if planned else 1.0, "readings_per_s": None,
                     "eta_s": 0.0 if done >= planned else None, "session_readings": 0,
                     "saturation_retries": 0, "saturated_readings": 0, "calibrations": 0}
+        return self._live_progress(live)
+
+    @staticmethod
+    def _live_progress(live):
         times = list(live.times)
         rate = None
         if len(times) >= 2 and times[-1] > times[0]:
             rate = (len(times) - 1) / (times[-1] - times[0])
         remaining = max(live.planned - live.done, 0)
         eta = 0.0 if remaining == 0 else (remaining / rate if rate else None)
-        return {"run_id": run_id, "state": live.state, "done": live.done, "planned": live.planned,
+        return {"run_id": live.run_id, "state": live.state, "done": live.done, "planned": live.planned,
                 "fraction": live.done / live.planned if live.planned else 1.0, "readings_per_s": rate,
                 "eta_s": eta, "session_readings": live.session_readings,
                 "saturation_retries": live.saturation_retries, "saturated_readings": live.saturated_readings,
@@ -483,6 +491,18 @@ class RunEngine:
             live.pause_requested = False
             live.condition.notify_all()
 
+    def _ending(self, run_id, timeout):
+        """The run's live record, once its thread is done with an end state it has already stored.
+
+        Between storing ``failed`` (or completed, aborted) and letting go of
+        the device a thread still counts as active; an action sent in that
+        moment waits for it, then goes by the store, instead of being refused.
+        """
+        live = self._runs.get(run_id)
+        if live is not None and live.state in (COMPLETED, ABORTED, FAILED) and not live.finished.is_set():
+            live.finished.wait(timeout)
+        return live
+
     def pause(self, run_id, wait=True, timeout=30.0):
         """Pause once the current entry is stored; with ``wait`` return when the run is paused.
 
@@ -503,14 +523,20 @@ class RunEngine:
             if wait:
                 live.condition.wait_for(lambda: live.state != RUNNING or live.finished.is_set(), timeout)
 
-    def resume(self, run_id):
-        """Resume a paused run (or start a failed or interrupted one again)."""
-        live = self._runs.get(run_id)
+    def resume(self, run_id, wait=True, timeout=30.0):
+        """Resume a paused run (or start a failed or interrupted one again).
+
+        With ``wait`` a paused run is running again (its state stored) when
+        this returns, so a caller that reads the state next sees ``running``.
+        """
+        live = self._ending(run_id, timeout)
         if live is not None and not live.finished.is_set():
             with live.condition:
                 if live.state == PAUSED or live.pause_requested:
                     live.pause_requested = False
                     live.condition.notify_all()
+                    if wait:
+                        live.condition.wait_for(lambda: live.state != PAUSED or live.finished.is_set(), timeout)
                     return
                 raise InvalidTransition(run_id, live.state, "resume")
         state = self._get_run(run_id)["state"]
@@ -525,7 +551,7 @@ class RunEngine:
         interrupted) is marked aborted at once.  With ``wait``, returns once
         the run's thread has ended.
         """
-        live = self._runs.get(run_id)
+        live = self._ending(run_id, timeout)
         if live is not None and not live.finished.is_set():
             with live.condition:
                 live.abort_requested = True
@@ -593,6 +619,7 @@ class RunEngine:
             if live.abort_requested:
                 return True
             self._set_state(live.run_id, RUNNING, PAUSED, live=live)
+            live.condition.notify_all()  # resume() waits to see the run running again
         session["recalibrate"] = True  # the lamp may have drifted while paused
         return False
 
