@@ -208,6 +208,40 @@ def test_duplicate_reading_keeps_the_first(store, plan):
     assert store.readings(run_id)[0]["counts"] == [1004.0, 2004.0, 3004.0]
 
 
+ARG_ORDER = ("entry", "cell", "pose_deg", "counts", "dark", "full_well", "exposure_ms", "gain", "flags", "time",
+             "reflectance")
+
+
+def reading_tuple(plan, i, **overrides):
+    args = reading_args(plan, i, **overrides)
+    return tuple(args[name] for name in ARG_ORDER)
+
+
+def test_a_batch_of_readings_is_stored_in_one_go_and_skips_stored_entries(store, plan):
+    run_id = running_run(store, plan)
+    first = store.add_reading(run_id, **reading_args(plan, 2))
+    ids = store.add_readings(run_id, [reading_tuple(plan, i) for i in range(5)])
+    assert ids[2] is None and all(isinstance(ids[i], int) for i in (0, 1, 3, 4))
+    rows = {r["entry"]: r for r in store.readings(run_id)}
+    assert len(rows) == 5 and rows[int(plan.entry_ids[2])]["id"] == first
+    assert rows[int(plan.entry_ids[4])]["counts"] == [1004.0, 2004.0, 3004.0]
+    assert store.add_readings(run_id, []) == []
+
+
+def test_a_batch_with_one_bad_reading_stores_none_of_it(store, plan):
+    run_id = running_run(store, plan)
+    batch = [reading_tuple(plan, 0), reading_tuple(plan, 1, dark=float("nan")), reading_tuple(plan, 2)]
+    with pytest.raises(InvalidInput, match="dark"):
+        store.add_readings(run_id, batch)
+    wrong_cell = [reading_tuple(plan, 0), reading_tuple(plan, 1, cell=int(plan.cells[0]))]
+    with pytest.raises(InvalidInput, match="not cell"):
+        store.add_readings(run_id, wrong_cell)
+    store.set_state(run_id, "aborted")
+    with pytest.raises(StateError, match="aborted"):
+        store.add_readings(run_id, [reading_tuple(plan, 0)])
+    assert store.reading_count(run_id) == 0
+
+
 def test_unknown_ids(store, plan):
     with pytest.raises(NotFound, match="no plan with id 7"):
         store.get_plan(7)

@@ -103,6 +103,8 @@ DEFAULT_SATURATION_RETRIES = 8
 RATE_WINDOW = 200
 #: Readings measured but not yet committed, at most (the writer thread's queue).
 WRITE_QUEUE = 2048
+#: Most readings the writer commits in one transaction.
+WRITE_BATCH = 256
 
 CREATED, RUNNING, PAUSED, COMPLETED, ABORTED, FAILED, INTERRUPTED = (
     "created", "running", "paused", "completed", "aborted", "failed", "interrupted")
@@ -228,12 +230,13 @@ def _reading_args(index, cell, pose_deg, reading):
 class _Writer:
     """Commits a run's readings in a thread of its own while the run's thread goes on to the next entry.
 
-    The store commits every reading to disk (an fsync) before it returns;
-    done here, that wait overlaps the next move and exposure instead of
-    adding to them.  Listeners hear of a reading from this thread, once it
-    is committed.  A reading still queued when the process dies was never
-    committed and is measured again on resume; one the store already holds
-    (:class:`~gonio.acquisition.store.DuplicateReading`) counts as done.
+    The store commits readings to disk (an fsync) before it returns; done
+    here, that wait overlaps the next moves and exposures instead of adding
+    to them, and the readings that queued up meanwhile are committed
+    together in the next transaction.  Listeners hear of a reading from this
+    thread, once it is committed.  A reading still queued when the process
+    dies was never committed and is measured again on resume; one the store
+    already holds (skipped by ``Store.add_readings``) counts as done.
     (A child process committing instead was measured too: its pipe and
     acknowledgements cost more than the shared GIL.)
     """
@@ -262,24 +265,33 @@ class _Writer:
         self.thread.join()
 
     def _loop(self):
-        engine, live = self.engine, self.live
         while True:
-            item = self.queue.get()
-            try:
-                if item is None:
-                    return
-                if self.error is not None:
-                    continue  # the run fails; nothing more is stored
-                args, rho = item
+            batch = [self.queue.get()]
+            # Whatever else is waiting goes into the same transaction: one
+            # disk flush for the lot, so the writer keeps up with the rig.
+            while len(batch) < WRITE_BATCH and batch[-1] is not None:
                 try:
-                    reading_id = engine.store.add_reading(live.run_id, *args, reflectance=rho)
-                except _store.DuplicateReading:
-                    reading_id = None  # stored already (by a writer of a process that died): nothing lost
-                engine._committed(live, args[0], args[1], reading_id, rho)
+                    batch.append(self.queue.get_nowait())
+                except queue.Empty:
+                    break
+            readings = [item for item in batch if item is not None]
+            try:
+                if readings and self.error is None:  # after an error the run fails; nothing more is stored
+                    self._commit(readings)
             except BaseException as error:
                 self.error = error
             finally:
-                self.queue.task_done()
+                for _ in batch:
+                    self.queue.task_done()
+            if batch[-1] is None:
+                return
+
+    def _commit(self, readings):
+        engine, live = self.engine, self.live
+        # None: stored already (by a writer of a process that died): nothing lost
+        ids = engine.store.add_readings(live.run_id, [(*args, rho) for args, rho in readings])
+        for (args, rho), reading_id in zip(readings, ids):
+            engine._committed(live, args[0], args[1], reading_id, rho)
 
 
 class RunEngine:

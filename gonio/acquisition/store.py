@@ -186,6 +186,12 @@ CREATE INDEX calibrations_run ON calibrations(run_id, id);
 """ + _DEVICES_SCHEMA
 
 
+_INSERT_READING = (
+    "INSERT INTO readings (run_id, entry, cell, la, le, sa, se, r, g, b, dark, full_well, exposure_ms, "
+    "gain, flags, time, reflectance_r, reflectance_g, reflectance_b) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+
+
 class StoreError(Exception):
     """Something the store cannot do: a file that is not a store (or of a newer schema), a closed store, ..."""
 
@@ -615,6 +621,43 @@ class Store:
         entry's), :class:`StateError` (the run is not running or paused) and
         :class:`DuplicateReading` (the entry has a reading; it is kept).
         """
+        row = self._reading_row(run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain,
+                                flags, time, reflectance)
+        with self._write() as conn:
+            self._check_accepting(conn, row[0])
+            existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
+                                    (row[0], row[1])).fetchone()
+            if existing is not None:
+                raise DuplicateReading(row[0], row[1], existing[0])
+            return conn.execute(_INSERT_READING, row).lastrowid
+
+    def add_readings(self, run_id, readings) -> list[int | None]:
+        """Store several readings of run ``run_id`` in one transaction; their ids, in order.
+
+        ``readings``: tuples of :meth:`add_reading`'s arguments after the
+        run id (``reflectance`` last, or left out).  All are validated
+        before any is written, and all are committed to disk together when
+        this returns: one disk flush for the lot, which is what lets a run
+        store readings as fast as the rig takes them.  An entry that already
+        has a reading is skipped and its id is ``None`` (the stored reading
+        is kept), so a batch retried after a crash does not fail; every
+        other error is raised as by :meth:`add_reading` and stores nothing.
+        """
+        rows = [self._reading_row(run_id, *reading) for reading in readings]
+        if not rows:
+            return []
+        ids = []
+        with self._write() as conn:
+            self._check_accepting(conn, rows[0][0])
+            for row in rows:
+                existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
+                                        (row[0], row[1])).fetchone()
+                ids.append(None if existing is not None else conn.execute(_INSERT_READING, row).lastrowid)
+        return ids
+
+    def _reading_row(self, run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain, flags, time,
+                     reflectance=None):
+        """The validated values of one reading, in the column order of :data:`_INSERT_READING`."""
         run_id = _row_id(run_id, "run id")
         entry = _integer(entry, "entry", minimum=0)
         cell = _integer(cell, "cell", minimum=0)
@@ -627,27 +670,19 @@ class Store:
         flags = _integer(int(flags) if isinstance(flags, enum.IntFlag) else flags, "flags", minimum=0)
         time = _finite(time, "time")
         rho = [None, None, None] if reflectance is None else _vector(reflectance, "reflectance", 3)
-        conn = self._conn()
-        entries = self._entries_of_plan(self._plan_of_run(conn, run_id))
+        entries = self._entries_of_plan(self._plan_of_run(self._conn(), run_id))
         if entry not in entries:
             raise InvalidInput(f"entry {entry} is not in the plan of run {run_id}")
         if entries[entry] != cell:
             raise InvalidInput(f"entry {entry} of run {run_id}'s plan is cell {entries[entry]}, not cell {cell}")
-        with self._write() as conn:
-            state = conn.execute("SELECT state FROM runs WHERE id = ?", (run_id,)).fetchone()[0]
-            if state not in READING_STATES:
-                raise StateError(f"run {run_id} is {state}; readings are accepted while it is "
-                                 f"{' or '.join(READING_STATES)}")
-            existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
-                                    (run_id, entry)).fetchone()
-            if existing is not None:
-                raise DuplicateReading(run_id, entry, existing[0])
-            cursor = conn.execute(
-                "INSERT INTO readings (run_id, entry, cell, la, le, sa, se, r, g, b, dark, full_well, exposure_ms, "
-                "gain, flags, time, reflectance_r, reflectance_g, reflectance_b) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (run_id, entry, cell, *pose, *rgb, dark, full_well, exposure_ms, gain, flags, time, *rho))
-            return cursor.lastrowid
+        return (run_id, entry, cell, *pose, *rgb, dark, full_well, exposure_ms, gain, flags, time, *rho)
+
+    @staticmethod
+    def _check_accepting(conn, run_id):
+        state = conn.execute("SELECT state FROM runs WHERE id = ?", (run_id,)).fetchone()[0]
+        if state not in READING_STATES:
+            raise StateError(f"run {run_id} is {state}; readings are accepted while it is "
+                             f"{' or '.join(READING_STATES)}")
 
     def measured_entries(self, run_id) -> set[int]:
         """Entry numbers of run ``run_id`` that have a reading (what a resumed run skips)."""
