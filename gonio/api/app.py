@@ -25,6 +25,7 @@ from ..acquisition.plan import PlanError
 from ..devices.geometry import RigConfigError
 from ..reconstruction.merl import MerlFormatError
 from .auth import BearerTokenMiddleware, resolve_token
+from .dashboard import install as install_dashboard
 from .events import StreamHub
 from .routes import router
 from .service import Service, ServiceError
@@ -119,6 +120,7 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
     app.state.token_generated = generated
     app.add_middleware(BearerTokenMiddleware, token=token)
     app.include_router(router)
+    install_dashboard(app)
 
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, error: ServiceError):

@@ -49,8 +49,13 @@ ServiceDep = Annotated[Service, Depends(service_of)]
 # --------------------------------------------------------------------------- service
 
 
-@router.get("/", tags=["service"], summary="what this service is and where its documentation is")
+@router.get("/", tags=["service"], summary="what this service is and where its documentation is "
+                                          "(a browser asking for HTML gets the dashboard)")
 def index(request: Request):
+    from .dashboard import page, prefers_html  # imports this module
+
+    if prefers_html(request):
+        return page()
     return {"service": "gonio", "version": __version__, "docs": "/docs", "openapi": "/openapi.json",
             "auth": "POST, PUT, PATCH and DELETE need 'Authorization: Bearer TOKEN'; GETs are open",
             "store": str(request.app.state.service.db_path)}
