@@ -480,12 +480,15 @@ def test_sim_quality_reports_the_target_and_resumes(tmp_path):
     for name in ("dark-red-paint", "chrome-steel"):
         (tmp_path / f"{name}.binary").write_bytes(b"")  # table_path only checks the file is there
     options = dict(merl_dir=tmp_path, materials=["chrome-steel", "dark-red-paint"], out=tmp_path / "results",
-                   command="gonio bench sim-quality (test)", runner=runner)
+                   command="gonio bench sim-quality (test)", runner=runner,
+                   reach=lambda table, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 44.0,
+                                              "reachable_share": 0.79})
     data = sim_quality.run(**options)
     assert calls == ["chrome-steel.binary", "dark-red-paint.binary"]
     assert data["target"]["passed"] is True and data["target"]["value"] == 41.5
     md = (tmp_path / "results" / "sim_quality.md").read_text()
-    assert "| dark-red-paint | 100 / 120 | 41.50 |" in md and "PASS (41.50 dB)" in md
+    assert "| dark-red-paint | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 44.00 |" in md
+    assert "PASS (41.50 dB)" in md
     calls.clear()
     sim_quality.run(**options, resume=True)
     assert calls == []  # both recorded already

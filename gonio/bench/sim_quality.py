@@ -49,8 +49,31 @@ def demo_run(table, rate, seed=0, workdir=None) -> dict:
     return {key: record.get(key) for key in keep}
 
 
+def reachable_only(table, rate, seed=0) -> dict:
+    """Metric 1 of a noise-free ``fast`` trial on all sampled cells and on the rig-reachable ones only.
+
+    Separates what the rig's reach costs from what the noise and the
+    acquisition cost: the same draw as ``gonio trial``, reconstructed once
+    from every sampled cell and once without the cells the reference rig
+    cannot reach.
+    """
+    from ..devices.geometry import RigModel
+    from ..reconstruction.merl import read_merl
+    from ..reconstruction.metrics import render_psnr
+    from ..reconstruction.reconstruct import reconstruct
+    from ..reconstruction.trial import sample_reference
+
+    reference = read_merl(table)
+    valid, cells, values = sample_reference(reference, rate, seed=seed)
+    keep = RigModel.default().reachable_mask().ravel()[cells]
+    return {"all_cells_psnr": render_psnr(reference, reconstruct(cells, values, valid=valid)),
+            "reachable_only_psnr": render_psnr(reference, reconstruct(cells[keep], values[keep], valid=valid)),
+            "reachable_share": float(keep.mean())}
+
+
 def run(*, merl_dir, rate=DEFAULT_RATE, materials=common.SEED_MATERIALS, out=common.DEFAULT_OUT,
-        command="gonio bench sim-quality", resume=False, tools_dir=None, runner=demo_run) -> dict:
+        command="gonio bench sim-quality", resume=False, tools_dir=None, runner=demo_run,
+        reach=reachable_only) -> dict:
     """Run the demo on every material and write the report; returns the data."""
     materials = list(materials)
     paths = {name: common.table_path(name, merl_dir, tools_dir=tools_dir) for name in materials}
@@ -68,7 +91,7 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=common.SEED_MATERIALS, out=com
         for name in materials:
             if name in done:
                 continue
-            record = dict(runner(paths[name], rate), material=name, rate=rate)
+            record = dict(runner(paths[name], rate), **reach(paths[name], rate), material=name, rate=rate)
             data["results"].append(common.restore_trial(record))
             common.log(f"{name}: metric 1 {fmt(record['render_psnr'])} dB from {record['readings']:,} readings "
                        f"in {record['seconds']:.0f} s")
@@ -89,7 +112,8 @@ def check_target(data) -> dict:
 
 def render_markdown(data) -> str:
     rows = [(r["material"], f"{r['readings']:,} / {r['planned']:,}", fmt(r["render_psnr"]), fmt(r["paper_psnr"]),
-             fmt(r["log_rmse"], ".4f"), fmt(r["readings_per_s"], ".0f"), fmt(r["seconds"], ".0f"))
+             fmt(r["log_rmse"], ".4f"), fmt(r.get("all_cells_psnr")), fmt(r.get("reachable_only_psnr")),
+             fmt(r["readings_per_s"], ".0f"), fmt(r["seconds"], ".0f"))
             for r in data["results"]]
     target = check_target(data)
     verdict = "not measured" if target["passed"] is None else (
@@ -103,10 +127,12 @@ def render_markdown(data) -> str:
         "a simulator replaying the table with its default noise (`gonio sim --speed 0`), a plan on the "
         "reference rig (cells it cannot reach are dropped and filled in by the reconstruction), acquisition "
         "over the serial protocol into SQLite, online `fast` reconstruction; scored against the clean table "
-        "as in EVALUATION.md. Readings: stored of planned.",
+        "as in EVALUATION.md. Readings: stored of planned. The two columns after Metric 3 separate what the "
+        "rig's reach costs: Metric 1 of a noise-free `fast` trial on the same rate's draw (as `gonio trial`), "
+        "from every sampled cell and from the cells the rig can reach only.",
         "",
         markdown_table(["material", "readings", "Metric 1 (dB)", "Metric 2 (dB)", "Metric 3",
-                        "readings / s", "seconds"], rows),
+                        "noise-free, all cells", "noise-free, reachable only", "readings / s", "seconds"], rows),
         "",
         f"Target: {target['target']}: {verdict}.",
     ])
