@@ -99,8 +99,9 @@ function clearError() {
   document.getElementById("alert-dismiss").hidden = true;
 }
 
+/** The last thing done, with its time (it says what happened then, not the run's state now). */
 function notice(text) {
-  document.getElementById("notice").textContent = text;
+  document.getElementById("notice").textContent = text ? `${new Date().toLocaleTimeString()}: ${text}` : "";
 }
 
 function updateTokenState() {
