@@ -100,7 +100,7 @@ def _dct(x):
 
 
 def _idct(c):
-    return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers())
+    return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers(), overwrite_x=True)
 
 
 class _RowPool:
@@ -190,10 +190,11 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     equals ``dct(x)`` where ``x`` is ``idct(c)`` with the measured cells
     replaced by their readings (moved past them, for exact readings, by an
     over-relaxed step along the same direction: see
-    :attr:`FastSettings.relaxation`).  The loop therefore keeps the momentum point
-    in the table domain: each iteration is one scatter, one forward and one
-    inverse transform, and a few in-place passes, with no gather, no
-    residual array and no fresh allocations beyond the transforms' outputs.
+    :attr:`FastSettings.relaxation`).  The loop therefore keeps the
+    momentum point in the table domain: each iteration is one scatter, one
+    forward and one inverse transform (both in place) and a few in-place
+    passes on all cores, with no gather, no residual array and no
+    allocation at all (fresh 17 MB arrays each iteration cost page faults).
     """
     channels = logs.shape[0]
     flat_measured = np.flatnonzero(measured)
@@ -205,7 +206,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
     relaxation = np.float32(settings.relaxation if noise == 0 else 1.0)
-    estimate = _idct(coef)        # idct(c), exact up to rounding
+    estimate = _idct(coef)        # idct(c), exact up to rounding (coef is not needed again)
     momentum_point = estimate.copy()
     upper, lower = np.empty_like(weights), np.empty_like(weights)
     shrunk = np.empty_like(estimate)
@@ -218,11 +219,13 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         np.clip(step[:, rows], lower[rows], upper[rows], out=shrunk[:, rows])
         np.subtract(step[:, rows], shrunk[:, rows], out=step[:, rows])
 
-    def extrapolate(rows, new_estimate, estimate, f):
-        # FISTA momentum, in the table domain (idct is linear): new + f * (new - old).
-        np.subtract(new_estimate[:, rows], estimate[:, rows], out=momentum_point[:, rows])
-        momentum_point[:, rows] *= f
-        momentum_point[:, rows] += new_estimate[:, rows]
+    def extrapolate(rows, new_estimate, old_estimate, f):
+        # FISTA momentum, in the table domain (idct is linear): new + f * (new - old),
+        # written over the old estimate, which is not needed any more.
+        old = old_estimate[:, rows]
+        old -= new_estimate[:, rows]
+        old *= -f
+        old += new_estimate[:, rows]
 
     with _RowPool() as rows:
         for n, penalty in enumerate(penalties, start=1):
@@ -233,13 +236,16 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
             else:
                 here = at_cells[:, flat_measured]
                 at_cells[:, flat_measured] = here + step_length * (observed - here)
-            step = _dct(momentum_point)  # may reuse momentum_point's memory
+            # Both transforms work in place (scipy does for contiguous float32
+            # with overwrite_x), so the loop allocates nothing: two tables
+            # take turns as the estimate and the momentum point.
+            step = _dct(momentum_point)
             rows.map(shrink, step, penalty)
-            new_estimate = _idct(step)  # a fresh array: estimate and step stay intact
+            new_estimate = _idct(step)
             t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
             momentum = np.float32((t - 1) / t_next)
             rows.map(extrapolate, new_estimate, estimate, momentum)
-            estimate, t = new_estimate, t_next
+            momentum_point, estimate, t = estimate, new_estimate, t_next
             if progress is not None:
                 progress(n)
     return estimate
