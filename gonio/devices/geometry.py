@@ -146,6 +146,13 @@ def _trapezoid_time(distance, speed, accel):
     return np.where(d <= ramp, 2.0 * np.sqrt(d / accel), d / speed + speed / accel)
 
 
+def _scalar_trapezoid_time(distance, speed, accel):
+    """:func:`_trapezoid_time` of one distance >= 0, in plain floats (the planner calls it per cell)."""
+    if distance <= speed * speed / accel:
+        return 2.0 * math.sqrt(distance / accel)
+    return distance / speed + speed / accel
+
+
 # ---------------------------------------------------------------------------
 # Kinematics: poses <-> directions (no rig limits involved)
 
@@ -623,28 +630,36 @@ class RigModel:
         poses agree with what the loop compared.
         """
         choice = np.zeros(len(any_ok), dtype=np.intp)
-        la, sa = c["la"], c["sa"]
+        la, sa, le, se = c["la"], c["sa"], c["le"].tolist(), c["se"].tolist()
+        light_at_normal, sensor_at_normal = c["light_at_normal"].tolist(), c["sensor_at_normal"].tolist()
         lo, hi = self.lower, self.upper
-        for row in np.flatnonzero(any_ok):
+        speed_la, speed_le, speed_sa, speed_se = map(float, self.speeds)
+        accel_la, accel_le, accel_sa, accel_se = map(float, self.accels)
+        # This loop is sequential (each choice starts where the last ended)
+        # and runs once per planned cell: scalars are plain floats and each
+        # row's candidates one small array, to keep numpy's per-call cost low.
+        for row in np.flatnonzero(any_ok).tolist():
             candidates = np.flatnonzero(ok[row])
             if last is None:
-                best = candidates[0]
+                best = int(candidates[0])
             else:
-                if c["light_at_normal"][row]:
+                if light_at_normal[row]:
                     la[row, candidates] = min(max(last[0], lo[0]), hi[0])
-                if c["sensor_at_normal"][row]:
+                if sensor_at_normal[row]:
                     sa[row, candidates] = min(max(last[2], lo[2]), hi[2])
-                t = np.maximum(_trapezoid_time(la[row, candidates] - last[0], self.speeds[0], self.accels[0]),
-                               _trapezoid_time(sa[row, candidates] - last[2], self.speeds[2], self.accels[2]))
+                d_la = np.abs(la[row, candidates] - last[0])
+                d_sa = np.abs(sa[row, candidates] - last[2])
                 # The elevation axes take the same time for every candidate, but
                 # where they are the slowest they make candidates tie: include
                 # them so ties are broken as without chain (_quickest).
-                t_elev = max(float(_trapezoid_time(c["le"][row] - last[1], self.speeds[1], self.accels[1])),
-                             float(_trapezoid_time(c["se"][row] - last[3], self.speeds[3], self.accels[3])))
-                travel = np.abs(la[row, candidates] - last[0]) + np.abs(sa[row, candidates] - last[2])
-                best = candidates[int(_quickest(np.maximum(t, t_elev), travel))]
+                t_elev = max(_scalar_trapezoid_time(abs(le[row] - last[1]), speed_le, accel_le),
+                             _scalar_trapezoid_time(abs(se[row] - last[3]), speed_se, accel_se))
+                t = np.maximum(_trapezoid_time(d_la, speed_la, accel_la), _trapezoid_time(d_sa, speed_sa, accel_sa))
+                np.maximum(t, t_elev, out=t)
+                tied = t <= t.min() + _TIE_TIME
+                best = int(candidates[np.argmin(np.where(tied, d_la + d_sa, np.inf))])
             choice[row] = best
-            last = (la[row, best], c["le"][row], sa[row, best], c["se"][row])
+            last = (float(la[row, best]), le[row], float(sa[row, best]), se[row])
         return choice
 
     def pose_for_cell(self, flat_index, previous: Pose | None = None) -> Pose | None:
