@@ -40,6 +40,7 @@ SIMULATORS = {
     "main": (),
     "exact": ("--no-noise",),
     "stalling": ("--stall-axis", "LA", "--stall-after", "5"),
+    "flaky": ("--corrupt-rate", "0.0005"),  # per byte: a few per cent of the replies garbled
 }
 TIMEOUT = 60.0
 
@@ -418,3 +419,16 @@ def test_progress_of_a_finished_run_follows_the_store(store, base_plan, rig):
     engine.abort(run_id)
     progress = engine.progress(run_id)
     assert progress["state"] == "aborted" and progress["done"] == 0
+
+
+def test_link_retries_are_recorded_and_lose_nothing(store, sims, base_plan, rig):
+    plan = cut(base_plan, 200)
+    run_id = new_run(store, plan, sims["flaky"])
+    engine = RunEngine(store, rig=rig)
+    engine.start(run_id)
+    assert engine.wait(run_id, TIMEOUT) == "completed"
+    check_readings(store, run_id, plan)
+    link = [e["data"] for e in store.events(run_id) if e["kind"] == "link"]
+    assert link, "garbled replies were retried but no link event says so"
+    entries = {r["entry"] for r in store.readings(run_id, limit=1000)}
+    assert all(e["entry"] in entries and e["retries"] + e["damaged"] > 0 for e in link)

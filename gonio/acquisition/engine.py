@@ -103,6 +103,8 @@ DEFAULT_SATURATION_RETRIES = 8
 RATE_WINDOW = 200
 #: Readings measured but not yet committed, at most (the writer thread's queue).
 WRITE_QUEUE = 2048
+#: Driver counters (``SerialRig.stats``) whose growth during an entry is recorded as a ``"link"`` event.
+LINK_COUNTERS = ("retries", "damaged", "reconnects")
 #: Most readings the writer commits in one transaction.
 WRITE_BATCH = 256
 
@@ -653,6 +655,23 @@ class RunEngine:
         self.store.add_calibration(run_id, ref.exposure_ms, ref.gain, list(ref.counts), ref.dark, time=ref.time)
         self._event(run_id, "calibration", record)
 
+    def _link_trouble(self, device, before, run_id, entry):
+        """Record an event ``"link"`` when the entry's exchanges needed retries; returns the new counters.
+
+        A driver that keeps ``stats`` (SerialRig does) retries a garbled or
+        lost reply by itself; the run goes on, but a lab wants to see a
+        flaky cable before it fails, so each entry that needed it is noted
+        with what happened.
+        """
+        stats = getattr(device, "stats", None)
+        if stats is None:
+            return None
+        now = {key: int(stats.get(key, 0)) for key in LINK_COUNTERS}
+        if before is not None and now != before:
+            self._event(run_id, "link", {"entry": entry,
+                                         **{key: now[key] - before[key] for key in LINK_COUNTERS}})
+        return now
+
     def _measure(self, live, device, exposure_ms, retries):
         reading = device.measure(exposure_ms)
         tries = 0
@@ -683,6 +702,7 @@ class RunEngine:
             session = {"recalibrate": False}
             measured = self.store.measured_entries(run_id)
             aborted = False
+            link = self._link_trouble(device, None, run_id, None)
             for entry in entries:
                 index = _entry_index(entry)
                 if index in measured:
@@ -701,6 +721,7 @@ class RunEngine:
                     aborted = True
                     break
                 reading = self._measure(live, device, exposure_ms, retries)
+                link = self._link_trouble(device, link, run_id, index)
                 rho = None
                 if not reading.saturated:
                     rho = reflectance(reading, calibration, cos_theta_i(pose), rescale=True)

@@ -15,7 +15,7 @@ const COVERAGE_S = 3;
 /** Events shown on a run's page (the newest). */
 const EVENTS_SHOWN = 300;
 /** Stored event kinds the stream carries (EventSource has no wildcard listener). */
-const STORED_KINDS = ["state", "estimate", "reconstruction", "fault", "calibration", "connected", "message"];
+const STORED_KINDS = ["state", "estimate", "reconstruction", "fault", "calibration", "connected", "link", "message"];
 
 const STATE_MARK = {
   created: "○", running: "▶", paused: "❚❚", completed: "✓", aborted: "■", failed: "✗", interrupted: "!",
@@ -553,6 +553,9 @@ function describeEvent(event) {
       return `white reference at ${d.exposure_ms ?? "?"} ms exposure`;
     case "connected":
       return `connected to ${d.device ?? "the device"}`;
+    case "link":
+      return `entry ${d.entry}: ${d.retries ?? 0} retried exchange(s), ${d.damaged ?? 0} damaged repl(ies)`
+        + (d.reconnects ? `, ${d.reconnects} reconnect(s)` : "");
     default:
       return JSON.stringify(d).slice(0, 200);
   }
