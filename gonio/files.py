@@ -1,4 +1,5 @@
-"""Atomic file writes, shared by every part of gonio that saves something a user keeps.
+"""Atomic file writes, shared by every part of gonio that saves something a user keeps, and
+the one way to read a text file a user hands in.
 
 A table, a plan, an export or a benchmark report is written to a temporary
 file in the same folder, flushed to disk and renamed over the target in one
@@ -53,3 +54,18 @@ def _fsync_folder(folder):
         pass
     finally:
         os.close(fd)
+
+
+def read_text(path, error):
+    """The UTF-8 text of a file a user gave; else ``error(message)``, raised, says why not.
+
+    ``error`` builds the caller's own exception (a plan's, a rig's), so an
+    unreadable file and one that is not text fail the same clear way
+    wherever gonio reads one.
+    """
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"cannot be read ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise error(f"is not UTF-8 text ({exc.reason} at byte {exc.start})") from None

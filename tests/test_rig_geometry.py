@@ -214,6 +214,11 @@ def test_unreadable_or_broken_rig_file(tmp_path):
     with pytest.raises(RigConfigError, match="cannot be read") as info:
         RigModel.load(missing)
     assert str(missing) in str(info.value)
+    not_text = tmp_path / "latin1.toml"
+    not_text.write_bytes('name = "r\xe9f"\n'.encode("latin-1"))
+    with pytest.raises(RigConfigError, match="is not UTF-8 text") as info:
+        RigModel.load(not_text)
+    assert str(not_text) in str(info.value)
 
 
 def test_the_example_in_the_default_file_round_trips_through_to_toml(tmp_path, rig):

@@ -93,7 +93,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import write_atomic
+from ..files import read_text, write_atomic
 from ..devices.geometry import RigConfigError, RigModel
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS
@@ -596,12 +596,7 @@ class Plan:
     def load(cls, path):
         """Read and validate a plan file; :class:`PlanError` naming the file and the field if it is not one."""
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as error:
-            raise PlanError(path, None, f"cannot be read ({error.strerror or error})") from error
-        except UnicodeDecodeError as error:
-            raise PlanError(path, None, f"is not UTF-8 text ({error.reason} at byte {error.start})") from None
+        text = read_text(path, lambda message: PlanError(path, None, message))
         return cls.from_json(text, source=str(path))
 
     @classmethod

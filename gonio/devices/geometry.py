@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import read_text
 from ..reconstruction.geometry import geometric_valid_mask, half_diff_from_io, io_from_half_diff
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS, N_PHI_D, N_THETA_D, N_THETA_H, cell_angles
 from .base import AXES, Pose
@@ -367,10 +368,7 @@ class RigModel:
     def load(cls, path):
         """The rig described by the TOML file at ``path`` (validated, see :meth:`from_dict`)."""
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as error:
-            raise RigConfigError(path, None, f"cannot be read ({error.strerror or error})") from error
+        text = read_text(path, lambda message: RigConfigError(path, None, message))
         return cls._from_text(text, str(path))
 
     @classmethod
