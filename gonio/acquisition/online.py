@@ -73,9 +73,8 @@ import os
 
 from ..reconstruction.fast import FastSettings, reconstruct_fast_log
 from ..reconstruction.geometry import geometric_valid_mask, incoming_cosine
-from ..reconstruction.grid import GRID_SHAPE, N_CELLS
-from ..reconstruction.reconstruct import MISSING, reconstruct
-from ..reconstruction.transforms import from_log, log_offsets, to_log
+from ..reconstruction.reconstruct import log_table, reconstruct, table_from_log
+from ..reconstruction.transforms import from_log, to_log
 
 log = logging.getLogger(__name__)
 
@@ -338,12 +337,7 @@ class OnlineReconstruction:
 
     def _solve(self, cells, values):
         """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
-        eps = log_offsets(values)
-        logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
-        logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
-        measured = np.zeros(N_CELLS, dtype=bool)
-        measured[cells] = True
-        measured = measured.reshape(GRID_SHAPE)
+        measured, logs, eps = log_table(cells, values)
         estimate = reconstruct_fast_log(measured, logs, settings=PREVIEW_SETTINGS)
         return estimate, eps
 
@@ -365,13 +359,6 @@ class OnlineReconstruction:
             mse = float(np.mean((t - t_hat) ** 2))
             psnr = float("inf") if mse == 0 else float(10 * np.log10(1.0 / mse))
         return log_rmse, psnr
-
-    def _table_of(self, estimate, eps, cells, values):
-        table = from_log(np.asarray(estimate, dtype=np.float64), eps[:, None, None, None])
-        table = table.transpose(1, 2, 3, 0).copy()
-        table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
-        table[~self._valid] = MISSING
-        return table
 
     def _reference_table(self):
         if self._reference is not None:
@@ -409,7 +396,7 @@ class OnlineReconstruction:
         with (background() if one_core else contextlib.nullcontext()):
             estimate, eps = self._solve(train_cells, train_values)
         log_rmse, psnr = self._error_estimate(estimate, eps, cells[out], values[out])
-        table = self._table_of(estimate, eps, cells, values)
+        table = table_from_log(estimate, eps, self._valid, cells, values)
         table.setflags(write=False)
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
                   "log_rmse": log_rmse, "psnr": psnr,

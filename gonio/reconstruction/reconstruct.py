@@ -78,12 +78,7 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         :class:`~gonio.reconstruction.fast.FastSettings`) or its fields.
     """
     cells, values, valid = _check(cells, values, valid, method, noise)
-    eps = log_offsets(values, robust=(method == "fast"))
-    logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
-    logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
-    measured = np.zeros(N_CELLS, dtype=bool)
-    measured[cells] = True
-    measured = measured.reshape(GRID_SHAPE)
+    measured, logs, eps = log_table(cells, values, robust=(method == "fast"))
     # A reading with relative error s moves log(rho + eps) by at most about s.
     log_noise = float(noise)
     if method == "fast":
@@ -97,13 +92,36 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         report = None if progress is None else (lambda n: progress(n / total))
         estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
                                          progress=report, **options)
+    return table_from_log(estimate, eps, valid, cells, values if noise == 0 else None)
+
+
+def log_table(cells, values, robust=True):
+    """``(measured mask, log table (3, *GRID_SHAPE), eps)``: what a solver starts from.
+
+    ``values`` go into the log domain with their channel's ``eps``
+    (:func:`~.transforms.log_offsets`, robust for ``fast``); cells not
+    measured hold 0 and are never read.
+    """
+    eps = log_offsets(values, robust=robust)
+    logs = np.zeros((3,) + GRID_SHAPE, dtype=np.float64)
+    logs.reshape(3, -1)[:, cells] = to_log(values, eps).T
+    measured = np.zeros(N_CELLS, dtype=bool)
+    measured[cells] = True
+    return measured.reshape(GRID_SHAPE), logs, eps
+
+
+def table_from_log(estimate, eps, valid, cells=None, values=None):
+    """The MERL-shaped table ``(90, 90, 180, 3)`` of a log estimate ``(3, *GRID_SHAPE)``.
+
+    With ``cells`` and ``values`` the measured cells keep their readings;
+    cells outside ``valid`` get MERL's missing value.
+    """
     # exp in the solver's float32 (its values carry float32 error anyway),
     # straight into the float64 table's channel planes.
     table = np.empty(TABLE_SHAPE)
     for c in range(3):
         table[..., c] = from_log(estimate[c], estimate.dtype.type(eps[c]))
-    if noise == 0:
+    if values is not None:
         table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
     table[~valid] = MISSING
-    assert table.shape == TABLE_SHAPE
     return table
