@@ -118,7 +118,7 @@ class Axis:
 
     def travel_time(self, distance):
         """Seconds to travel ``distance`` radians from rest to rest (see :func:`_trapezoid_time`)."""
-        return float(_trapezoid_time(abs(float(distance)), self.speed, self.accel))
+        return _scalar_trapezoid_time(abs(float(distance)), self.speed, self.accel)
 
 
 def _quickest(times, travel):

@@ -17,11 +17,10 @@ are common (a near-mirror, with a fifth of its cells at zero) the
 percentile is tiny and the plain rule stands; for a paint it raises
 ``eps`` to about a third of the median, which loses nothing measurable.
 The constants were picked on 8 of the 100 MERL materials (none of the
-seed's six) and on
-10 RGL ones that the generalisation bench also scores (its five worst and
-every tenth): at 5 % the robust rule gains 3 dB of render PSNR on those RGL
-ones (their worst from 36.1 to 40.4 dB) and 0.5 dB on the MERL ones, and
-loses 0.2 dB on the MERL ones at 1 %.
+seed's six) and on 10 RGL ones that the generalisation bench also scores
+(its five worst and every tenth): at 5 % the robust rule gains 3 dB of
+render PSNR on those RGL ones (their worst from 36.1 to 40.4 dB) and 0.5 dB
+on the MERL ones, and loses 0.2 dB on the MERL ones at 1 %.
 """
 
 from __future__ import annotations
