@@ -105,6 +105,8 @@ RATE_WINDOW = 200
 WRITE_QUEUE = 2048
 #: Driver counters (``SerialRig.stats``) whose growth during an entry is recorded as a ``"link"`` event.
 LINK_COUNTERS = ("retries", "damaged", "reconnects")
+#: Seconds an action waits for a run's thread to take up again or to end.
+END_WAIT_S = 30.0
 #: Most readings the writer commits in one transaction.
 WRITE_BATCH = 256
 
@@ -438,56 +440,63 @@ class RunEngine:
                       "reason": reason})
 
     def start(self, run_id):
-        """Start the run (or resume a paused or interrupted one) in a background thread; returns at once.
+        """Start the run (or resume a paused or interrupted one) in a background thread.
 
-        Raises :class:`InvalidTransition` from a state without ``start``,
-        :class:`DeviceBusy` when another run holds the device.
+        Returns once the run's thread is started (a paused run: once it is
+        running again).  Raises :class:`InvalidTransition` from a state
+        without ``start``, :class:`DeviceBusy` when another run holds the
+        device.
         """
+        self._ending(run_id, END_WAIT_S)
         with self._lock:
             live = self._runs.get(run_id)
-            if live is not None and not live.finished.is_set():
-                if live.state == PAUSED:
-                    self._wake(live)
-                    return
+            if live is None or live.finished.is_set():
+                self._start_thread(run_id)
+                return
+            if live.state != PAUSED:
                 raise InvalidTransition(run_id, live.state, "start")
-            run = self._get_run(run_id)
-            state = run["state"]
-            if "start" not in ALLOWED.get(state, ()):
-                detail = None
-                if state == RUNNING:
-                    detail = ("no thread of this engine runs it: another process does, or one died and "
-                              "store.mark_interrupted() was not called at start-up")
-                raise InvalidTransition(run_id, state, "start", detail=detail)
-            device = run["device"]
-            key = _device_key(device)
+        self._wake(live)  # outside the lock: the run's thread takes up again by itself
+
+    def _start_thread(self, run_id):
+        """Start a thread for a run no thread of this engine holds (called with ``_lock`` held)."""
+        run = self._get_run(run_id)
+        state = run["state"]
+        if "start" not in ALLOWED.get(state, ()):
+            detail = None
+            if state == RUNNING:
+                detail = ("no thread of this engine runs it: another process does, or one died and "
+                          "store.mark_interrupted() was not called at start-up")
+            raise InvalidTransition(run_id, state, "start", detail=detail)
+        device = run["device"]
+        key = _device_key(device)
+        with _DEVICES_LOCK:
+            busy = _DEVICES_IN_USE.get(key)
+            if busy is None:
+                busy = self._busy_in_store(run_id, key)
+            if busy is not None and busy != run_id:
+                raise DeviceBusy(device, run_id, busy)
+            _DEVICES_IN_USE[key] = run_id
+        live = None
+        try:
+            plan = self.store.get_plan(run["plan_id"])
+            entries = plan_entries(plan)
+            done = len(self.store.measured_entries(run_id))
+            live = _Run(run_id, device, len(entries), done)
+            live.state = state
+            self._runs[run_id] = live
+            options = dict(run.get("options") or {})
+            options.setdefault("exposure_ms", plan.get("exposure_ms") or self.exposure_ms)
+            self._set_state(run_id, RUNNING, state, live=live)
+            live.thread = threading.Thread(target=self._work, args=(live, entries, options),
+                                           name=f"gonio-run-{run_id}", daemon=True)
+            live.thread.start()
+        except BaseException:
             with _DEVICES_LOCK:
-                busy = _DEVICES_IN_USE.get(key)
-                if busy is None:
-                    busy = self._busy_in_store(run_id, key)
-                if busy is not None and busy != run_id:
-                    raise DeviceBusy(device, run_id, busy)
-                _DEVICES_IN_USE[key] = run_id
-            live = None
-            try:
-                plan = self.store.get_plan(run["plan_id"])
-                entries = plan_entries(plan)
-                done = len(self.store.measured_entries(run_id))
-                live = _Run(run_id, device, len(entries), done)
-                live.state = state
-                self._runs[run_id] = live
-                options = dict(run.get("options") or {})
-                options.setdefault("exposure_ms", plan.get("exposure_ms") or self.exposure_ms)
-                self._set_state(run_id, RUNNING, state, live=live)
-                live.thread = threading.Thread(target=self._work, args=(live, entries, options),
-                                               name=f"gonio-run-{run_id}", daemon=True)
-                live.thread.start()
-            except BaseException:
-                with _DEVICES_LOCK:
-                    if _DEVICES_IN_USE.get(key) == run_id:
-                        del _DEVICES_IN_USE[key]
-                if live is not None:
-                    live.finished.set()
-                raise
+                if _DEVICES_IN_USE.get(key) == run_id:
+                    del _DEVICES_IN_USE[key]
+            if live is not None:
+                live.finished.set()
+            raise
 
     def _busy_in_store(self, run_id, key):
         """A run on the same device the store says is running (another engine or process)."""
@@ -500,10 +509,13 @@ class RunEngine:
                 return other["id"]
         return None
 
-    def _wake(self, live):
+    @staticmethod
+    def _wake(live, timeout=END_WAIT_S):
+        """Take back a pause request and wait until the run is no longer paused (its state stored)."""
         with live.condition:
             live.pause_requested = False
             live.condition.notify_all()
+            live.condition.wait_for(lambda: live.state != PAUSED or live.finished.is_set(), timeout)
 
     def _ending(self, run_id, timeout):
         """The run's live record, once its thread is done with an end state it has already stored.
@@ -537,22 +549,19 @@ class RunEngine:
             if wait:
                 live.condition.wait_for(lambda: live.state != RUNNING or live.finished.is_set(), timeout)
 
-    def resume(self, run_id, wait=True, timeout=30.0):
+    def resume(self, run_id, timeout=END_WAIT_S):
         """Resume a paused run (or start a failed or interrupted one again).
 
-        With ``wait`` a paused run is running again (its state stored) when
-        this returns, so a caller that reads the state next sees ``running``.
+        A paused run is running again (its state stored) when this returns,
+        so a caller that reads the state next sees ``running``.
         """
         live = self._ending(run_id, timeout)
         if live is not None and not live.finished.is_set():
             with live.condition:
-                if live.state == PAUSED or live.pause_requested:
-                    live.pause_requested = False
-                    live.condition.notify_all()
-                    if wait:
-                        live.condition.wait_for(lambda: live.state != PAUSED or live.finished.is_set(), timeout)
-                    return
-                raise InvalidTransition(run_id, live.state, "resume")
+                if not (live.state == PAUSED or live.pause_requested):
+                    raise InvalidTransition(run_id, live.state, "resume")
+            self._wake(live, timeout)
+            return
         state = self._get_run(run_id)["state"]
         if "resume" not in ALLOWED.get(state, ()):
             raise InvalidTransition(run_id, state, "resume")

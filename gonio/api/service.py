@@ -56,7 +56,6 @@ MIN_EVERY = 1000
 #: How long a pause request waits for the run to stop (the current entry is stored first).
 PAUSE_WAIT_S = 15.0
 ABORT_WAIT_S = 30.0
-RESUME_WAIT_S = 5.0
 DEVICE_PREFIX = "device:"
 
 
@@ -543,27 +542,15 @@ class Service:
             self._generation[run_id] = self._generation.get(run_id, 0) + 1
             return online
 
-    def _settle(self, run_id):
-        """Wait for a run's thread that has recorded its end state but not yet let go of the device.
-
-        Without it, an action in that moment would be refused (or lost) by
-        the engine although the state already allows it.
-        """
-        if self.engine.is_active(run_id) and self.engine.state(run_id) not in ("running", "paused"):
-            self.engine.wait(run_id, timeout=ABORT_WAIT_S)
-
     def _act(self, run_id, action, *args):
         run = self.store.get_run(run_id)  # NotFound -> 404
         self._run_devices[run_id] = run["device"]
-        self._settle(run_id)
+        # The engine waits for a run's thread that is ending, and answers a
+        # resume once the run is running again.
         getattr(self.engine, action)(run_id, *args)
         if action in ("start", "resume"):
             self._engine_runs.add(run_id)
             self._ensure_online(run)
-            # a paused run's thread takes up again by itself: answer once it has, not with "paused"
-            deadline = time.monotonic() + RESUME_WAIT_S
-            while self.engine.state(run_id) == "paused" and time.monotonic() < deadline:
-                time.sleep(0.005)
         self._forget_row(run_id)
         return self.run_view(run_id)
 
@@ -578,7 +565,6 @@ class Service:
 
     def abort_run(self, run_id, reason=None):
         self.store.get_run(run_id)
-        self._settle(run_id)
         self.engine.abort(run_id, reason=reason or "aborted through the API", timeout=ABORT_WAIT_S)
         self._forget_row(run_id)
         return self.run_view(run_id)
