@@ -95,6 +95,15 @@ def test_io_half_diff_round_trip_on_random_directions():
     np.testing.assert_allclose(np.arctan2(h[:, 1], h[:, 0]), ph, atol=1e-12)
 
 
+def test_half_diff_of_one_pair_equals_the_array_form():
+    rng = np.random.default_rng(5)
+    wi = rng.normal(size=(2000, 3)) * [1, 1, 0.2] + [0, 0, 0.5]
+    wo = rng.normal(size=(2000, 3)) * 3.0  # not normalised: both forms normalise
+    expected = np.stack(g.half_diff_from_io(wi, wo), axis=-1)
+    got = np.array([g.half_diff_of_pair(a, b) for a, b in zip(wi, wo)])
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
 def test_half_diff_io_round_trip_on_random_angles():
     rng = np.random.default_rng(1)
     n = 20_000

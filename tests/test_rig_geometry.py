@@ -20,7 +20,12 @@ from gonio.devices.geometry import (
     pose_of_directions,
     poses_of_directions,
 )
-from gonio.reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
+from gonio.reconstruction.geometry import (
+    cell_of_directions,
+    geometric_valid_mask,
+    half_diff_of_pair,
+    io_from_half_diff,
+)
 from gonio.reconstruction.grid import GRID_SHAPE, cell_angles
 
 DEG = math.pi / 180
@@ -278,6 +283,29 @@ def test_check_pose_nan_is_range_and_vectorised_agrees(rig):
     assert rig.check_pose(Pose(float("nan"), 0.3, 0.0, 0.3)) == "RANGE"
     poses = np.radians([[0, 30, 150, 30], [0, 85, 100, 30], [0, 30, 0, 32]])
     assert rig.check_poses(poses).tolist() == [None, "RANGE", "BLOCKED"]
+
+
+def test_one_pose_paths_agree_with_the_vectorised_ones(rig, whole_grid):
+    """check_pose, cell_of_pose and move_time of a Pose take a plain-float path (the simulator's per-request
+    cost); it must give what the array form gives, at the degenerate points too."""
+    valid_flat, poses, reachable = whole_grid
+    rng = np.random.default_rng(11)
+    planned = poses[reachable][rng.choice(int(reachable.sum()), 3000, replace=False)]
+    wild = np.column_stack([rng.uniform(-3.4, 3.4, 3000), rng.uniform(-0.1, 1.5, 3000),
+                            rng.uniform(-3.0, 3.0, 3000), rng.uniform(-0.1, 1.5, 3000)])
+    special = np.radians([[0, 0, 0, 0], [30, 0, 120, 0], [10, 40, 10, 40], [0, 40, 180, 40],
+                          [0, 80, 150, 80], [0, 30, 3, 30], [-180, 45, 150, 10]])
+    every = np.vstack([planned, wild, special])
+    one = [Pose(*map(float, row)) for row in every]
+    assert [rig.check_pose(p) for p in one] == rig.check_poses(every).tolist()
+    assert [rig.cell_of_pose(p) for p in one] == rig.cells_of_poses(every).tolist()
+    assert [rig.move_time(a, b) for a, b in zip(one, one[1:])] == rig.move_times(every[:-1], every[1:]).tolist()
+    assert rig.move_time(one[0], one[0]) == 0.0
+    assert rig.check_pose(Pose(0.0, float("inf"), 0.0, 0.3)) == "RANGE"
+    with pytest.raises(ValueError, match="finite"):
+        rig.cell_of_pose(Pose(float("nan"), 0.3, 0.0, 0.3))
+    with pytest.raises(ValueError, match="opposite"):  # wo = -wi: no half vector
+        half_diff_of_pair((0.6, 0.0, 0.8), (-0.6, 0.0, -0.8))
 
 
 # -- the whole grid ----------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import read_text
-from ..reconstruction.geometry import geometric_valid_mask, half_diff_from_io, io_from_half_diff
+from ..reconstruction.geometry import geometric_valid_mask, half_diff_from_io, half_diff_of_pair, io_from_half_diff
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS, N_PHI_D, N_THETA_D, N_THETA_H, cell_angles
 from .base import AXES, Pose
 from .protocol import Reason
@@ -225,6 +225,20 @@ def pose_of_directions(wi, wo, fallback=None) -> Pose:
     """
     angles = poses_of_directions(np.reshape(wi, 3), np.reshape(wo, 3), fallback)
     return Pose(*(float(a) for a in angles))
+
+
+def _unit_of_arm(azimuth, elevation):
+    """The unit direction of one arm, in plain floats (:func:`directions_of_poses`' formula)."""
+    s = math.sin(elevation)
+    return s * math.cos(azimuth), s * math.sin(azimuth), math.cos(elevation)
+
+
+def _arm_angle_of_pose(pose):
+    """:func:`arm_angle` of one pose ``(la, le, sa, se)``, in plain floats (a per-move path)."""
+    x1, y1, z1 = _unit_of_arm(pose[0], pose[1])
+    x2, y2, z2 = _unit_of_arm(pose[2], pose[3])
+    cx, cy, cz = y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2
+    return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), x1 * x2 + y1 * y2 + z1 * z2)
 
 
 def arm_angle(poses):
@@ -451,7 +465,22 @@ class RigModel:
         so a simulator can answer ``RJ <code>`` with them.  Strict: no
         tolerance at the limits.
         """
-        return self.check_poses(pose)[()]
+        if not isinstance(pose, Pose):
+            return self.check_poses(pose)[()]
+        # One Pose (every MOVE the simulator answers): plain floats, the same rules.
+        p = pose.as_tuple()
+        for value, low, high in zip(p, self._limits_low, self._limits_high):
+            if not low <= value <= high:  # "not inside", so NaN is out of range
+                return Reason.RANGE.value
+        return Reason.BLOCKED.value if _arm_angle_of_pose(p) < self.min_arm_angle else None
+
+    @cached_property
+    def _limits_low(self):
+        return tuple(float(a.minimum) for a in self.axes)
+
+    @cached_property
+    def _limits_high(self):
+        return tuple(float(a.maximum) for a in self.axes)
 
     # -- which pose measures a cell -----------------------------------------
 
@@ -718,7 +747,23 @@ class RigModel:
         ``phi_h = 0`` (``theta_d, phi_d`` of ``wi`` itself); where ``u_d``
         rounds to 0 ``phi_d`` is undefined and ``k = 0``.
         """
-        return int(self.cells_of_poses(pose))
+        if not isinstance(pose, Pose):
+            return int(self.cells_of_poses(pose))
+        # One Pose (every MEAS the simulator answers): plain floats, the steps of cells_of_poses.
+        p = pose.as_tuple()
+        if not all(math.isfinite(a) for a in p):
+            raise ValueError("poses must be finite (an unreachable cell's NaN pose measures nothing)")
+        wi = _unit_of_arm(p[0], p[1])
+        theta_h, _, theta_d, phi_d = half_diff_of_pair(wi, _unit_of_arm(p[2], p[3]))
+        i = min(max(round(math.sqrt(max(theta_h, 0.0) / _HALF_PI) * N_THETA_H), 0), N_THETA_H - 1)
+        if i == 0:
+            theta_d = math.atan2(math.hypot(wi[0], wi[1]), wi[2])
+            phi_d = math.atan2(wi[1], wi[0])
+        j = min(max(round(theta_d / _HALF_PI * N_THETA_D), 0), N_THETA_D - 1)
+        if phi_d < 0:
+            phi_d += math.pi
+        k = 0 if j == 0 else round(phi_d / math.pi * N_PHI_D) % N_PHI_D
+        return (i * N_THETA_D + j) * N_PHI_D + k
 
     # -- what the rig can measure -------------------------------------------
 
@@ -837,7 +882,16 @@ class RigModel:
         takes 0: nothing moves, so nothing needs to settle and the host need
         not send a ``MOVE`` at all.  Any real move includes the settle time.
         """
-        return float(self.move_times(a, b))
+        if not (isinstance(a, Pose) and isinstance(b, Pose)):
+            return float(self.move_times(a, b))
+        # Two Poses (the driver's time-out and the simulator's clock, per move): plain floats.
+        d = [abs(y - x) for x, y in zip(a.as_tuple(), b.as_tuple())]
+        if not all(math.isfinite(x) for x in d):
+            return float(self.move_times(a, b))
+        if all(x <= SAME_POSE_TOLERANCE for x in d):
+            return 0.0
+        return max(_scalar_trapezoid_time(x, axis.speed, axis.accel)
+                   for x, axis in zip(d, self.axes)) + self.settle_time
 
     def move_timeout(self, a, b) -> float:
         """How long a host waits for a move to settle before ``STOP``: ``2 * move_time + 1`` s.

@@ -9,6 +9,8 @@ evaluation protocol renders through it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .grid import GRID_SHAPE, N_PHI_D, N_THETA_D, N_THETA_H, cell_angles
@@ -40,6 +42,38 @@ def half_diff_from_io(wi, wo):
     dz = x * st + z * ct
     theta_d = np.arccos(np.clip(dz, -1.0, 1.0))
     phi_d = np.arctan2(y, dx)
+    return theta_h, phi_h, theta_d, phi_d
+
+
+def half_diff_of_pair(wi, wo):
+    """:func:`half_diff_from_io` of one pair of directions (3-sequences), in plain floats.
+
+    The same formula step by step, for the per-reading paths (the simulator
+    answering a ``MEAS``, the driver checking a pose), where numpy's cost per
+    call on one element is fifty times the arithmetic.  Raises ValueError
+    when the half vector is undefined (``wo = -wi``), where the array form
+    gives NaN.
+    """
+    def unit(v):
+        x, y, z = (float(c) for c in v)
+        n = math.sqrt(x * x + y * y + z * z)
+        if n == 0.0:
+            raise ValueError("light and sensor directions opposite (or of length 0): the half vector is undefined")
+        return x / n, y / n, z / n
+
+    ix, iy, iz = unit(wi)
+    ox, oy, oz = unit(wo)
+    hx, hy, hz = unit((ix + ox, iy + oy, iz + oz))
+    theta_h = math.acos(min(max(hz, -1.0), 1.0))
+    phi_h = math.atan2(hy, hx)
+    cp, sp = math.cos(phi_h), math.sin(phi_h)
+    x = ix * cp + iy * sp
+    y = -ix * sp + iy * cp
+    ct, st = math.cos(theta_h), math.sin(theta_h)
+    dx = x * ct - iz * st
+    dz = x * st + iz * ct
+    theta_d = math.acos(min(max(dz, -1.0), 1.0))
+    phi_d = math.atan2(y, dx)
     return theta_h, phi_h, theta_d, phi_d
 
 
