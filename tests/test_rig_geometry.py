@@ -359,6 +359,32 @@ def test_unreachable_cells_fail_for_every_phi_h(rig, whole_grid):
     assert np.array_equal(brute_force_reachable(rig, valid_flat[sample]), reachable[sample])
 
 
+@pytest.mark.parametrize("light, sensor", [((-180.0, 180.0), (-150.0, 150.0)), ((0.0, 360.0), (-60.0, 60.0)),
+                                           ((-90.0, 90.0), (10.0, 120.0)), ((-30.0, 30.0), (-30.0, 30.0))])
+def test_first_reachable_phi_h_is_the_argmax_over_every_candidate(rig, light, sensor):
+    """Without a previous pose only phi_h = 0 is tried first and the other candidates where it fails (the
+    full-grid estimate's speed-up): the poses and the causes must be those of trying every candidate."""
+    d = rig.as_dict()
+    d["axes"]["light_azimuth"].update(min=light[0], max=light[1])
+    d["axes"]["sensor_azimuth"].update(min=sensor[0], max=sensor[1])
+    model = RigModel.from_dict(d)
+    valid = np.flatnonzero(geometric_valid_mask())
+    cells = np.concatenate([np.random.default_rng(2).choice(valid, 20000, replace=False), valid[:2000]])
+    c = model._candidates(cells, np.zeros((cells.size, 4)))
+    ok = c["azimuth_ok"] & (c["elevation_ok"] & ~c["blocked"])[:, None]
+    choice, rows = np.argmax(ok, axis=1), np.arange(cells.size)
+    expected = np.stack([c["la"][rows, choice], c["le"], c["sa"][rows, choice], c["se"]], axis=-1)
+    expected[~ok.any(axis=1)] = np.nan
+    poses, reachable = model.poses_for_cells(cells)
+    assert np.array_equal(poses, expected, equal_nan=True)
+    assert np.array_equal(reachable, ok.any(axis=1))
+    causes = np.full(cells.size, None, dtype=object)
+    causes[~c["azimuth_ok"].any(axis=1)] = "azimuth_range"
+    causes[c["blocked"]] = "blocked"
+    causes[~c["elevation_ok"]] = "grazing"
+    assert model.unreachable_causes(cells).tolist() == causes.tolist()
+
+
 def test_an_unreachable_example_of_each_cause(rig):
     grazing = flat(0, 85, 0)     # theta_h = 0, theta_d = 85: both arms at 85 degrees
     blocked = flat(30, 1, 90)    # theta_d = 1 degree: arms 2 degrees apart

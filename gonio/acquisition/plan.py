@@ -360,7 +360,7 @@ def full_grid_seconds(rig=None, exposure_ms=DEFAULT_EXPOSURE_MS, readout_ms=READ
 
     Serpentine order over the grid (``theta_h`` slowest, ``theta_d`` and
     ``phi_d`` sweeping back and forth), each cell at its first reachable
-    phi_h (vectorised, about 2 s; cached per rig), moves from the home pose
+    phi_h (vectorised, about 1 s; cached per rig), moves from the home pose
     plus ``exposure_ms + readout_ms`` per reading.
     """
     rig = RigModel.default() if rig is None else rig
@@ -801,7 +801,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
 
     Raises ValueError for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
-    plan on an idle 2-core machine, plus about 3 s once per process (the
+    plan on an idle 2-core machine, plus about 2 s once per process (the
     valid mask, and the full-grid estimate per rig, are cached).
     """
     rig = RigModel.default() if rig is None else rig

@@ -508,14 +508,15 @@ class RigModel:
                                azimuth - _TWO_PI, azimuth)
         return self._snap(azimuth, axis)
 
-    def _candidates(self, flat, fallback):
+    def _candidates(self, flat, fallback, columns=None):
         """Everything the planner needs about cells ``flat`` (1-D) and each phi_h candidate.
 
         Rotating the sample frame by phi_h about the normal turns both arms'
         azimuths by phi_h and leaves the elevations and the angle between
         the arms alone, so those are computed once per cell (at phi_h = 0)
         and only the azimuths per candidate.  ``fallback`` ``(n, 4)`` gives
-        the azimuth of an arm at elevation 0.
+        the azimuth of an arm at elevation 0.  ``columns`` (indices into
+        :attr:`phi_h_candidates`, default all) limits the candidates.
         """
         theta_h, theta_d, phi_d = cell_angles(flat)
         wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
@@ -525,7 +526,8 @@ class RigModel:
         elevation_ok = ((le >= self.lower[1]) & (le <= self.upper[1])
                         & (se >= self.lower[3]) & (se <= self.upper[3]))
         blocked = arm_angle(np.nan_to_num(base)) < self.min_arm_angle
-        phi = self.phi_h_candidates
+        every = np.arange(len(self.phi_h_candidates)) if columns is None else np.asarray(columns, dtype=np.intp)
+        phi = self.phi_h_candidates[every]
         azimuths, azimuth_ok = [], []
         for axis, column in zip(_AZIMUTH_AXES, (0, 2)):
             a0 = base[:, column]
@@ -543,15 +545,35 @@ class RigModel:
         allowed = np.ones((len(flat), len(phi)), dtype=bool)
         pole = np.unravel_index(flat, GRID_SHAPE)[0] == 0
         if pole.any():
-            allowed[pole, :] = False
-            allowed[pole, 0] = True
-            allowed[pole, len(phi) // 2] = True
+            allowed[pole, :] = (every == 0) | (every == len(self.phi_h_candidates) // 2)
         return {
             "le": le, "se": se, "la": azimuths[0], "sa": azimuths[1],
             "elevation_ok": elevation_ok, "blocked": blocked,
             "azimuth_ok": azimuth_ok[0] & azimuth_ok[1] & allowed,
             "light_at_normal": np.isnan(base[:, 0]), "sensor_at_normal": np.isnan(base[:, 2]),
         }
+
+    def _first_candidates(self, flat, fallback):
+        """Each cell at its first phi_h candidate whose azimuths are in range (the choice without ``previous``).
+
+        Returns ``(la, sa, azimuth_any, c)``: the azimuths of that candidate
+        (those of phi_h = 0 where none is in range), whether one is, and
+        :meth:`_candidates` of phi_h = 0 alone for the rest.  Most cells take
+        phi_h = 0, so it is tried for every cell and the other candidates
+        only where it fails: the argmax over all candidates, for a fraction
+        of the full grid's cost.
+        """
+        c = self._candidates(flat, fallback, columns=[0])
+        la, sa = c["la"][:, 0].copy(), c["sa"][:, 0].copy()
+        azimuth_any = c["azimuth_ok"][:, 0].copy()
+        rest = np.flatnonzero(~azimuth_any)
+        if rest.size:
+            r = self._candidates(flat[rest], fallback[rest])
+            choice = np.argmax(r["azimuth_ok"], axis=1)
+            rows = np.arange(rest.size)
+            la[rest], sa[rest] = r["la"][rows, choice], r["sa"][rows, choice]
+            azimuth_any[rest] = r["azimuth_ok"].any(axis=1)
+        return la, sa, azimuth_any, c
 
     def _candidate_times(self, c, prev):
         """Move time ``(n, m)`` of every candidate (without the settle time) from ``prev`` ``(n, 4)``."""
@@ -627,6 +649,13 @@ class RigModel:
             fallback = np.zeros((size, 4)) if prev_all is None or chain else prev_all[rows]
             if chain and last is not None:
                 fallback = np.broadcast_to(last, (size, 4))
+            if prev_all is None and not chain:
+                la, sa, azimuth_any, c = self._first_candidates(block, fallback)
+                any_ok = azimuth_any & c["elevation_ok"] & ~c["blocked"]
+                chosen = np.stack([la, c["le"], sa, c["se"]], axis=-1)
+                poses[rows] = np.where(any_ok[:, None], chosen, np.nan)
+                reachable[rows] = any_ok
+                continue
             c = self._candidates(block, fallback)
             ok = c["azimuth_ok"] & (c["elevation_ok"] & ~c["blocked"])[:, None]
             any_ok = ok.any(axis=1)
@@ -636,8 +665,6 @@ class RigModel:
                     last_row = np.flatnonzero(any_ok)[-1]
                     last = np.array([c["la"][last_row, choice[last_row]], c["le"][last_row],
                                      c["sa"][last_row, choice[last_row]], c["se"][last_row]])
-            elif prev_all is None:
-                choice = np.argmax(ok, axis=1)
             else:
                 prev = np.asarray(prev_all[rows])
                 t = np.where(ok, self._candidate_times(c, prev), np.inf)
@@ -777,10 +804,10 @@ class RigModel:
         for start in range(0, flat.size, _CHUNK):
             rows = slice(start, start + _CHUNK)
             block = flat[rows]
-            c = self._candidates(block, np.zeros((block.size, 4)))
+            _, _, azimuth_any, c = self._first_candidates(block, np.zeros((block.size, 4)))
             grazing[rows] = ~c["elevation_ok"]
             blocked[rows] = c["blocked"]
-            no_azimuth[rows] = ~c["azimuth_ok"].any(axis=1)
+            no_azimuth[rows] = ~azimuth_any
         return flat, grazing, blocked, no_azimuth
 
     def reachable_mask(self):
@@ -820,9 +847,9 @@ class RigModel:
         for start in range(0, flat.size, _CHUNK):
             rows = slice(start, start + _CHUNK)
             block = flat[rows]
-            c = self._candidates(block, np.zeros((block.size, 4)))
+            _, _, azimuth_any, c = self._first_candidates(block, np.zeros((block.size, 4)))
             cause = np.full(block.size, None, dtype=object)
-            cause[~c["azimuth_ok"].any(axis=1)] = "azimuth_range"
+            cause[~azimuth_any] = "azimuth_range"
             cause[c["blocked"]] = "blocked"
             cause[~c["elevation_ok"]] = "grazing"
             cause[~valid[rows]] = "below_horizon"
