@@ -10,6 +10,7 @@ evaluation protocol renders through it.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -134,11 +135,20 @@ def geometric_valid_mask():
 
     Evaluated at the cells' grid angles with ``phi_h = 0``, the same rule the
     measured MERL files and ``nbrdf_to_merl.py`` use to write -1; 76.2 % of
-    the grid is valid.
+    the grid is valid.  A fresh copy each call: the mask (about a second to
+    compute) is computed once per process, since a run needs it in the
+    planner, the previews and the final reconstruction alike.
     """
+    return _geometric_valid_mask().copy()
+
+
+@lru_cache(maxsize=1)
+def _geometric_valid_mask():
     theta_h, theta_d, phi_d = cell_angles()
     wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
-    return (wi[..., 2] > 0) & (wo[..., 2] > 0)
+    mask = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+    mask.setflags(write=False)
+    return mask
 
 
 def valid_mask(table):
