@@ -109,6 +109,12 @@ LINK_COUNTERS = ("retries", "damaged", "reconnects")
 END_WAIT_S = 30.0
 #: Most readings the writer commits in one transaction.
 WRITE_BATCH = 256
+#: Seconds the writer gathers readings after the first of a batch before it commits them: a
+#: transaction per reading cost a disk flush each (14,535 commits for 15,000 readings of a fast
+#: simulator), CPU the rig's own exchanges need.  Nothing is reported before its commit, so a
+#: reading is at most this much later in the progress, and a crash inside the window loses only
+#: readings nobody heard of, which the resumed run measures again.
+COMMIT_WAIT_S = 0.05
 
 CREATED, RUNNING, PAUSED, COMPLETED, ABORTED, FAILED, INTERRUPTED = (
     "created", "running", "paused", "completed", "aborted", "failed", "interrupted")
@@ -271,11 +277,13 @@ class _Writer:
     def _loop(self):
         while True:
             batch = [self.queue.get()]
-            # Whatever else is waiting goes into the same transaction: one
-            # disk flush for the lot, so the writer keeps up with the rig.
+            # What arrives within COMMIT_WAIT_S goes into the same transaction:
+            # one disk flush for the lot, so the writer keeps up with the rig.
+            deadline = time.monotonic() + COMMIT_WAIT_S
             while len(batch) < WRITE_BATCH and batch[-1] is not None:
+                left = deadline - time.monotonic()
                 try:
-                    batch.append(self.queue.get_nowait())
+                    batch.append(self.queue.get(timeout=left) if left > 0 else self.queue.get_nowait())
                 except queue.Empty:
                     break
             readings = [item for item in batch if item is not None]
