@@ -401,7 +401,11 @@ def _add_bench_sim_quality(benches):
         description="For each material, one gonio demo --material TABLE in a fresh process (simulator with "
                     "its default noise, a plan on the reference rig, acquisition over the serial protocol "
                     "into SQLite, online fast reconstruction), scored against the clean table. Target: "
-                    f"Metric 1 of {sim_quality.TARGET_MATERIAL} at 5 % >= {sim_quality.TARGET_DB:g} dB.")
+                    f"Metric 1 of {sim_quality.TARGET_MATERIAL} at 5 % >= {sim_quality.TARGET_DB:g} dB. Then "
+                    "times the README's gonio demo (built-in material) --demo-runs times; target: every run "
+                    f"under {sim_quality.TARGET_DEMO_SECONDS:g} s.")
+    p.add_argument("--demo-runs", type=_non_negative_int, default=sim_quality.DEFAULT_DEMO_RUNS, metavar="N",
+                   help=f"fresh default demos to time (default {sim_quality.DEFAULT_DEMO_RUNS}; 0 skips)")
     p.add_argument("--rate", type=_rate, default=sim_quality.DEFAULT_RATE,
                    help=f"share of the valid cells to plan (default {sim_quality.DEFAULT_RATE:g})")
     p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
@@ -415,12 +419,13 @@ def _cmd_bench_sim_quality(args):
 
     data = sim_quality.run(merl_dir=args.merl_dir or common.default_merl_dir(), rate=args.rate,
                            materials=args.materials, out=args.out, command=args.command, resume=args.resume,
-                           tools_dir=args.tools_dir)
+                           tools_dir=args.tools_dir, demo_runs=args.demo_runs)
     for r in data["results"]:
         print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB, metric 2 "
               f"{common.fmt(r['paper_psnr'])} dB, metric 3 {common.fmt(r['log_rmse'], '.4f')}")
-    target = data["target"]
-    print(f"{target['target']}: {'PASS' if target['passed'] else 'FAIL'}")
+    for target in (data["target"], data["demo_target"]):
+        verdict = "not measured" if target["passed"] is None else ("PASS" if target["passed"] else "FAIL")
+        print(f"{target['target']}: {verdict}")
     _print_outputs(args.out, sim_quality.NAME)
 
 

@@ -472,10 +472,12 @@ def test_sim_quality_reports_the_target_and_resumes(tmp_path):
     calls = []
 
     def runner(table, rate):
-        calls.append(Path(table).name)
+        calls.append("default demo" if table is None else Path(table).name)
         psnr = 41.5 if "dark-red" in str(table) else 38.0
+        seconds = 40.0 + calls.count("default demo")
         return {"render_psnr": psnr, "paper_psnr": psnr + 1, "log_rmse": 0.05, "readings": 100, "planned": 120,
-                "seconds": 50.0, "readings_per_s": 800.0}
+                "seconds": seconds, "readings_per_s": 800.0, "material": "glossy-plastic",
+                "timings": {"setup": 4.0, "acquisition": 30.0, "final_reconstruction": 4.5}}
 
     for name in ("dark-red-paint", "chrome-steel"):
         (tmp_path / f"{name}.binary").write_bytes(b"")  # table_path only checks the file is there
@@ -483,15 +485,20 @@ def test_sim_quality_reports_the_target_and_resumes(tmp_path):
                    command="gonio bench sim-quality (test)", runner=runner,
                    reach=lambda table, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 44.0,
                                               "reachable_share": 0.79})
-    data = sim_quality.run(**options)
-    assert calls == ["chrome-steel.binary", "dark-red-paint.binary"]
+    data = sim_quality.run(**options, demo_runs=3)
+    assert calls == ["chrome-steel.binary", "dark-red-paint.binary"] + ["default demo"] * 3
     assert data["target"]["passed"] is True and data["target"]["value"] == 41.5
+    assert data["demo_target"] == {**data["demo_target"], "median": 42.0, "max": 43.0, "runs": 3, "passed": True}
     md = (tmp_path / "results" / "sim_quality.md").read_text()
     assert "| dark-red-paint | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 44.00 |" in md
     assert "PASS (41.50 dB)" in md
+    assert "| 2 | glossy-plastic | 100 | 42.0 | 4.0 | 30.0 | 800 | 4.5 |" in md
+    assert "PASS (median 42.0 s, slowest 43.0 s, 3 runs)" in md
     calls.clear()
-    sim_quality.run(**options, resume=True)
-    assert calls == []  # both recorded already
+    sim_quality.run(**options, resume=True, demo_runs=3)
+    assert calls == []  # all recorded already
+    data = sim_quality.run(**options, resume=True, demo_runs=4)
+    assert calls == ["default demo"] and len(data["demo_timing"]) == 4
 
 
 def test_sim_quality_target_fails_below_40_db(tmp_path):
@@ -499,3 +506,7 @@ def test_sim_quality_target_fails_below_40_db(tmp_path):
 
     data = {"config": {"rate": 0.05}, "results": [{"material": "dark-red-paint", "render_psnr": 39.9}]}
     assert sim_quality.check_target(data)["passed"] is False
+    assert sim_quality.check_demo_time(data)["passed"] is None  # not timed: no verdict
+    data["demo_timing"] = [{"seconds": 41.0}, {"seconds": 60.5}, {"seconds": 44.0}]
+    timing = sim_quality.check_demo_time(data)
+    assert timing["passed"] is False and timing["median"] == 44.0 and timing["max"] == 60.5  # one slow run fails

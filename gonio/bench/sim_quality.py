@@ -9,8 +9,10 @@ cannot reach every cell (grazing angles beyond its elevation limits, arms
 too close), so these figures sit below the paper table's: they are what a
 lab gets, not what the solver can do.
 
-Target (the service issue): render PSNR (Metric 1) of dark-red-paint at
-5 % of at least 40 dB.
+Targets (the service issue): render PSNR (Metric 1) of dark-red-paint at
+5 % of at least 40 dB; and ``gonio demo`` as the README runs it (the
+built-in material, no options) finishing in under a minute, every one of
+``demo_runs`` fresh runs (the median is reported beside the worst).
 
 Results go to ``sim_quality.json`` / ``sim_quality.md``; ``resume`` keeps
 the materials already recorded.
@@ -31,12 +33,16 @@ NAME = "sim_quality"
 TARGET_MATERIAL = "dark-red-paint"
 TARGET_DB = 40.0
 DEFAULT_RATE = 0.05
+#: Fresh ``gonio demo`` runs timed on the built-in material.
+DEFAULT_DEMO_RUNS = 3
+TARGET_DEMO_SECONDS = 60.0
 
 
 def demo_run(table, rate, seed=0, workdir=None) -> dict:
-    """One ``gonio demo --json`` on ``table`` in a fresh process; its JSON record."""
+    """One ``gonio demo --json`` on ``table`` (None: the built-in default) in a fresh process; its record."""
     with tempfile.TemporaryDirectory(dir=workdir) as out:
-        command = [sys.executable, "-m", "gonio", "demo", "--material", str(table), "--rate", str(rate),
+        material = [] if table is None else ["--material", str(table)]
+        command = [sys.executable, "-m", "gonio", "demo", *material, "--rate", str(rate),
                    "--seed", str(seed), "--out", out, "--json"]
         done = subprocess.run(command, capture_output=True, text=True)
         if done.returncode != 0:
@@ -44,8 +50,9 @@ def demo_run(table, rate, seed=0, workdir=None) -> dict:
             raise common.BenchError(f"gonio demo on {table} failed (status {done.returncode}): "
                                     + " | ".join(tail))
         record = json.loads(done.stdout.strip().splitlines()[-1])
-    keep = ("render_psnr", "paper_psnr", "log_rmse", "readings", "planned", "seconds", "acquisition_seconds",
-            "readings_per_s", "final_reconstruction_seconds", "saturation_retries")
+    keep = ("material", "render_psnr", "paper_psnr", "log_rmse", "readings", "planned", "seconds",
+            "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds", "saturation_retries",
+            "timings")
     return {key: record.get(key) for key in keep}
 
 
@@ -73,18 +80,20 @@ def reachable_only(table, rate, seed=0) -> dict:
 
 def run(*, merl_dir, rate=DEFAULT_RATE, materials=common.SEED_MATERIALS, out=common.DEFAULT_OUT,
         command="gonio bench sim-quality", resume=False, tools_dir=None, runner=demo_run,
-        reach=reachable_only) -> dict:
-    """Run the demo on every material and write the report; returns the data."""
+        reach=reachable_only, demo_runs=DEFAULT_DEMO_RUNS) -> dict:
+    """Run the demo on every material, then time the default demo ``demo_runs`` times; returns the data."""
     materials = list(materials)
     paths = {name: common.table_path(name, merl_dir, tools_dir=tools_dir) for name in materials}
     files = common.ResultFiles(out, NAME)
     header = common.machine_header(command, rate=rate)
-    data = {"bench": "sim-quality", "runs": [header], "config": {"rate": rate, "materials": materials},
-            "results": []}
+    data = {"bench": "sim-quality", "runs": [header],
+            "config": {"rate": rate, "materials": materials, "demo_runs": int(demo_runs)},
+            "results": [], "demo_timing": []}
     if resume and (old := files.load()) is not None:
         data["runs"] = list(old.get("runs", [])) + [header]
         data["results"] = [r for r in old.get("results", []) if r.get("material") in materials
                            and r.get("rate") == rate]
+        data["demo_timing"] = [r for r in old.get("demo_timing", []) if r.get("rate") == rate][:demo_runs]
     done = {r["material"] for r in data["results"]}
     files.write(data, render_markdown(data))
     with common.progress_bar(total=len(materials), initial=len(done), desc="sim-quality", unit="run") as bar:
@@ -97,9 +106,25 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=common.SEED_MATERIALS, out=com
                        f"in {record['seconds']:.0f} s")
             files.write(data, render_markdown(data))
             bar.update()
+    # The README's own command, timed in fresh processes one after another (nothing else of the bench runs).
+    while len(data["demo_timing"]) < demo_runs:
+        record = dict(runner(None, rate), rate=rate)
+        data["demo_timing"].append(common.restore_trial(record))
+        common.log(f"gonio demo ({record.get('material')}): {record['seconds']:.1f} s")
+        files.write(data, render_markdown(data))
     data["target"] = check_target(data)
+    data["demo_target"] = check_demo_time(data)
     files.write(data, render_markdown(data))
     return data
+
+
+def check_demo_time(data) -> dict:
+    """Every timed default demo under TARGET_DEMO_SECONDS (the median is reported beside the worst)."""
+    seconds = [r["seconds"] for r in data.get("demo_timing", [])]
+    return {"target": f"gonio demo (built-in material, {percent(data['config']['rate'])}) in under "
+                      f"{TARGET_DEMO_SECONDS:g} s, every run",
+            "median": common.median(seconds) if seconds else None, "max": max(seconds) if seconds else None,
+            "runs": len(seconds), "passed": (max(seconds) < TARGET_DEMO_SECONDS) if seconds else None}
 
 
 def check_target(data) -> dict:
@@ -118,6 +143,18 @@ def render_markdown(data) -> str:
     target = check_target(data)
     verdict = "not measured" if target["passed"] is None else (
         f"{'PASS' if target['passed'] else 'FAIL'} ({target['value']:.2f} dB)")
+    timing = check_demo_time(data)
+    timing_verdict = "not measured" if timing["passed"] is None else (
+        f"{'PASS' if timing['passed'] else 'FAIL'} (median {timing['median']:.1f} s, slowest "
+        f"{timing['max']:.1f} s, {timing['runs']} runs)")
+
+    def part(record, key):
+        return fmt((record.get("timings") or {}).get(key), ".1f")
+
+    timing_rows = [(str(n + 1), r.get("material") or "?", f"{r['readings']:,}", fmt(r["seconds"], ".1f"),
+                    part(r, "setup"), part(r, "acquisition"), fmt(r["readings_per_s"], ".0f"),
+                    part(r, "final_reconstruction"))
+                   for n, r in enumerate(data.get("demo_timing", []))]
     return "\n".join([
         "# The pipeline on the six seed materials, against the truth",
         "",
@@ -135,4 +172,16 @@ def render_markdown(data) -> str:
                         "noise-free, all cells", "noise-free, reachable only", "readings / s", "seconds"], rows),
         "",
         f"Target: {target['target']}: {verdict}.",
+        "",
+        "## How long `gonio demo` takes",
+        "",
+        "The README's command as it stands (`gonio demo --json`, the built-in material), each run in a fresh "
+        "process after the rows above. Setup: planning while the simulator starts; acquisition: the run over "
+        "the serial protocol with the previews; final: the last reconstruction, its scoring and the table "
+        "written.",
+        "",
+        markdown_table(["run", "material", "readings", "seconds", "setup", "acquisition", "readings / s",
+                        "final"], timing_rows),
+        "",
+        f"Target: {timing['target']}: {timing_verdict}.",
     ])
