@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -599,6 +600,9 @@ def _add_sim(sub):
     p.add_argument("--disconnect-after", type=_positive_int, default=None, metavar="N",
                    help="socket: close each connection after N requests (and accept a new one); pty: go "
                         "deaf for 0.5 s after every N requests")
+    p.add_argument("--until-stdin-closes", action="store_true",
+                   help="also stop when standard input reaches its end: a launcher holding a pipe to it "
+                        "(gonio's own do) takes the simulator down with it, even when it is killed")
     p.set_defaults(func=_cmd_sim)
 
 
@@ -612,6 +616,28 @@ def _sim_table(material):
         return read_merl(material)
     raise UsageError(f"unknown material {material!r}: give a built-in ({', '.join(BUILTIN)}) "
                      "or a MERL file NAME.binary")
+
+
+def _stop_at_end_of_stdin():
+    """SIGTERM ourselves once standard input ends, from a daemon thread.
+
+    The pipe's far end closes when the process holding it exits for any
+    reason, SIGKILL included, so a simulator started by a demo, a bench or
+    the API service never outlives it.  The signal takes the same way out
+    as ``kill``.
+    """
+    import signal
+    import threading
+
+    def watch():
+        try:
+            while os.read(0, 4096):
+                pass
+        except OSError:
+            pass
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="stdin-watch", daemon=True).start()
 
 
 def _cmd_sim(args):
@@ -645,6 +671,8 @@ def _cmd_sim(args):
         raise server.Shutdown(signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, shutdown) for s in (signal.SIGTERM, signal.SIGINT)}
+    if args.until_stdin_closes:
+        _stop_at_end_of_stdin()
     try:
         if args.listen is not None:
             server.serve_socket(sim, host, port, announce, args.disconnect_after)

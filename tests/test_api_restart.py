@@ -1,9 +1,9 @@
 """``gonio serve`` killed with SIGKILL mid-run, started again on the same store: nothing lost, nothing twice.
 
-The service launched the simulator of the device itself; the kill leaves it
-orphaned, and the restarted service kills that leftover, launches a new
-one, marks the run interrupted, and a resume completes it with exactly one
-reading per plan entry.  A SIGTERM during a second run is a graceful stop:
+The service launched the simulator of the device itself; the simulator ends
+with the killed service (its stdin pipe closes), and the restarted service
+launches a new one, marks the run interrupted, and a resume completes it
+with exactly one reading per plan entry.  A SIGTERM during a second run is a graceful stop:
 the open event stream ends, the run is left interrupted (resumable), the
 simulator is stopped and the status is 0.
 """
@@ -49,7 +49,11 @@ def test_kill_9_mid_run_then_resume(tmp_path):
             wait_for_run(http, run_id, lambda r: r["progress"]["done"] >= 300, interval=0.01)
         first.stop(signal.SIGKILL)
         assert first.proc.returncode == -signal.SIGKILL
-        assert alive(orphan), "the simulator should outlive a killed service"
+        # the simulator ends with the service that started it (the pipe to its stdin closed), by itself
+        deadline = time.monotonic() + 10
+        while alive(orphan) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not alive(orphan), "a service killed with SIGKILL left its simulator running"
 
         second = ServeProcess(db)
         try:
@@ -59,10 +63,6 @@ def test_kill_9_mid_run_then_resume(tmp_path):
                 assert "resume" in run["allowed"] and "service stopped" in run["reason"]
                 done_before = run["progress"]["done"]
                 assert 300 <= done_before < ENTRIES
-                deadline = time.monotonic() + 10
-                while alive(orphan) and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                assert not alive(orphan), "the restarted service did not kill the simulator left behind"
                 relaunched = wait_device(http, device["id"])
                 assert relaunched["pid"] != orphan and relaunched["url"] != device["url"]
 

@@ -176,6 +176,55 @@ def test_launcher_reports_a_failed_start():
         start_simulator("no-such-material")
 
 
+def _gone(pid, timeout=10.0):
+    """True once ``pid`` has exited (a zombie waiting for its reaper counts as exited)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return True
+        except OSError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_simulator_ends_with_the_process_that_started_it_even_on_sigkill():
+    """A demo or a service killed with kill -9 must not leave its simulator serving (an orphan)."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\n"
+         "from gonio.sim.launch import start_simulator\n"
+         f"proc, url = start_simulator({MATERIAL!r}, '--speed', '0')\n"
+         "print(proc.pid, flush=True)\n"
+         "time.sleep(600)\n"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert not _gone(child, timeout=0.5), "the simulator should be serving while its parent lives"
+        parent.kill()
+        parent.wait()
+        assert _gone(child), "the simulator outlived its killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        parent.stdout.close()
+
+
+def test_a_simulator_run_by_hand_keeps_serving_with_stdin_at_its_end():
+    """Without --until-stdin-closes (a person's `gonio sim ... < /dev/null &`), the end of stdin is no signal."""
+    proc = subprocess.Popen([sys.executable, "-m", "gonio", "sim", "--material", MATERIAL, "--speed", "0",
+                             "--listen", "socket://127.0.0.1:0"],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("listening on ")
+        assert not _gone(proc.pid, timeout=1.0)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        proc.stdout.close()
+
+
 @pytest.mark.parametrize("material", ["no-such-material", "/nonexistent/table.binary"])
 def test_bad_material_is_a_one_line_error(material):
     result = subprocess.run([sys.executable, "-m", "gonio", "sim", "--material", material, "--listen",

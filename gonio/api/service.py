@@ -255,7 +255,11 @@ class Service:
             log.exception("could not record the simulators' pids")
 
     def _reap_leftover_simulators(self):
-        """Kill simulators a crashed service left running (pid recorded and still a ``gonio sim``)."""
+        """Kill simulators a crashed service left running (pid recorded and still a ``gonio sim``).
+
+        A fallback: a simulator ends by itself once the service that started
+        it dies (``gonio.sim.launch``: it watches the end of its stdin pipe).
+        """
         try:
             pids = json.loads(self._pid_file().read_text(encoding="utf-8"))
         except (OSError, ValueError):

@@ -17,7 +17,9 @@ block on a full pipe); :func:`stderr_text` reads it, and a failure to start
 raises :class:`SimulatorStartError` with it.  :func:`stop_simulator` sends
 SIGTERM, waits, and kills if needed; the :func:`simulator` context manager
 always does so on exit (and simulators still running when the interpreter
-exits are stopped then).
+exits are stopped then).  The child gets ``--until-stdin-closes`` and a pipe
+as its stdin that nobody writes to, so it also ends when this process dies
+without stopping it (a ``kill -9``, a crash).
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ def stderr_text(proc):
 def _command(material, extra_args, pty):
     args = [str(a) for a in extra_args]
     command = [sys.executable, "-m", "gonio", "sim", "--material", str(material), *args]
+    if "--until-stdin-closes" not in args:
+        command.append("--until-stdin-closes")  # ends with us: we hold its stdin pipe
     if "--listen" not in args and "--pty" not in args and not any(a.startswith("--listen=") for a in args):
         command += ["--pty"] if pty else ["--listen", "socket://127.0.0.1:0"]
     return command
@@ -102,7 +106,7 @@ def start_simulator(material="glossy-plastic", *extra_args, pty=False, timeout=S
     """
     command = _command(material, extra_args, pty)
     log = tempfile.TemporaryFile()
-    proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log, env=env)
+    proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env)
     proc.stderr_log = log
     _RUNNING.add(proc)
     try:
@@ -140,8 +144,9 @@ def stop_simulator(proc, timeout=5.0):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    if proc.stdout is not None:
-        proc.stdout.close()
+    for pipe in (proc.stdin, proc.stdout):
+        if pipe is not None:
+            pipe.close()
     return proc.returncode
 
 
