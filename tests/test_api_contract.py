@@ -171,6 +171,11 @@ def test_bad_query_parameters_are_422(server):
             assert response.json()["detail"]
         bad_cursor = http.get("/events", headers={"Last-Event-ID": "yesterday"})
         assert bad_cursor.status_code == 422 and "Last-Event-ID" in bad_cursor.json()["detail"]
+        for after in ("-1", "soon", "1.5"):
+            for path in ("/events", f"/runs/{run}/events/stream"):
+                bad_after = http.get(path, params={"after": after})
+                assert bad_after.status_code == 422, (path, after, bad_after.text)
+                assert "after" in bad_after.json()["detail"] and "latest" in bad_after.json()["detail"]
 
 
 def test_no_estimate_and_no_reference_are_409_and_404(server):

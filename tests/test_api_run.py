@@ -193,3 +193,13 @@ def test_a_run_through_the_api(server, tmp_path):
             for event in read_sse(response, lambda e: "id" in e and int(e["id"]) >= stored_after[-1]["id"]):
                 everything.append(event)
         assert {json.loads(e["data"])["run_id"] for e in everything if "id" in e} >= {run_id}
+        # ?after=latest: none of the history, only what happens once the stream is open; a reconnect's
+        # Last-Event-ID still wins over it (nothing in between lost)
+        with http.stream("GET", "/events", params={"after": "latest"}, timeout=TIMEOUT) as response:
+            fresh = http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"]}).json()["id"]
+            first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
+        assert json.loads(first["data"])["run_id"] == fresh and first["event"] == "state", first
+        with http.stream("GET", "/events", params={"after": "latest"}, headers={"Last-Event-ID": str(running_id)},
+                         timeout=TIMEOUT) as response:
+            first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
+        assert int(first["id"]) == stored_after[0]["id"]

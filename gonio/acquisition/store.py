@@ -782,6 +782,11 @@ class Store:
                                   (run_id, _time.time(), kind, text))
             return cursor.lastrowid
 
+    def last_event_id(self) -> int:
+        """The newest event's id (ids are one sequence over every run); 0 when there is none."""
+        row = self._conn().execute("SELECT MAX(id) FROM events").fetchone()
+        return int(row[0] or 0)
+
     def events(self, run_id=None, after=0, limit=1000) -> list[dict]:
         """Up to ``limit`` events with id > ``after``, by id: of run ``run_id``, or of everything when None.
 

@@ -8,7 +8,9 @@ estimates, the final reconstruction) goes out once, in id order, as::
     data: {"id": 42, "run_id": 3, "time": ..., "kind": "state", "data": {"state": "running", ...}}
 
 so a client that reconnects with ``Last-Event-ID: 42`` (browsers do it by
-themselves) gets exactly what it missed.  Between them, ``progress`` events
+themselves) gets exactly what it missed.  ``?after=ID`` starts after an id,
+``?after=latest`` at the newest one (a page that reads the present over
+REST needs no history, which grows with the store).  Between them, ``progress`` events
 (no ``id``: they are not stored, and a reconnect need not replay them) carry
 the live counters of the runs the stream follows, at most once a second and
 only when they changed, and a comment line ``: heartbeat`` every
@@ -73,18 +75,33 @@ def _json(value):
     return json.dumps(value, allow_nan=False, separators=(",", ":"))
 
 
-def parse_cursor(after, last_event_id):
-    """The id to stream after: ``?after=`` wins over ``Last-Event-ID``; ValueError names a bad header."""
-    if after is not None:
-        return after
-    if last_event_id is None or not last_event_id.strip():
-        return 0
+def _event_id(text):
     try:
-        value = int(last_event_id.strip())
+        value = int(text.strip())
     except ValueError:
-        value = -1
-    if value < 0:
+        return -1
+    return value
+
+
+def parse_cursor(after, last_event_id, latest):
+    """The id to stream after; ValueError names a bad ``after`` or header.
+
+    ``?after=ID`` wins over ``Last-Event-ID``.  ``?after=latest`` streams
+    only what happens from now on (``latest()``: the newest stored id), so
+    a page that read the current state over REST is not sent the whole
+    history; but a browser reconnecting it sends ``Last-Event-ID``, and
+    that wins then, so nothing in between is lost.  Neither: from the start.
+    """
+    header = None if last_event_id is None or not last_event_id.strip() else last_event_id
+    if header is not None and _event_id(header) < 0:
         raise ValueError(f"Last-Event-ID {last_event_id!r} is not an event id (an integer >= 0)")
+    if after is None:
+        return 0 if header is None else _event_id(header)
+    if after.strip() == "latest":
+        return latest() if header is None else _event_id(header)
+    value = _event_id(after)
+    if value < 0:
+        raise ValueError(f"after {after!r} is not an event id (an integer >= 0) or 'latest'")
     return value
 
 

@@ -202,11 +202,13 @@ def existing_run(run_id: RunId, service: ServiceDep) -> int:
     return run_id
 
 
-def cursor(after: Annotated[int | None, Query(ge=0, description="stream events after this id "
-                                                                 "(default: Last-Event-ID, else 0)")] = None,
+def cursor(service: ServiceDep,
+           after: Annotated[str | None, Query(description="stream events after this id, or 'latest': only what "
+                                                           "happens from now on (a reconnect's Last-Event-ID "
+                                                           "still wins); default Last-Event-ID, else 0")] = None,
            last_event_id: Annotated[str | None, Header(description="resume after this event id")] = None) -> int:
     try:
-        return parse_cursor(after, last_event_id)
+        return parse_cursor(after, last_event_id, service.store.last_event_id)  # ids are global
     except ValueError as error:
         raise ServiceError(422, str(error)) from None
 

@@ -729,9 +729,13 @@ function onStored(message) {
   }
 }
 
-/** One stream for the whole page; the browser reconnects by itself and resumes by Last-Event-ID. */
+/**
+ * One stream for the whole page; the browser reconnects by itself and resumes by Last-Event-ID.
+ * The page reads the present over REST, so the stream starts at the newest event (after=latest)
+ * instead of replaying the store's whole history.
+ */
 function connectEvents() {
-  const source = new EventSource(url("events"));
+  const source = new EventSource(url("events?after=latest"));
   app.stream = source;
   source.addEventListener("open", () => setLive("on"));
   source.addEventListener("error", () => {
