@@ -61,10 +61,11 @@ lost and none is duplicated.  One run per device at a time
 :class:`InvalidTransition`, naming the state and what it allows.
 
 Readings are committed by a writer thread of the run while its main
-thread moves to the next entry, so the store's fsync of every reading
-overlaps the next move and exposure instead of adding to them; what was
-queued is committed before the run reports itself paused, aborted, failed
-or completed.
+thread moves to the next entry, in transactions of what arrives within
+:data:`COMMIT_WAIT_S`, so the store's fsync overlaps the next moves and
+exposures instead of adding to them, once per batch; what was queued is
+committed before the run reports itself paused, aborted, failed or
+completed.
 
 Listeners (:meth:`RunEngine.add_listener`) are called in the run's threads
 with one dict per event: ``{"kind": "reading", "run_id", "entry", "cell",
@@ -242,8 +243,8 @@ class _Writer:
 
     The store commits readings to disk (an fsync) before it returns; done
     here, that wait overlaps the next moves and exposures instead of adding
-    to them, and the readings that queued up meanwhile are committed
-    together in the next transaction.  Listeners hear of a reading from this
+    to them, and the readings that arrive within COMMIT_WAIT_S of the first
+    of a batch are committed together, in one transaction.  Listeners hear of a reading from this
     thread, once it is committed.  A reading still queued when the process
     dies was never committed and is measured again on resume; one the store
     already holds (skipped by ``Store.add_readings``) counts as done.
