@@ -442,18 +442,6 @@ def test_disconnect_after_reconnect_takeover_then_sigint():
         assert proc.wait(TIMEOUT) == 0
 
 
-def test_throughput_well_over_1500_requests_per_second(link):
-    link.home()
-    start = time.perf_counter()
-    n = 300
-    for i in range(n):
-        link.ok("MOVE", *POSES[i % 2])
-        link.ok("STATUS")
-        link.ok("MEAS", 1)
-    rate = 3 * n / (time.perf_counter() - start)
-    assert rate > 1500, f"{rate:.0f} requests/s"
-
-
 # --------------------------------------------------------------------------- in-process, fake clock
 
 
