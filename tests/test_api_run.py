@@ -199,7 +199,9 @@ def test_a_run_through_the_api(server, tmp_path):
             fresh = http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"]}).json()["id"]
             first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
         assert json.loads(first["data"])["run_id"] == fresh and first["event"] == "state", first
+        newest = int(first["id"])
         with http.stream("GET", "/events", params={"after": "latest"}, headers={"Last-Event-ID": str(running_id)},
                          timeout=TIMEOUT) as response:
             first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
-        assert int(first["id"]) == stored_after[0]["id"]
+        # the next event of any run after the header's id (this stream carries every run), not the newest
+        assert running_id < int(first["id"]) <= stored_after[0]["id"] < newest, (first, running_id)
