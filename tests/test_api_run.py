@@ -197,9 +197,11 @@ def test_a_run_through_the_api(server, tmp_path):
         # Last-Event-ID still wins over it (nothing in between lost)
         with http.stream("GET", "/events", params={"after": "latest"}, timeout=TIMEOUT) as response:
             fresh = http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"]}).json()["id"]
-            first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
-        assert json.loads(first["data"])["run_id"] == fresh and first["event"] == "state", first
-        newest = int(first["id"])
+            seen = [e for e in read_sse(response, lambda e: "id" in e and json.loads(e["data"])["run_id"] == fresh)
+                    if "id" in e]
+        assert int(seen[0]["id"]) > stored_after[-1]["id"], seen[0]  # no history replayed (it starts at id 1)
+        assert seen[-1]["event"] == "state" and json.loads(seen[-1]["data"])["data"]["state"] == "created"
+        newest = int(seen[-1]["id"])
         with http.stream("GET", "/events", params={"after": "latest"}, headers={"Last-Event-ID": str(running_id)},
                          timeout=TIMEOUT) as response:
             first = next(e for e in read_sse(response, lambda e: "id" in e) if "id" in e)
