@@ -185,13 +185,6 @@ def format_duration(seconds) -> str:
     return f"{days} d {hours} h"
 
 
-@lru_cache(maxsize=1)
-def _valid_mask():
-    mask = geometric_valid_mask()
-    mask.setflags(write=False)
-    return mask
-
-
 def _rig_dict(rig):
     """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig."""
     data = rig.as_dict()
@@ -343,7 +336,7 @@ def order_cells(cells, rig, home_pose_deg=HOME_POSE_DEG, first_poses=None):
 @lru_cache(maxsize=4)
 def _full_grid(rig, home_pose_deg):
     """``(reachable cells, move seconds)`` of measuring every reachable valid cell in serpentine order."""
-    flat = np.flatnonzero(_valid_mask().ravel())
+    flat = np.flatnonzero(geometric_valid_mask().ravel())
     i, j, k = np.unravel_index(flat, GRID_SHAPE)
     # Serpentine: theta_d runs back and forth within theta_h, phi_d within each (theta_h, theta_d) row.
     k_sweep = np.where((i * GRID_SHAPE[1] + j) % 2 == 1, -k, k)
@@ -819,7 +812,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
     if not (math.isfinite(readout_ms) and readout_ms >= 0):
         raise ValueError(f"readout {readout_ms!r} ms is not a number >= 0")
     home = _home_radians()
-    valid = _valid_mask()
+    valid = geometric_valid_mask()
     sampled = sample_cells(valid, rate, seed=int(seed), block=block)
     first, reachable = rig.poses_for_cells(sampled)
     cells = sampled[reachable]

@@ -797,7 +797,7 @@ class RigModel:
     @cached_property
     def _reachability(self):
         """Per valid cell: flat index, grazing, blocked, azimuth-fails flags (computed once)."""
-        flat = np.flatnonzero(_valid_flat())
+        flat = np.flatnonzero(geometric_valid_mask().reshape(-1))
         grazing = np.zeros(flat.size, dtype=bool)
         blocked = np.zeros(flat.size, dtype=bool)
         no_azimuth = np.zeros(flat.size, dtype=bool)
@@ -843,7 +843,7 @@ class RigModel:
         if flat.size and (flat.min() < 0 or flat.max() >= N_CELLS):
             raise ValueError(f"cell indices must be within 0..{N_CELLS - 1}")
         out = np.full(flat.size, None, dtype=object)
-        valid = _valid_flat()[flat]
+        valid = geometric_valid_mask().reshape(-1)[flat]
         for start in range(0, flat.size, _CHUNK):
             rows = slice(start, start + _CHUNK)
             block = flat[rows]
@@ -928,14 +928,6 @@ class RigModel:
         (``docs/protocol.md`` section 5).
         """
         return 2.0 * self.move_time(a, b) + 1.0
-
-
-@lru_cache(maxsize=1)
-def _valid_flat():
-    """``geometric_valid_mask()`` flattened, computed once and read-only."""
-    valid = geometric_valid_mask().reshape(-1)
-    valid.setflags(write=False)
-    return valid
 
 
 @lru_cache(maxsize=1)
