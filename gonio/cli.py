@@ -425,8 +425,7 @@ def _cmd_bench_sim_quality(args):
         print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB, metric 2 "
               f"{common.fmt(r['paper_psnr'])} dB, metric 3 {common.fmt(r['log_rmse'], '.4f')}")
     for target in (data["target"], data["demo_target"]):
-        verdict = "not measured" if target["passed"] is None else ("PASS" if target["passed"] else "FAIL")
-        print(f"{target['target']}: {verdict}")
+        print(f"{target['target']}: {common.verdict(target['passed'])}")
     _print_outputs(args.out, sim_quality.NAME)
 
 

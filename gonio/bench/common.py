@@ -246,6 +246,14 @@ def restore_trial(record) -> dict:
     return record
 
 
+def verdict(passed, detail=None) -> str:
+    """A target's word for a report: ``PASS`` or ``FAIL`` (``detail`` in brackets), ``not measured`` for None."""
+    if passed is None:
+        return "not measured"
+    word = "PASS" if passed else "FAIL"
+    return word if detail is None else f"{word} ({detail})"
+
+
 def fmt(value, spec=".2f", missing="–") -> str:
     """A number for a Markdown cell: ``inf`` as such, ``None``/NaN as a dash."""
     if value is None or (isinstance(value, float) and math.isnan(value)):

@@ -114,10 +114,8 @@ def render_markdown(data) -> str:
              fmt(r["mean_round_trip_ms"], ".3f"), fmt(r["exchanges_per_round_trip"], ".2f"), r["retries"])
             for r in data["results"]]
     socket_rate = rate(data, "socket")
-    if socket_rate is None:
-        verdict = "not measured"
-    else:
-        verdict = f"{'PASS' if socket_rate >= TARGET else 'FAIL'} ({socket_rate:.0f}/s)"
+    verdict = common.verdict(None if socket_rate is None else socket_rate >= TARGET,
+                             None if socket_rate is None else f"{socket_rate:.0f}/s")
     poses = "; ".join(" ".join(f"{a:g}" for a in p) for p in config["poses_deg"])
     return "\n".join([
         "# SerialRig round trips",

@@ -141,12 +141,10 @@ def render_markdown(data) -> str:
              fmt(r["readings_per_s"], ".0f"), fmt(r["seconds"], ".0f"))
             for r in data["results"]]
     target = check_target(data)
-    verdict = "not measured" if target["passed"] is None else (
-        f"{'PASS' if target['passed'] else 'FAIL'} ({target['value']:.2f} dB)")
+    verdict = common.verdict(target["passed"], None if target["value"] is None else f"{target['value']:.2f} dB")
     timing = check_demo_time(data)
-    timing_verdict = "not measured" if timing["passed"] is None else (
-        f"{'PASS' if timing['passed'] else 'FAIL'} (median {timing['median']:.1f} s, slowest "
-        f"{timing['max']:.1f} s, {timing['runs']} runs)")
+    timing_verdict = common.verdict(timing["passed"], None if timing["passed"] is None else (
+        f"median {timing['median']:.1f} s, slowest {timing['max']:.1f} s, {timing['runs']} runs"))
 
     def part(record, key):
         return fmt((record.get("timings") or {}).get(key), ".1f")
