@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shlex
 import sys
 from pathlib import Path
@@ -617,28 +616,6 @@ def _sim_table(material):
                      "or a MERL file NAME.binary")
 
 
-def _stop_at_end_of_stdin():
-    """SIGTERM ourselves once standard input ends, from a daemon thread.
-
-    The pipe's far end closes when the process holding it exits for any
-    reason, SIGKILL included, so a simulator started by a demo, a bench or
-    the API service never outlives it.  The signal takes the same way out
-    as ``kill``.
-    """
-    import signal
-    import threading
-
-    def watch():
-        try:
-            while os.read(0, 4096):
-                pass
-        except OSError:
-            pass
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    threading.Thread(target=watch, name="stdin-watch", daemon=True).start()
-
-
 def _cmd_sim(args):
     import signal
 
@@ -671,7 +648,7 @@ def _cmd_sim(args):
 
     previous = {s: signal.signal(s, shutdown) for s in (signal.SIGTERM, signal.SIGINT)}
     if args.until_stdin_closes:
-        _stop_at_end_of_stdin()
+        server.stop_at_end_of_stdin()
     try:
         if args.listen is not None:
             server.serve_socket(sim, host, port, announce, args.disconnect_after)

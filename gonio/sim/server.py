@@ -32,7 +32,9 @@ queue is full is lost (a serial line has no flow control).
 
 Stopping: the functions serve forever; the caller ends them with an
 exception from a signal handler (:class:`Shutdown`), and the sockets and
-descriptors are closed on the way out.
+descriptors are closed on the way out.  :func:`stop_at_end_of_stdin` turns
+the end of standard input into such a signal, for a simulator that must
+not outlive the process that launched it.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ from __future__ import annotations
 import errno
 import os
 import select
+import signal
 import socket
+import threading
 import time
 import tty
 from urllib.parse import urlsplit
@@ -55,6 +59,25 @@ PTY_OUTAGE = 0.5
 
 class Shutdown(Exception):
     """Raised (by a signal handler) to stop serving."""
+
+
+def stop_at_end_of_stdin():
+    """SIGTERM this process once standard input ends, from a daemon thread.
+
+    The pipe's far end closes when the process holding it exits for any
+    reason, SIGKILL included, so a simulator started by a demo, a bench or
+    the API service never outlives it.  The signal takes the same way out
+    as ``kill``: the caller's handler raises :class:`Shutdown`.
+    """
+    def watch():
+        try:
+            while os.read(0, 4096):
+                pass
+        except OSError:
+            pass
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="stdin-watch", daemon=True).start()
 
 
 def parse_listen(url):
