@@ -223,13 +223,13 @@ def _builtin_names():
 
 def _reference(args):
     """``(table, material name)`` of ``REFERENCE.binary`` or ``--builtin NAME``."""
-    from .reconstruction.materials import BUILTIN, builtin_table
+    from .reconstruction.materials import builtin_table, is_builtin
     from .reconstruction.merl import read_merl
 
     if (args.reference is None) == (args.builtin is None):
         raise UsageError("give either REFERENCE.binary or --builtin NAME (see 'gonio trial --help')")
     name = args.builtin
-    if name is None and args.reference in BUILTIN and not Path(args.reference).exists():
+    if name is None and is_builtin(args.reference):
         name = args.reference
     if name is not None:
         return builtin_table(name), name
@@ -605,13 +605,10 @@ def _add_sim(sub):
 
 
 def _sim_table(material):
-    from .reconstruction.materials import BUILTIN, builtin_table
-    from .reconstruction.merl import read_merl
+    from .reconstruction.materials import BUILTIN, is_builtin, load_material
 
-    if material in BUILTIN and not Path(material).exists():
-        return builtin_table(material)
-    if material.endswith(".binary"):
-        return read_merl(material)
+    if is_builtin(material) or material.endswith(".binary"):
+        return load_material(material)
     raise UsageError(f"unknown material {material!r}: give a built-in ({', '.join(BUILTIN)}) "
                      "or a MERL file NAME.binary")
 

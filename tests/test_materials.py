@@ -5,7 +5,8 @@ import pytest
 
 from gonio.reconstruction.geometry import geometric_valid_mask, valid_mask
 from gonio.reconstruction.grid import TABLE_SHAPE
-from gonio.reconstruction.materials import BUILTIN, builtin_table
+from gonio.reconstruction.materials import BUILTIN, builtin_table, is_builtin, load_material
+from gonio.reconstruction.merl import write_merl
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN))
@@ -39,3 +40,15 @@ def test_fabric_brightens_at_grazing_half_vectors():
 def test_unknown_builtin_names_the_choices():
     with pytest.raises(KeyError, match="glossy-plastic"):
         builtin_table("velvet")
+
+
+def test_a_material_is_a_builtin_name_unless_a_file_of_that_name_exists(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert is_builtin("fabric") and not is_builtin("fabric.binary") and not is_builtin("velvet")
+    table = builtin_table("fabric")
+    assert np.array_equal(load_material("fabric"), table)
+    other = builtin_table("rough-metal")
+    write_merl(tmp_path / "fabric", other)  # a file called like a built-in is what the user meant
+    assert not is_builtin("fabric")
+    np.testing.assert_allclose(load_material("fabric"), other, rtol=1e-6)
+

@@ -373,14 +373,9 @@ class OnlineReconstruction:
             source = run.get("reference")
         if not source:
             return None
-        from ..reconstruction.materials import BUILTIN, builtin_table
-        from ..reconstruction.merl import read_merl
+        from ..reconstruction.materials import load_material
 
-        source = str(source)
-        if source in BUILTIN and not Path(source).exists():
-            self._reference = builtin_table(source)
-        else:
-            self._reference = read_merl(source)
+        self._reference = load_material(str(source))
         return self._reference
 
     def update(self, one_core=False):

@@ -17,7 +17,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..acquisition.plan import DEFAULT_EXPOSURE_MS
-from ..reconstruction.materials import BUILTIN
+from ..reconstruction.materials import BUILTIN, is_builtin
 
 #: Most readings or events one page may hold.
 MAX_PAGE = 10_000
@@ -33,7 +33,7 @@ class _Response(BaseModel):
 
 def check_material(value: str, what: str = "material") -> str:
     """A built-in material name or the path of an existing MERL ``.binary`` file (ValueError otherwise)."""
-    if value in BUILTIN and not Path(value).exists():
+    if is_builtin(value):
         return value
     path = Path(value).expanduser()
     if value.endswith(".binary") and path.is_file():

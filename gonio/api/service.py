@@ -600,13 +600,12 @@ class Service:
 
     def reference_table(self, name):
         """A reference table by built-in name or path, loaded once (rendering one takes seconds)."""
-        from ..reconstruction.materials import BUILTIN, builtin_table
-        from ..reconstruction.merl import read_merl
+        from ..reconstruction.materials import load_material
 
         with self._reference_lock:
             table = self._references.get(name)
             if table is None:
-                table = builtin_table(name) if name in BUILTIN and not Path(name).exists() else read_merl(name)
+                table = load_material(name)
                 table.setflags(write=False)
                 self._references[name] = table
             return table

@@ -24,7 +24,6 @@ import json
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
 from . import common
 from .common import fmt, markdown_table, percent

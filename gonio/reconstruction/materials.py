@@ -17,6 +17,8 @@ horizon:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from .geometry import geometric_valid_mask, io_from_half_diff
@@ -104,3 +106,17 @@ def builtin_table(name):
     table[~valid] = -CHANNEL_SCALE
     table[valid] = np.maximum(np.nan_to_num(table[valid], nan=0.0, posinf=0.0), 0.0)
     return table
+
+
+def is_builtin(name) -> bool:
+    """Whether ``name`` means a built-in material: its name, unless a file of that name exists (then the file)."""
+    return name in BUILTIN and not Path(name).exists()
+
+
+def load_material(name_or_path):
+    """The table of a built-in material by name (:func:`is_builtin`), else of the MERL file at that path."""
+    if is_builtin(name_or_path):
+        return builtin_table(name_or_path)
+    from .merl import read_merl
+
+    return read_merl(name_or_path)
