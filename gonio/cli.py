@@ -20,8 +20,10 @@ import shlex
 import sys
 from pathlib import Path
 
+from .errors import GonioError
 from . import __version__
 from .bench import common
+from .jsonable import jsonable
 
 PROG = "gonio"
 
@@ -32,7 +34,7 @@ JSON_NOTE = ("With --json, infinite figures (a perfect match: PSNR of identical 
              "written as null, since JSON has no infinity.")
 
 
-class UsageError(Exception):
+class UsageError(GonioError):
     """Something the user asked for cannot be done; the message says what and what is accepted."""
 
 
@@ -130,7 +132,7 @@ def _metric_lines(values):
 
 
 def _print_json(obj):
-    print(json.dumps(common.jsonable(obj), allow_nan=False))
+    print(json.dumps(jsonable(obj), allow_nan=False))
 
 
 # --------------------------------------------------------------------------- render
@@ -702,6 +704,8 @@ def _run_to_end(engine, online, run_id, desc):
 
 
 def _add_acquire(sub):
+    from .acquisition.plan import DEFAULT_EXPOSURE_MS
+
     p = sub.add_parser("acquire", help="measure a plan on a rig, reconstructing online",
                        description="Run a plan on a rig (SerialRig, protocol v1) into a SQLite sample store, "
                                    "with an online reconstruction and its held-out error estimate on the "
@@ -714,7 +718,8 @@ def _add_acquire(sub):
     p.add_argument("--run", type=_positive_int, metavar="ID",
                    help="go on with this run of the store (paused, failed or interrupted) instead of a new one")
     p.add_argument("--exposure", type=_positive_float, default=None, metavar="MS",
-                   help="exposure of a reading and of the lamp reference in ms (default 100)")
+                   help="exposure of a reading and of the lamp reference in ms (default: the plan's, "
+                        f"{DEFAULT_EXPOSURE_MS:g} unless the plan names another)")
     p.add_argument("--every", type=_positive_int, default=5000, metavar="K",
                    help="reconstruct online every K readings (default 5000)")
     p.add_argument("--reference", metavar="NAME|PATH.binary",
@@ -798,6 +803,8 @@ def _cmd_acquire(args):
 
 
 def _add_demo(sub):
+    from .acquisition.plan import DEFAULT_EXPOSURE_MS
+
     p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
                        description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
                                    "run, measure it over the serial protocol into a SQLite store, reconstruct "
@@ -810,7 +817,7 @@ def _add_demo(sub):
     p.add_argument("--rate", type=_rate, default=0.05, help="share of the valid cells to measure (default 0.05)")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the plan's draw (default 0)")
     p.add_argument("--exposure", type=_positive_float, default=None, metavar="MS",
-                   help="exposure of a reading in ms (default the plan's, 10)")
+                   help=f"exposure of a reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
     p.add_argument("--every", type=_positive_int, default=None, metavar="K",
                    help="reconstruct online every K readings (default: four times per run)")
     p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",

@@ -84,18 +84,16 @@ import queue
 import threading
 import time
 
+from ..errors import GonioError
 from ..devices.base import DeviceError, Pose
 from ..devices.calibration import Calibration, CalibrationError, reflectance
 from ..devices.geometry import RigModel, cos_theta_i
 from . import store as _store
+from .plan import DEFAULT_EXPOSURE_MS
+from .states import ALLOWED_ACTIONS, FINAL_STATES, RunState
 
 log = logging.getLogger(__name__)
 
-#: Exposure of a reading and of the lamp reference (ms) when neither the run's options nor its plan
-#: name one (plan files always do; the planner's default is 10 ms, where the simulated lamp's
-#: reference reads 50,000 counts and a specular peak that saturates is measured again at 2.5,
-#: 0.625, ... ms).
-DEFAULT_EXPOSURE_MS = 10.0
 #: A fresh lamp reference after this many readings (follows lamp drift).
 DEFAULT_REFERENCE_EVERY = 500
 #: How many times a saturated reading is taken again, each at a quarter of the exposure.
@@ -117,37 +115,13 @@ WRITE_BATCH = 256
 #: readings nobody heard of, which the resumed run measures again.
 COMMIT_WAIT_S = 0.05
 
-CREATED, RUNNING, PAUSED, COMPLETED, ABORTED, FAILED, INTERRUPTED = (
-    "created", "running", "paused", "completed", "aborted", "failed", "interrupted")
-STATES = _store.STATES
-#: States a run never leaves (the store's).
-FINAL_STATES = _store.FINAL_STATES
-
-
-def _allowed_actions(state):
-    """The actions a state allows, from the store's state changes (:data:`gonio.acquisition.store.TRANSITIONS`).
-
-    ``start`` (or ``resume``) on a paused, failed or interrupted run resumes
-    it at its first unmeasured entry.
-    """
-    becomes = _store.TRANSITIONS.get(state, ())
-    actions = []
-    if state == RUNNING:
-        actions.append("pause")
-    elif RUNNING in becomes:
-        actions.append("start")
-        if state != CREATED:
-            actions.append("resume")
-    if ABORTED in becomes:
-        actions.append("abort")
-    return tuple(actions)
-
-
+CREATED, RUNNING, PAUSED, COMPLETED, ABORTED, FAILED, INTERRUPTED = RunState
+STATES = tuple(RunState)
 #: The actions each state allows.
-ALLOWED = {state: _allowed_actions(state) for state in STATES}
+ALLOWED = ALLOWED_ACTIONS
 
 
-class EngineError(RuntimeError):
+class EngineError(GonioError, RuntimeError):
     """A run cannot do what was asked."""
 
 

@@ -71,6 +71,7 @@ import numpy as np
 import contextlib
 import os
 
+from ..jsonable import jsonable
 from ..reconstruction.fast import FastSettings, reconstruct_fast_log
 from ..reconstruction.geometry import geometric_valid_mask, incoming_cosine
 from ..reconstruction.reconstruct import log_table, reconstruct, table_from_log
@@ -451,7 +452,7 @@ class OnlineReconstruction:
         if not self.record_events:
             return
         try:
-            self.store.add_event(self.run_id, kind, _jsonable(data))
+            self.store.add_event(self.run_id, kind, jsonable(data))
         except Exception:
             log.exception("could not store the %s event of run %s", kind, self.run_id)
 
@@ -497,17 +498,6 @@ def background():
             except OSError:
                 pass
 
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    if isinstance(value, np.generic):
-        return _jsonable(value.item())
-    return value
 
 
 __all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "OnlineReconstruction", "PREVIEW_SETTINGS", "background", "held_out",

@@ -93,6 +93,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GonioError
 from ..files import read_text, write_atomic
 from ..devices.geometry import RigConfigError, RigModel
 from ..reconstruction.geometry import geometric_valid_mask
@@ -149,7 +150,7 @@ _ENTRY_KEYS = ("entry", "cell", "pose_deg")
 _MAX_ENTRY = 2 ** 63 - 1  # SQLite INTEGER
 
 
-class PlanError(ValueError):
+class PlanError(GonioError, ValueError):
     """A plan file (or dict) that is not a valid plan.
 
     The message names the source (the file), the field (``entries[12].pose_deg``)

@@ -60,8 +60,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GonioError
 from ..files import write_atomic
 from .plan import Plan, PlanError
+from .states import FINAL_STATES, READING_STATES, STOPPED_STATES, TRANSITIONS, RunState
 
 __all__ = [
     "BUSY_TIMEOUT_S",
@@ -86,33 +88,8 @@ DEVICE_KINDS = ("port", "simulator")
 #: Seconds a writer waits for another writer (thread or process) before giving up.
 BUSY_TIMEOUT_S = 30.0
 
-#: Run states.  ``created``: not started; ``running``: the engine is measuring;
-#: ``paused``: stopped on request, resumable; ``completed``: every entry
-#: measured; ``aborted``: stopped for good on request; ``failed``: stopped by
-#: an error (``reason`` says which), resumable once the cause is fixed (or
-#: aborted); ``interrupted``: the service died while running
-#: (:meth:`Store.mark_interrupted`), resumable.
-STATES = ("created", "running", "paused", "completed", "aborted", "failed", "interrupted")
-
-#: States a run never leaves.
-FINAL_STATES = ("completed", "aborted")
-
-#: States that set a run's ``finished`` time (a failed run that is resumed has it cleared).
-_STOPPED_STATES = ("completed", "aborted", "failed")
-
-#: ``state -> states it may change to`` (setting the present state again is allowed too).
-TRANSITIONS = {
-    "created": ("running", "aborted", "failed"),
-    "running": ("paused", "completed", "aborted", "failed", "interrupted"),
-    "paused": ("running", "aborted", "failed", "interrupted"),
-    "interrupted": ("running", "aborted", "failed"),
-    "completed": (),
-    "aborted": (),
-    "failed": ("running", "aborted"),
-}
-
-#: States in which a run accepts readings (a reading in flight when a pause was asked for still lands).
-READING_STATES = ("running", "paused")
+#: Run states, as stored (:class:`~gonio.acquisition.states.RunState`).
+STATES = tuple(RunState)
 
 _READING_COLUMNS = ("id", "run_id", "entry", "cell", "la", "le", "sa", "se", "r", "g", "b", "dark", "full_well",
                     "exposure_ms", "gain", "flags", "time", "reflectance_r", "reflectance_g", "reflectance_b")
@@ -192,7 +169,7 @@ _INSERT_READING = (
     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
 
 
-class StoreError(Exception):
+class StoreError(GonioError):
     """Something the store cannot do: a file that is not a store (or of a newer schema), a closed store, ..."""
 
 

@@ -40,9 +40,9 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
+from ..jsonable import jsonable
 from ..reconstruction.grid import GRID_SHAPE
 from .routes import RunId, ServiceDep
-from .service import _clean
 
 log = logging.getLogger(__name__)
 #: The dashboard's files, shipped in the package (pyproject.toml's package-data).
@@ -195,7 +195,7 @@ def history(service, run_id):
         if len(events) < EVENTS_PAGE:
             break
         after = events[-1]["id"]
-    return _clean({"run_id": run_id, "estimates": estimates, "final": final})
+    return jsonable({"run_id": run_id, "estimates": estimates, "final": final})
 
 
 router = APIRouter()

@@ -40,6 +40,8 @@ import json
 import anyio
 from fastapi.sse import format_sse_event
 
+from ..jsonable import jsonable
+
 #: Seconds between two looks at the events table when nothing woke the stream.
 POLL_S = 0.5
 #: Seconds between two progress events of a run.
@@ -107,7 +109,6 @@ def parse_cursor(after, last_event_id, latest):
 
 async def event_stream(service, hub, run_id=None, after=0, heartbeat_s=15.0):
     """The bytes of the stream: the events of run ``run_id`` (every run when None) with id > ``after``, then live ones."""
-    from .service import _clean
 
     cursor = after
     yield format_sse_event(comment=f"gonio events after id {after}", retry=RETRY_MS)
@@ -123,7 +124,7 @@ async def event_stream(service, hub, run_id=None, after=0, heartbeat_s=15.0):
             raise
         for event in events:
             cursor = event["id"]
-            yield format_sse_event(id=str(event["id"]), event=event["kind"], data_str=_json(_clean(event)))
+            yield format_sse_event(id=str(event["id"]), event=event["kind"], data_str=_json(jsonable(event)))
         if len(events) == PAGE:
             continue
         now = time.monotonic()

@@ -38,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import GonioError
 from ..acquisition import store as _store
 from ..acquisition.engine import ALLOWED, RunEngine
 from ..acquisition.online import OnlineReconstruction
@@ -45,6 +46,7 @@ from ..acquisition.plan import format_duration, make_plan
 from ..devices.base import DeviceConnectionError
 from ..devices.geometry import RigModel
 from ..files import write_atomic
+from ..jsonable import jsonable
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +61,7 @@ ABORT_WAIT_S = 30.0
 DEVICE_PREFIX = "device:"
 
 
-class ServiceError(Exception):
+class ServiceError(GonioError):
     """A request the service refuses; ``status`` is the HTTP status, the message says why and what is accepted."""
 
     def __init__(self, status, message, **extra):
@@ -98,21 +100,6 @@ def device_id_of(device):
         except ValueError:
             return None
     return None
-
-
-def _finite_or_none(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def _clean(value):
-    """JSON-safe copy: non-finite floats as None (a perfect PSNR is inf)."""
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    return _finite_or_none(value)
 
 
 def plan_summary(plan_id, data):
@@ -474,7 +461,7 @@ class Service:
                 "version": None, "readings": row["_estimate"].get("readings"), "error_estimate": row["_estimate"],
                 "final": self.table_path(run_id).is_file(), "error": None}
             metrics = row["_metrics"]
-        return _clean({
+        return jsonable({
             "id": run_id, "plan_id": row["plan_id"], "device": row["device"], "device_id": device_id_of(row["device"]),
             "state": state, "reason": row["reason"], "allowed": list(ALLOWED.get(state, ())),
             "created": row["created"], "started": row["started"], "finished": row["finished"],
@@ -504,7 +491,7 @@ class Service:
             if not self.engine.is_active(rid):
                 continue
             p = self.engine.progress(rid)
-            views.append(_clean({"run_id": rid, "state": p["state"], "done": p["done"], "planned": p["planned"],
+            views.append(jsonable({"run_id": rid, "state": p["state"], "done": p["done"], "planned": p["planned"],
                                  "readings_per_s": p["readings_per_s"], "eta_s": p["eta_s"]}))
         return views
 
@@ -583,7 +570,7 @@ class Service:
 
     def events_page(self, run_id, after, limit):
         events = self.store.events(run_id, after=after, limit=limit)
-        return {"events": _clean(events), "next": events[-1]["id"] if len(events) == limit else None,
+        return {"events": jsonable(events), "next": events[-1]["id"] if len(events) == limit else None,
                 "last_id": events[-1]["id"] if events else after}
 
     def export(self, run_id, kind):

@@ -20,7 +20,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ..errors import GonioError
 from ..files import write_atomic
+from ..jsonable import jsonable
 from ..reconstruction.merl import read_merl
 
 #: The seed paper's six materials, in the order of its table.
@@ -52,7 +54,7 @@ TOOL_NAME = "nbrdf_to_merl.py"
 CACHE_ROOT = Path("~/.cache/gonio/merl")
 
 
-class BenchError(ValueError):
+class BenchError(GonioError, ValueError):
     """A benchmark cannot run as asked (missing tool or table, unknown material...)."""
 
 
@@ -220,17 +222,6 @@ def header_markdown(header, runs=()) -> str:
 
 
 # --------------------------------------------------------------------------- numbers
-
-
-def jsonable(value):
-    """``value`` with every non-finite float replaced by ``None`` (JSON has no inf)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    return value
 
 
 #: Metrics stored as ``null`` in JSON when infinite (a perfect render).

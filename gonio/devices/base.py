@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import GonioError
 from .protocol import Flag
 
 AXES = ("light_azimuth", "light_elevation", "sensor_azimuth", "sensor_elevation")
@@ -83,7 +84,7 @@ class Reading:
         return Flag.SATURATED in self.flags
 
 
-class DeviceError(RuntimeError):
+class DeviceError(GonioError, RuntimeError):
     """A device failed; ``transcript`` holds the last lines exchanged, for the report."""
 
     def __init__(self, message, transcript=()):

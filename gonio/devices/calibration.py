@@ -28,13 +28,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import GonioError
 from .base import Reading
 
 #: Largest accepted |dark exposure - reported dark level|, as a fraction of full well.
 DARK_TOLERANCE = 0.01
 
 
-class CalibrationError(ValueError):
+class CalibrationError(GonioError, ValueError):
     """A reading cannot be turned into reflectance (saturated, mismatched, bad geometry...)."""
 
 

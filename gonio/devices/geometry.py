@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GonioError
 from ..files import read_text
 from ..reconstruction.geometry import geometric_valid_mask, half_diff_from_io, half_diff_of_pair, io_from_half_diff
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS, N_PHI_D, N_THETA_D, N_THETA_H, cell_angles
@@ -87,7 +88,7 @@ _TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "axes")
 _AXIS_KEYS = ("min", "max", "speed", "accel")
 
 
-class RigConfigError(ValueError):
+class RigConfigError(GonioError, ValueError):
     """A rig geometry file (or dict) that is not a valid rig.
 
     The message names the file, the key (dotted, e.g. ``axes.light_azimuth.speed``)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from ..errors import GonioError
+
 PROTOCOL_VERSION = 1
 REQUEST_START = ">"
 REPLY_START = "<"
@@ -23,7 +25,7 @@ UNKNOWN_ID = "--"
 MAX_LINE = 256
 
 
-class ProtocolError(ValueError):
+class ProtocolError(GonioError, ValueError):
     """A line that is not a valid frame; ``reason`` is the reject code a device answers with."""
 
     def __init__(self, message, reason="BADFRAME", message_id=None):

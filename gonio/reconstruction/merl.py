@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GonioError
 from ..files import write_atomic
 from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
 
@@ -65,7 +66,7 @@ _CHANNEL_NAMES = ("red", "green", "blue")
 _ACCEPTED = "only the standard MERL grid 90 90 180 is accepted"
 
 
-class MerlFormatError(ValueError):
+class MerlFormatError(GonioError, ValueError):
     """A file is not a usable MERL ``.binary`` table, or a table cannot be written as one.
 
     It is a :class:`ValueError` so that callers who validate user input in

@@ -33,6 +33,8 @@ import sys
 import tempfile
 import time
 
+from ..errors import GonioError
+
 LISTENING = "listening on "
 #: Seconds to wait for the ``listening on`` line (building a built-in table takes ~1-2 s).
 START_TIMEOUT = 60.0
@@ -48,7 +50,7 @@ def _stop_leftovers():
         stop_simulator(proc, timeout=2.0)
 
 
-class SimulatorStartError(RuntimeError):
+class SimulatorStartError(GonioError, RuntimeError):
     """The simulator exited or stayed silent before announcing its address."""
 
 
