@@ -17,7 +17,7 @@ the run completed); ``poll_p50_ms`` / ``poll_p99_ms`` -- latency of the
 polls during the acquisition (online reconstructions included); the p99 of
 the polls made while an online reconstruction was running and while the
 final table was being made are reported beside it.  Targets:
-``readings_per_s`` >= 300 and ``poll_p99_ms`` < 50.  Polls come from this
+:data:`TARGET_READINGS_PER_S` and :data:`TARGET_POLL_P99_MS`.  Polls come from this
 process and the machine is shared by the three processes, so the figures
 depend on the load (the load average is recorded).
 """

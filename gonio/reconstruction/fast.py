@@ -1,34 +1,22 @@
-"""gonio's own reconstructor: one global, frequency-weighted l1 problem solved by FISTA.
+"""gonio's own reconstructor: one global, frequency-weighted l1 problem in the DCT domain, solved by FISTA.
 
-Why it beats the seed's block-wise SPGL1:
+:func:`reconstruct_fast_log` takes a mask of the measured cells and the log
+table holding their ``log(rho + eps)`` values (see :mod:`.transforms`) and
+returns the whole ``(3, 90, 90, 180)`` log table;
+:func:`gonio.reconstruction.reconstruct.reconstruct` wraps it with the log
+mapping for callers that hold reflectances::
 
-* **One global 3-D DCT** over the whole ``90 x 90 x 180`` log table instead of
-  independent sub-blocks: no block edges, and a region with few samples
-  borrows from its neighbours, so 1 % sampling no longer collapses.
-* **Frequency-weighted l1**: the penalty of a coefficient grows with its
-  frequency (``1 + frequency_weight * f / f_max``).  BRDFs in the log domain are
-  smooth with a few sharp features, so high frequencies must earn their
-  place; plain l1 spends the few samples on noise-like high frequencies.
-* **A smooth warm start**: normalised Gaussian convolution of the samples
-  (nearest-sample fill where the samples are sparse, such as the cells below
-  the horizon that are never measured) gives FISTA an estimate that is
-  already close, so 36 iterations with continuation suffice.
-* **FISTA with continuation**: the penalty falls geometrically from a
-  coarse to a fine level; the sensing operator is a mask after an
-  orthonormal transform, so the natural step is exactly 1 (over-relaxed as
-  far as stays stable for exact readings), and nothing is tuned per material.
-* **A robust log offset** (:func:`~.transforms.log_offsets`): a few zeros in
-  a bright table do not dig holes in the log domain.
-* **float32, ``scipy.fft`` workers and threaded in-place passes**: all
-  three channels in one batched transform, every core busy.
+    from gonio.reconstruction.reconstruct import reconstruct
+    table = reconstruct(cells, values, method="fast")            # exact readings
+    table = reconstruct(cells, values, method="fast", noise=0.01)  # 1 % relative noise
 
-The cells below the horizon are free variables of the problem: they are
-never measured and never scored, so the solver extends the table smoothly
-into them instead of seeing a cliff that the DCT would ring around.
-
-With noisy samples (``noise > 0``, the relative standard deviation of a
-reading) the final penalty is raised to the noise level and measured cells
-keep the solver's denoised value instead of the reading.
+How it works: a smooth warm start (normalised Gaussian convolution of the
+samples), then FISTA with continuation on one global 3-D DCT of the log
+table, with an l1 penalty that grows with frequency; cells below the horizon
+are free variables.  :class:`FastSettings` holds the knobs (the defaults are
+what every benchmark uses).  With ``noise > 0`` the final penalty is raised
+to the noise level and measured cells keep the denoised value.  Why each of
+these choices: docs/reconstruction.md.
 """
 
 from __future__ import annotations

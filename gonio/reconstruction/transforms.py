@@ -1,26 +1,16 @@
-"""The log mapping and DCT bases both reconstructors share.
+"""The log mapping and the DCT bases both reconstructors share.
 
-BRDF values span five decades (a diffuse floor next to a mirror-like
-peak), so both methods work on ``log(rho + eps)``: in that domain the table
-is smooth and its DCT coefficients decay fast, which is what makes sparse
-recovery work.  ``eps`` keeps zeros finite and stops the darkest cells, which
-renders barely show, from dominating the fit; it scales with the material.
-
-The seed paper does not say how it maps zeros, so ``paper`` gets the plain
-rule, 1 % of each channel's median reading.  ``fast`` also lifts ``eps`` to
-half the 5th percentile of the positive readings, so that a few per cent of
-near-zero cells cannot dig holes far below the rest.  That is what a bright
-near-diffuse table needs (spectralon, white paper, felts: a sprinkling of
-exact zeros among values around 0.3, which the plain rule turns into holes
-five log units deep that the solver smears into speckle).  Where dark cells
-are common (a near-mirror, with a fifth of its cells at zero) the
-percentile is tiny and the plain rule stands; for a paint it raises
-``eps`` to about a third of the median, which loses nothing measurable.
-The constants were picked on 8 of the 100 MERL materials (none of the
-seed's six) and on 10 RGL ones that the generalisation bench also scores
-(its five worst and every tenth): at 5 % the robust rule gains 3 dB of
-render PSNR on those RGL ones (their worst from 36.1 to 40.4 dB) and 0.5 dB
-on the MERL ones, and loses 0.2 dB on the MERL ones at 1 %.
+Both methods work on ``log(rho + eps)``, where a BRDF is smooth and its DCT
+coefficients decay fast.  :func:`log_offsets` picks ``eps`` per channel from
+the measured values: the plain rule (``robust=False``, the seed's ``paper``
+method: :data:`LOG_OFFSET_FRACTION` of the median) or, for ``fast``, that
+raised to a floor of :data:`LOW_PERCENTILE_FRACTION` of the
+:data:`LOW_PERCENTILE`-th percentile of the positive readings, so a few
+exact zeros do not dig holes in the log domain.  :func:`to_log` and
+:func:`from_log` map between the domains; :func:`dct_matrix` and
+:func:`inverse_dct_basis` are the orthonormal DCT-II bases of the block
+solver.  Why the floor, and how its constants were chosen:
+docs/reconstruction.md.
 """
 
 from __future__ import annotations
