@@ -32,7 +32,6 @@ from scipy import ndimage
 from .grid import GRID_SHAPE
 
 
-
 @dataclass(frozen=True)
 class FastSettings:
     """Knobs of the ``fast`` solver; the defaults are what every benchmark uses.
