@@ -238,8 +238,8 @@ def run(*, material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLERS
                                    load_average_at_start=load)
     result = measure(material=material, rate=rate, pollers=pollers, interval=interval)
     header["load_average_at_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    rate, p99 = result["readings_per_s"], result["poll_p99_ms"]
-    result["readings_passed"] = rate is not None and rate >= TARGET_READINGS_PER_S
+    per_s, p99 = result["readings_per_s"], result["poll_p99_ms"]
+    result["readings_passed"] = per_s is not None and per_s >= TARGET_READINGS_PER_S
     result["poll_passed"] = p99 is not None and p99 < TARGET_POLL_P99_MS and result["poll_failures"] == 0
     result["target_passed"] = result["readings_passed"] and result["poll_passed"]
     data = {"bench": NAME, "runs": [header], "targets": {"readings_per_s": TARGET_READINGS_PER_S,
