@@ -1,118 +1,22 @@
-"""``SerialRig`` byte for byte, without the simulator.
+"""``SerialRig`` byte for byte over a real link, without the simulator.
 
-In the manner of PyMeasure's ``expected_protocol``: each test states the
-exact request bytes the driver must send and the exact bytes the rig
-answers.  The rig is a scripted peer thread behind a real TCP socket
-(``socket://127.0.0.1:PORT``), so the driver does real I/O through pyserial;
-the peer checks every request it reads against the script, and the test
-fails if the driver sent anything else, or not everything.  One test runs
-over pyserial's ``loop://`` with the replies pre-loaded.
+Each test states the exact request bytes every command must send and the
+exact bytes the rig answers, through a :class:`~gonio.devices.link.SerialLink`
+on a scripted peer behind a TCP socket (:class:`link_support.ScriptedPeer`):
+the frames on the wire are checked, where ``test_serial_rig.py`` checks the
+commands' parsing over a link in memory.
 """
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
 
 import pytest
+from link_support import HELLO, ID_OK, ScriptedPeer, make, rep, req
 
-from gonio.devices.base import (DeviceConnectionError, DeviceError, DeviceFault, DeviceRejected, DeviceTimeout,
-                                Pose)
-from gonio.devices.protocol import Flag, checksum
+from gonio.devices.base import DeviceError, DeviceFault, DeviceRejected, DeviceTimeout, Pose
+from gonio.devices.protocol import Flag
 from gonio.devices.serial_rig import ProtocolVersionError, SerialRig
-
-
-def req(body):
-    """The exact request frame of ``body`` (e.g. ``"01 ID"``)."""
-    return f">{body}*{checksum(body)}\n".encode()
-
-
-def rep(body):
-    """The exact reply frame of ``body`` (e.g. ``"01 OK IDLE 0041"``)."""
-    return f"<{body}*{checksum(body)}\n".encode()
-
-
-ID_OK = b"<01 OK IDLE 0041 gonio-sim 1 0.1.0 SIM-0001*BB\n"  # protocol.md section 7, verbatim
-CLOSE = "close"      # script step: drop the connection and accept the next one
-SILENT = []          # script step's replies: answer nothing
-
-
-class ScriptedPeer:
-    """A rig that follows a script: ``[(expected request bytes, [reply bytes, ...]) | CLOSE, ...]``."""
-
-    def __init__(self, script):
-        self.script = list(script)
-        self.server = socket.create_server(("127.0.0.1", 0))
-        self.server.settimeout(5)
-        self.url = f"socket://127.0.0.1:{self.server.getsockname()[1]}"
-        self.received = []
-        self.errors = []
-        self.done = False
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _lines(self, conn):
-        buf = b""
-        while True:
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                yield line + b"\n"
-            try:
-                chunk = conn.recv(4096)
-            except (socket.timeout, OSError):
-                return
-            if not chunk:
-                return
-            buf += chunk
-
-    def _run(self):
-        try:
-            conn, _ = self.server.accept()
-            conn.settimeout(5)
-            lines = self._lines(conn)
-            for step in self.script:
-                if step == CLOSE:
-                    conn.close()
-                    conn, _ = self.server.accept()
-                    conn.settimeout(5)
-                    lines = self._lines(conn)
-                    continue
-                expected, replies = step
-                line = next(lines, None)
-                self.received.append(line)
-                if line != expected:
-                    self.errors.append(f"expected {expected!r}, got {line!r}")
-                    return
-                for reply in replies:
-                    conn.sendall(reply)
-            self.done = True
-            conn.settimeout(0.3)
-            for line in lines:  # anything more is unexpected
-                self.received.append(line)
-                self.errors.append(f"unexpected request {line!r} after the script")
-        except Exception as error:  # noqa: BLE001 - reported to the test
-            self.errors.append(f"peer failed: {error!r}")
-        finally:
-            self.server.close()
-
-    def check(self, rig=None):
-        if rig is not None:
-            rig.close()
-        self.thread.join(5)
-        assert not self.errors, self.errors
-        assert self.done, f"the script was not finished; received {self.received!r}"
-
-
-def make(script, **options):
-    peer = ScriptedPeer(script)
-    options.setdefault("reply_timeout", 0.2)
-    options.setdefault("reconnect_backoff", 0.01)
-    return peer, SerialRig(peer.url, **options)
-
-
-HELLO = (req("01 ID"), [ID_OK])
-
 
 # --------------------------------------------------------------------------- exact bytes
 
@@ -174,168 +78,6 @@ def test_identify_returns_the_id_fields():
     peer.check(rig)
 
 
-def test_ids_cycle_from_99_to_00():
-    script = [HELLO] + [(req(f"{i:02d} STATUS"), [rep(f"{i:02d} OK IDLE 0000")]) for i in range(2, 100)]
-    script += [(req("00 STATUS"), [rep("00 OK IDLE 0000")]), (req("01 STATUS"), [rep("01 OK IDLE 0000")])]
-    peer, rig = make(script)
-    rig.connect()
-    for _ in range(100):
-        rig.status()
-    peer.check(rig)
-
-
-# --------------------------------------------------------------------------- stale, damaged, lost
-
-
-def test_a_stale_reply_is_discarded_and_the_right_one_taken():
-    peer, rig = make([
-        HELLO,
-        (req("02 GET GAIN"), [rep("02 OK IDLE 0000 1")]),
-        # the late answer to an earlier MEAS (id 97), with other counts, arrives first
-        (req("03 MEAS 10"), [rep("97 OK IDLE 0000 9 9 9 100 1000000"),
-                             rep("03 OK IDLE 0000 2150.25 1873.5 1402.125 100 1000000")]),
-    ])
-    rig.connect()
-    assert rig.measure(10).counts == (2150.25, 1873.5, 1402.125)
-    assert rig.stats["stale"] == 1 and rig.stats["retries"] == 0
-    assert any("stale" in line and "<97" in line for line in rig.transcript_lines())
-    peer.check(rig)
-
-
-@pytest.mark.parametrize("damage", [
-    lambda frame: frame.replace(b"2150.25", b"2150.35"),       # a flipped digit: bad checksum
-    lambda frame: frame[:-4] + b"\n",                          # truncated: no checksum
-    lambda frame: b"\x00\xff<" + frame[4:],                    # the id lost in line noise
-    lambda frame: frame.replace(b" 100 ", b" 1e999 "),         # a checksum the damage happened to keep
-], ids=["bad-checksum", "truncated", "garbled-id", "non-number"])
-def test_a_damaged_reply_makes_the_same_request_go_again_with_the_same_id(damage):
-    good = rep("03 OK IDLE 0000 2150.25 1873.5 1402.125 100 1000000")
-    bad = damage(good)
-    if b"1e999" in bad:  # re-frame it so that only the data, not the checksum, betray it
-        bad = rep(bad[1:bad.index(b"*")].decode())
-    peer, rig = make([
-        HELLO,
-        (req("02 GET GAIN"), [rep("02 OK IDLE 0000 1")]),
-        (req("03 MEAS 10"), [bad]),
-        (req("03 MEAS 10"), [good]),
-        (req("03 MEAS 10"), [good]),  # after damage, a reply is taken once two copies agree
-    ])
-    rig.connect()
-    assert rig.measure(10).counts == (2150.25, 1873.5, 1402.125)
-    assert rig.stats["retries"] == 1 and rig.stats["confirmations"] == 1
-    peer.check(rig)
-
-
-def test_after_damage_replies_are_taken_only_when_two_copies_agree():
-    good = rep("04 OK IDLE 0000 2150.25 1873.5 1402.125 100 1000000")
-    # a damaged copy whose checksum still matches (two bytes changed, their sum kept)
-    forged = rep("04 OK IDLE 0000 2150.25 1873.5 1402.125 100 1000000").replace(b"2150.25", b"2160.15")
-    assert forged[-4:-1] == good[-4:-1]
-    peer, rig = make([
-        HELLO,
-        (req("02 GET GAIN"), [rep("02 OK IDLE 0000 1")[:-5] + b"*00\n"]),  # damaged: the link is suspect now
-        (req("02 GET GAIN"), [rep("02 OK IDLE 0000 1")]),
-        (req("02 GET GAIN"), [rep("02 OK IDLE 0000 1")]),
-        (req("03 SET LAMP ON"), [rep("03 OK IDLE 0000")]),
-        (req("03 SET LAMP ON"), [rep("03 OK IDLE 0000")]),
-        (req("04 MEAS 10"), [forged]),
-        (req("04 MEAS 10"), [good]),   # disagrees with the first copy: neither is taken
-        (req("04 MEAS 10"), [good]),   # agrees with the second: taken
-    ])
-    rig.connect()
-    assert rig.gain() == 1
-    rig.set_lamp(True)
-    assert rig.measure(10).counts == (2150.25, 1873.5, 1402.125)
-    peer.check(rig)
-
-
-def test_confirm_never_takes_the_first_intact_reply():
-    peer, rig = make([
-        HELLO,
-        (req("02 STATUS"), [b"<02 OK IDLE 0000*00\n"]),
-        (req("02 STATUS"), [rep("02 OK IDLE 0000")]),
-    ], confirm="never")
-    rig.connect()
-    rig.status()
-    assert rig.stats["confirmations"] == 0
-    peer.check(rig)
-
-
-def test_noise_before_the_start_character_and_empty_lines_are_ignored():
-    peer, rig = make([
-        HELLO,
-        (req("02 POS"), [b"\r\n", b"#@!" + rep("02 OK IDLE 0000 1 2 3 4").replace(b"\n", b"\r\n")]),
-    ])
-    rig.connect()
-    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
-    assert rig.stats["retries"] == 0 and rig.stats["confirmations"] == 0
-    peer.check(rig)
-
-
-def test_a_line_without_a_start_character_is_a_damaged_reply():
-    # the rig sends nothing unsolicited, so such a line is most likely our reply with its '<' hit
-    peer, rig = make([
-        HELLO,
-        (req("02 POS"), [b"\x00\x13 ~ line noise ~\r\n"]),
-        (req("02 POS"), [rep("02 OK IDLE 0000 1 2 3 4")]),
-        (req("02 POS"), [rep("02 OK IDLE 0000 1 2 3 4")]),
-    ])
-    rig.connect()
-    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
-    assert rig.stats["retries"] == 1
-    peer.check(rig)
-
-
-def test_a_lost_reply_is_asked_for_again_and_the_cached_answer_taken():
-    peer, rig = make([
-        HELLO,
-        (req("02 MOVE 0 30 120 30"), SILENT),
-        (req("02 MOVE 0 30 120 30"), [rep("02 OK BUSY 0000")]),
-        (req("03 STATUS"), [rep("03 OK IDLE 0000")]),
-    ], reply_timeout=0.05)
-    rig.connect()
-    rig.move_to(Pose.from_degrees(0, 30, 120, 30), timeout=1)
-    assert rig.stats["retries"] == 1 and rig.stats["timeouts"] == 1
-    peer.check(rig)
-
-
-def test_no_reply_at_all_gives_device_timeout_with_the_transcript():
-    peer, rig = make([HELLO] + [(req("02 STATUS"), SILENT)] * 3, reply_timeout=0.05, retries=2)
-    rig.connect()
-    t0 = time.monotonic()
-    with pytest.raises(DeviceTimeout) as timeout:
-        rig.status()
-    assert time.monotonic() - t0 < 1.0
-    error = timeout.value
-    assert "no valid reply to STATUS (id 02) after 3 attempt(s)" in str(error)
-    sent = [line for line in error.transcript if " TX " in line]
-    assert len(sent) >= 3 and all(repr(req("02 STATUS")) in line for line in sent[-3:])
-    assert "last lines" in str(error) and ">02 STATUS" in str(error)
-    peer.check(rig)
-
-
-def test_rj_badck_makes_the_request_go_again():
-    peer, rig = make([
-        HELLO,
-        (req("02 SET LAMP ON"), [rep("02 RJ IDLE 0040 BADCK")]),
-        (req("02 SET LAMP ON"), [rep("-- RJ IDLE 0040 BADCK")]),   # the rig could not even read the id
-        (req("02 SET LAMP ON"), [rep("02 OK IDLE 0000")]),
-        (req("02 SET LAMP ON"), [rep("02 OK IDLE 0000")]),         # the confirming copy
-    ])
-    rig.connect()
-    rig.set_lamp(True)
-    assert rig.stats["retries"] == 2
-    peer.check(rig)
-
-
-def test_rj_badck_every_time_gives_up_after_the_retries():
-    peer, rig = make([HELLO] + [(req("02 HOME"), [rep("02 RJ IDLE 0041 BADCK")])] * 2, retries=1)
-    rig.connect()
-    with pytest.raises(DeviceTimeout, match="request damaged on the way"):
-        rig.home(timeout=1)
-    peer.check(rig)
-
-
 # --------------------------------------------------------------------------- rejections, faults, timeouts
 
 
@@ -389,7 +131,7 @@ class AlwaysBusyPeer(ScriptedPeer):
                 if command == "STOP":
                     break
             self.done = True
-        except Exception as error:  # noqa: BLE001 - reported to the test
+        except Exception as error:
             self.errors.append(repr(error))
         finally:
             self.server.close()
@@ -423,71 +165,3 @@ def test_a_version_2_rig_with_another_id_layout_is_refused_as_such():
         rig.connect()
     peer.check(rig)
 
-
-# --------------------------------------------------------------------------- the port going away
-
-
-def test_the_driver_reconnects_and_sends_the_request_again():
-    peer, rig = make([
-        HELLO,
-        (req("02 MEAS 10"), []), CLOSE,            # the connection drops before the reply
-        (req("02 MEAS 10"), [rep("02 OK IDLE 0000 5 6 7 1 1000")]),
-    ])
-    rig._gain = 1
-    rig.connect()
-    assert rig.measure(10).counts == (5, 6, 7)
-    assert rig.stats["reconnects"] == 1
-    peer.check(rig)
-
-
-def test_a_port_that_never_comes_back_is_a_connection_error():
-    peer, rig = make([HELLO], reconnect_attempts=2)
-    rig.connect()
-    peer.check()  # the peer has closed the connection and stopped listening: reopening is refused
-    with pytest.raises(DeviceConnectionError, match="did not come back after 2 reconnection attempt"):
-        rig.status()
-
-
-def test_connecting_to_nothing_is_a_connection_error():
-    with socket.create_server(("127.0.0.1", 0)) as s:
-        port = s.getsockname()[1]
-    with pytest.raises(DeviceConnectionError, match="cannot open"):
-        SerialRig(f"socket://127.0.0.1:{port}").connect()
-
-
-# --------------------------------------------------------------------------- loop:// and the transcript
-
-
-def test_over_loop_with_preloaded_replies(tmp_path):
-    log = tmp_path / "rig.log"
-    rig = SerialRig("loop://", reply_timeout=0.2, transcript=log)
-    rig.open()
-    # loop:// reads back what is written: the replies go in first, the driver's own
-    # requests come back after them and are ignored as lines without a reply start
-    rig.port.write(ID_OK + rep("57 OK IDLE 0000 1 1 1 1 1") + rep("02 OK IDLE 0000 8")
-                   + rep("03 OK IDLE 0000 3 2 1 0 10"))
-    rig.connect()
-    assert rig.gain() == 8
-    assert rig.measure(1).counts == (3, 2, 1)
-    # what the driver wrote came back after the replies: exactly its three requests
-    echoed = bytes(rig._buffer) + rig.port.read(rig.port.in_waiting)
-    assert echoed == b">01 ID*F2\n" + req("02 GET GAIN") + req("03 MEAS 1")
-    rig.close()
-    text = log.read_text().splitlines()
-    assert any(" TX b'>01 ID*F2\\n'" in line for line in text)
-    assert any(" RX " in line and "<57" in line and "stale" in line for line in text)
-
-
-def test_the_transcript_has_timestamped_lines(tmp_path):
-    import datetime
-
-    peer, rig = make([HELLO, (req("02 STATUS"), [rep("02 OK IDLE 0000")])], transcript=tmp_path / "t.log")
-    rig.connect()
-    rig.status()
-    peer.check(rig)
-    lines = (tmp_path / "t.log").read_text().splitlines()
-    exchange = [line for line in lines if " TX " in line or " RX " in line]
-    assert [line.split(" ", 1)[1] for line in exchange] == [
-        "TX b'>01 ID*F2\\n'", f"RX {ID_OK!r}", f"TX {req('02 STATUS')!r}", f"RX {rep('02 OK IDLE 0000')!r}"]
-    for line in exchange:
-        datetime.datetime.fromisoformat(line.split(" ", 1)[0])
