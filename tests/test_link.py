@@ -13,13 +13,18 @@ not everything.  Most tests drive the link through ``SerialRig``'s commands
 
 from __future__ import annotations
 
+import datetime
+import logging
 import socket
 import time
+import tracemalloc
 
 import pytest
 from link_support import CLOSE, HELLO, ID_OK, SILENT, make, rep, req
 
 from gonio.devices.base import DeviceConnectionError, DeviceTimeout, Pose
+from gonio.devices.link import CHUNK
+from gonio.devices.protocol import MAX_LINE
 from gonio.devices.serial_rig import SerialRig
 
 # --------------------------------------------------------------------------- message ids
@@ -244,8 +249,6 @@ def test_over_loop_with_preloaded_replies(tmp_path):
 
 
 def test_the_transcript_has_timestamped_lines(tmp_path):
-    import datetime
-
     peer, rig = make([HELLO, (req("02 STATUS"), [rep("02 OK IDLE 0000")])], transcript=tmp_path / "t.log")
     rig.connect()
     rig.status()
@@ -256,3 +259,107 @@ def test_the_transcript_has_timestamped_lines(tmp_path):
         "TX b'>01 ID*F2\\n'", f"RX {ID_OK!r}", f"TX {req('02 STATUS')!r}", f"RX {rep('02 OK IDLE 0000')!r}"]
     for line in exchange:
         datetime.datetime.fromisoformat(line.split(" ", 1)[0])
+
+
+# --------------------------------------------------------------------------- the 256-byte line limit
+
+
+def pos_reply(mid, length):
+    """A valid ``POS`` reply to ``mid`` (degrees 1 2 3 4) whose frame is ``length`` bytes before its LF."""
+    head, tail = f"{mid} OK IDLE 0000 1.", " 2 3 4"
+    body = head + "0" * (length - 4 - len(head) - len(tail)) + tail   # '<' + body + '*CK'
+    frame = rep(body)
+    assert len(frame) == length + 1
+    return frame
+
+
+def test_a_reply_of_exactly_the_line_limit_is_taken():
+    peer, rig = make([HELLO, (req("02 POS"), [pos_reply("02", MAX_LINE)]),
+                      (req("03 POS"), [pos_reply("03", MAX_LINE)[:-1] + b"\r\n"])])  # a CR before the LF is no byte
+    rig.connect()
+    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
+    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
+    assert rig.stats["damaged"] == 0 and rig.stats["retries"] == 0
+    peer.check(rig)
+
+
+@pytest.mark.parametrize("pieces", [1, 7], ids=["one-chunk", "in-pieces"])
+def test_an_overlong_line_is_dropped_and_counted_and_the_next_valid_reply_taken(pieces):
+    # one byte over the limit, and valid but for its length: a frame the codec alone would take
+    long = pos_reply("02", MAX_LINE + 1)
+    size = -(-len(long) // pieces)
+    peer, rig = make([
+        HELLO,
+        (req("02 POS"), [long[i:i + size] for i in range(0, len(long), size)]),
+        (req("02 POS"), [pos_reply("02", 40)]),
+        (req("02 POS"), [pos_reply("02", 40)]),   # after damage, a reply is taken once two copies agree
+    ])
+    rig.connect()
+    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
+    assert rig.stats["overlong"] == 1 and rig.stats["damaged"] == 1 and rig.stats["retries"] == 1
+    assert any("longer than 256 bytes" in line for line in rig.transcript_lines())
+    peer.check(rig)
+
+
+def test_a_valid_reply_right_behind_an_overlong_line_is_taken():
+    long = b"<" + b"x" * 5000 + b"\n"
+    peer, rig = make([
+        HELLO,
+        (req("02 POS"), [long + pos_reply("02", 40)]),   # both in one send: read in the same chunk
+        (req("02 POS"), [pos_reply("02", 40)]),
+        (req("02 POS"), [pos_reply("02", 40)]),
+    ])
+    rig.connect()
+    assert rig.position().degrees() == pytest.approx((1, 2, 3, 4))
+    assert rig.stats["overlong"] == 1 and rig.stats["retries"] == 1
+    peer.check(rig)
+
+
+def test_a_peer_sending_only_overlong_lines_gives_a_clear_error():
+    long = b"<02 OK IDLE 0000 " + b"9" * 1000 + b"\n"
+    peer, rig = make([HELLO] + [(req("02 POS"), [long])] * 3, retries=2)
+    rig.connect()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeout) as timeout:
+        rig.position()
+    assert time.monotonic() - t0 < 1.0
+    assert "after 3 attempt(s)" in str(timeout.value)
+    assert "a line longer than the protocol's limit of 256 bytes" in str(timeout.value)
+    assert rig.stats["overlong"] == 3
+    peer.check(rig)
+
+
+def test_a_peer_babbling_without_end_of_line_does_not_grow_memory():
+    babble = b"<" + b"7" * 2_000_000   # 2 MB, no LF ever
+    peer, rig = make([HELLO, (req("02 POS"), [babble]), (req("02 POS"), SILENT)], retries=1)
+    rig.connect()
+    tracemalloc.start()
+    try:
+        with pytest.raises(DeviceTimeout, match="still inside a line longer than 256 bytes"):
+            rig.position()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 200_000
+    assert len(rig.link._buffer) <= MAX_LINE + CHUNK
+    assert rig.stats["overlong"] == 1 and rig.stats["timeouts"] == 1
+    peer.check(rig)
+
+
+# --------------------------------------------------------------------------- the logger
+
+
+def test_every_line_goes_to_the_link_logger_at_debug(caplog):
+    peer, rig = make([HELLO, (req("02 STATUS"), [rep("02 OK IDLE 0000")])])
+    with caplog.at_level(logging.DEBUG, logger="gonio.devices.link"):
+        rig.connect()
+        rig.status()
+    peer.check(rig)
+    records = [r for r in caplog.records if r.name == "gonio.devices.link"]
+    assert all(r.levelno == logging.DEBUG for r in records)
+    exchange = [r.getMessage().split(" ", 1) for r in records if " TX " in r.getMessage() or " RX " in r.getMessage()]
+    assert [text for _, text in exchange] == [
+        f"{peer.url} TX b'>01 ID*F2\\n'", f"{peer.url} RX {ID_OK!r}",
+        f"{peer.url} TX {req('02 STATUS')!r}", f"{peer.url} RX {rep('02 OK IDLE 0000')!r}"]
+    for stamp, _ in exchange:
+        datetime.datetime.fromisoformat(stamp)

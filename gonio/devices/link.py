@@ -405,11 +405,13 @@ class SerialLink(Link):
             if line is None:
                 self.stats["timeouts"] += 1
                 self.note(f"no reply to id {mid:02d} in time")
+                if self._skipping:
+                    return None, None, f"no reply in time (still inside a line longer than {MAX_LINE} bytes)"
                 return None, None, "no reply in time"
             if line is OVERLONG:
                 self.stats["overlong"] += 1
                 self._damaged()
-                return None, None, f"damaged reply (a line longer than the protocol's {MAX_LINE} bytes)"
+                return None, None, f"damaged reply (a line longer than the protocol's limit of {MAX_LINE} bytes)"
             at = line.rfind(_START)
             if at < 0:
                 if b">" in line or not line.strip():
