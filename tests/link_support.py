@@ -37,6 +37,16 @@ ID_OK = b"<01 OK IDLE 0041 gonio-sim 1 0.1.0 SIM-0001*BB\n"  # protocol.md secti
 HELLO = (req("01 ID"), [ID_OK])
 CLOSE = "close"      # script step: drop the connection and accept the next one
 SILENT = []          # script step's replies: answer nothing
+#: Reject reasons, and words the DeviceRejected of each must say.
+REJECTS = [
+    ("NOTHOMED", "call home() first"),
+    ("RANGE", "outside its accepted range"),
+    ("BLOCKED", "shadow the light"),
+    ("BUSY", "still moving"),
+    ("FAULT", "reset() and then home()"),
+    ("BADARG", "did not accept the arguments"),
+    ("UNKNOWN", "does not know this command"),
+]
 
 
 class ScriptedPeer:

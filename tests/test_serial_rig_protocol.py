@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from link_support import HELLO, ID_OK, ScriptedPeer, make, rep, req
+from link_support import HELLO, ID_OK, REJECTS, ScriptedPeer, make, rep, req
 
 from gonio.devices.base import DeviceError, DeviceFault, DeviceRejected, DeviceTimeout, Pose
 from gonio.devices.protocol import Flag
@@ -81,15 +81,7 @@ def test_identify_returns_the_id_fields():
 # --------------------------------------------------------------------------- rejections, faults, timeouts
 
 
-@pytest.mark.parametrize("reason, words", [
-    ("NOTHOMED", "call home() first"),
-    ("RANGE", "outside its accepted range"),
-    ("BLOCKED", "shadow the light"),
-    ("BUSY", "still moving"),
-    ("FAULT", "reset() and then home()"),
-    ("BADARG", "did not accept the arguments"),
-    ("UNKNOWN", "does not know this command"),
-])
+@pytest.mark.parametrize("reason, words", REJECTS)
 def test_rj_reasons_become_device_rejected_with_the_reason(reason, words):
     peer, rig = make([HELLO, (req("02 MOVE 10 20 -170 30"), [rep(f"02 RJ IDLE 0000 {reason}")])])
     rig.connect()
