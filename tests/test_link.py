@@ -22,7 +22,7 @@ import tracemalloc
 import pytest
 from link_support import CLOSE, HELLO, ID_OK, SILENT, make, rep, req
 
-from gonio.devices.base import DeviceConnectionError, DeviceTimeout, Pose
+from gonio.devices.base import DeviceConnectionError, DeviceError, DeviceTimeout, Pose
 from gonio.devices.link import CHUNK
 from gonio.devices.protocol import MAX_LINE
 from gonio.devices.serial_rig import SerialRig
@@ -363,3 +363,15 @@ def test_every_line_goes_to_the_link_logger_at_debug(caplog):
         f"{peer.url} TX {req('02 STATUS')!r}", f"{peer.url} RX {rep('02 OK IDLE 0000')!r}"]
     for stamp, _ in exchange:
         datetime.datetime.fromisoformat(stamp)
+
+
+def test_the_transcript_file_goes_on_after_a_failed_connect(tmp_path):
+    log = tmp_path / "t.log"
+    peer, rig = make([(req("01 ID"), [rep("01 OK IDLE 0041 gonio-sim 2 0.9.0 SIM-0001")]), CLOSE,
+                      (req("02 ID"), [rep("02 OK IDLE 0041 gonio-sim 1 0.1.0 SIM-0001")])], transcript=log)
+    with pytest.raises(DeviceError, match="protocol version 2"):
+        rig.connect()
+    rig.connect()   # the same rig, once its firmware is right
+    peer.check(rig)
+    sent = [line.split(" ", 1)[1] for line in log.read_text().splitlines() if " TX " in line]
+    assert sent == [f"TX {req('01 ID')!r}", f"TX {req('02 ID')!r}"]
