@@ -1,149 +1,19 @@
-"""The sample store: durability, the schema, refusals, paging, exports and concurrent use."""
+"""The sample store's queries and writes: durability, refusals, run states, paging, events and devices."""
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import sqlite3
-import subprocess
-import sys
-import textwrap
-import threading
 
 import numpy as np
 import pytest
+import store_support
+from store_support import N_ENTRIES, reading_args, reading_tuple, running_run
 
-from gonio.acquisition.plan import Plan, _checked_degrees
-from gonio.acquisition.store import (SCHEMA_VERSION, STATES, DuplicateReading, InvalidInput, NotFound,
-                                     StateError, Store, StoreError)
-from gonio.devices.geometry import RigModel
+from gonio.acquisition.states import RunState
+from gonio.acquisition.store import DeviceKind, DuplicateReading, InvalidInput, NotFound, StateError, Store
 from gonio.devices.protocol import Flag
 
-N_ENTRIES = 60
-
-
-@pytest.fixture(scope="module")
-def plan():
-    """A small valid plan built directly (no full-grid estimate needed)."""
-    rig = RigModel.default()
-    candidates = np.arange(500_000, 560_000, 37)
-    poses, ok = rig.poses_for_cells(candidates)
-    cells, poses = candidates[ok][:N_ENTRIES], poses[ok][:N_ENTRIES]
-    deg, kept = _checked_degrees(rig, cells, poses)
-    assert kept.all()
-    return Plan(rate=0.05, seed=0, block=(10, 10, 10), rig=rig.as_dict(), exposure_ms=10.0, readout_ms=50.0,
-                counts={"valid": 1_111_432, "sampled": N_ENTRIES, "planned": N_ENTRIES, "unreachable": 0},
-                estimated_seconds=100.0, full_grid_seconds=1e5,
-                travel_saved={"random_order_seconds": 200.0, "planned_seconds": 90.0, "seconds": 110.0,
-                              "fraction": 0.55},
-                entry_ids=np.arange(N_ENTRIES, dtype=np.int64) * 2 + 5,  # identities need not be 0..n-1
-                cells=cells.astype(np.int64), poses_deg=deg, created="2025-01-01T00:00:00+00:00")
-
-
-@pytest.fixture()
-def store(tmp_path):
-    with Store(tmp_path / "gonio.db") as s:
-        yield s
-
-
-def reading_args(plan, i, **overrides):
-    """Keyword arguments of ``add_reading`` for plan entry ``i``."""
-    args = dict(entry=int(plan.entry_ids[i]), cell=int(plan.cells[i]), pose_deg=list(plan.poses_deg[i]),
-                counts=(1000.0 + i, 2000.0 + i, 3000.0 + i), dark=100.0, full_well=1e6, exposure_ms=10.0, gain=1,
-                flags=0, time=1_700_000_000.0 + i, reflectance=(0.1 * i, 0.2, 0.3))
-    args.update(overrides)
-    return args
-
-
-def running_run(store, plan):
-    run_id = store.create_run(store.add_plan(plan), "sim:glossy-plastic", reference="glossy-plastic",
-                              options={"exposure_ms": 10})
-    store.set_state(run_id, "running")
-    return run_id
-
-
-# --------------------------------------------------------------------------- file and schema
-
-
-def test_wal_mode_and_schema(tmp_path, store):
-    assert store.journal_mode() == "wal"
-    assert store.schema_version() == SCHEMA_VERSION == 2
-    conn = sqlite3.connect(tmp_path / "gonio.db")
-    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"  # persistent in the file
-    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    assert {"meta", "plans", "runs", "readings", "events", "calibrations", "devices"} <= tables
-    conn.close()
-    assert store._conn().execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
-    assert store._conn().execute("PRAGMA busy_timeout").fetchone()[0] > 0
-
-
-def test_newer_schema_is_refused(tmp_path):
-    path = tmp_path / "new.db"
-    Store(path).close()
-    conn = sqlite3.connect(path)
-    conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
-    conn.commit()
-    conn.close()
-    with pytest.raises(StoreError, match=r"schema version 3.*version 2"):
-        Store(path)
-
-
-def test_version_1_file_is_migrated_with_its_runs_kept(tmp_path, plan):
-    path = tmp_path / "v1.db"
-    with Store(path) as store:
-        run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
-    conn = sqlite3.connect(path)  # make it the file a version 1 gonio wrote
-    conn.execute("DROP TABLE devices")
-    conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
-    conn.commit()
-    conn.close()
-    with Store(path) as store:
-        assert store.schema_version() == 2
-        assert store.get_run(run_id)["device"] == "socket://127.0.0.1:1"
-        assert store.list_devices() == []
-        device = store.add_device("port", {"url": "socket://127.0.0.1:1"})
-        assert store.get_device(device)["spec"] == {"url": "socket://127.0.0.1:1"}
-
-
-def test_devices_are_validated_and_listed(store):
-    port = store.add_device("port", {"url": "/dev/ttyUSB0"})
-    sim = store.add_device("simulator", {"material": "glossy-plastic", "noise": True, "speed": 0})
-    assert [d["id"] for d in store.list_devices()] == [port, sim]
-    assert store.get_device(sim)["kind"] == "simulator"
-    with pytest.raises(NotFound, match="no device with id 99"):
-        store.get_device(99)
-    with pytest.raises(InvalidInput, match="kind 'usb'"):
-        store.add_device("usb", {"url": "x"})
-    with pytest.raises(InvalidInput, match="'url'"):
-        store.add_device("port", {"path": "/dev/ttyUSB0"})
-    with pytest.raises(InvalidInput, match="JSON object"):
-        store.add_device("port", "/dev/ttyUSB0")
-
-
-def test_files_that_are_not_stores(tmp_path):
-    other = tmp_path / "other.db"
-    conn = sqlite3.connect(other)
-    conn.execute("CREATE TABLE things (x)")
-    conn.commit()
-    conn.close()
-    with pytest.raises(StoreError, match="not a gonio store"):
-        Store(other)
-    junk = tmp_path / "junk.db"
-    junk.write_bytes(b"this is not a database, it is text " * 100)
-    with pytest.raises(StoreError, match="not a gonio store"):
-        Store(junk)
-    with pytest.raises(StoreError, match="does not exist"):
-        Store(tmp_path / "missing" / "x.db")
-    with pytest.raises(StoreError, match="folder"):
-        Store(tmp_path)
-
-
-def test_closed_store_refuses(tmp_path):
-    s = Store(tmp_path / "s.db")
-    s.close()
-    with pytest.raises(StoreError, match="closed"):
-        s.list_runs()
+plan, store = store_support.plan, store_support.store  # the fixtures
 
 
 # --------------------------------------------------------------------------- durability
@@ -160,41 +30,6 @@ def test_readings_survive_reopening(tmp_path, plan):
         assert s.get_run(run_id)["readings"] == 3 and s.get_run(run_id)["state"] == "running"
         assert s.get_plan(s.get_run(run_id)["plan_id"]) == plan.to_dict()
 
-
-CHILD = textwrap.dedent("""
-    import json, sys
-    from gonio.acquisition.store import Store
-    path, run_id, args = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
-    with Store(path) as s:
-        if args:
-            print(s.add_reading(run_id, **args))
-        else:
-            print(json.dumps(sorted(s.measured_entries(run_id))))
-""")
-
-
-def test_a_reading_from_another_process_is_visible(tmp_path, plan):
-    path = tmp_path / "s.db"
-    with Store(path) as s:
-        run_id = running_run(s, plan)
-        s.add_reading(run_id, **reading_args(plan, 0))
-        # The other process sees what this one committed ...
-        seen = subprocess.run([sys.executable, "-c", CHILD, str(path), str(run_id), "{}"], capture_output=True,
-                              text=True, timeout=60)
-        assert seen.returncode == 0, seen.stderr
-        assert json.loads(seen.stdout) == [int(plan.entry_ids[0])]
-        # ... and this open store sees what the other process wrote.
-        args = reading_args(plan, 1)
-        args["pose_deg"] = [float(a) for a in args["pose_deg"]]
-        child = subprocess.run([sys.executable, "-c", CHILD, str(path), str(run_id), json.dumps(args)],
-                               capture_output=True, text=True, timeout=60)
-        assert child.returncode == 0, child.stderr
-        assert s.reading_count(run_id) == 2
-        last = s.readings(run_id)[-1]
-        assert last["id"] == int(child.stdout) and last["entry"] == args["entry"]
-        assert last["counts"] == list(args["counts"])
-
-
 # --------------------------------------------------------------------------- refusals
 
 
@@ -206,15 +41,6 @@ def test_duplicate_reading_keeps_the_first(store, plan):
     assert info.value.existing_id == first and info.value.entry == int(plan.entry_ids[4])
     assert store.reading_count(run_id) == 1
     assert store.readings(run_id)[0]["counts"] == [1004.0, 2004.0, 3004.0]
-
-
-ARG_ORDER = ("entry", "cell", "pose_deg", "counts", "dark", "full_well", "exposure_ms", "gain", "flags", "time",
-             "reflectance")
-
-
-def reading_tuple(plan, i, **overrides):
-    args = reading_args(plan, i, **overrides)
-    return tuple(args[name] for name in ARG_ORDER)
 
 
 def test_a_batch_of_readings_is_stored_in_one_go_and_skips_stored_entries(store, plan):
@@ -286,7 +112,7 @@ def test_states(store, plan):
     assert run["state"] == "created" and run["started"] is None and run["planned"] == N_ENTRIES
     with pytest.raises(StateError, match="created"):  # no readings before the run starts
         store.add_reading(run_id, **reading_args(plan, 0))
-    with pytest.raises(InvalidInput, match="accepted: " + ", ".join(STATES)):
+    with pytest.raises(InvalidInput, match="accepted: " + ", ".join(RunState)):
         store.set_state(run_id, "finished")
     with pytest.raises(StateError, match="cannot become completed"):
         store.set_state(run_id, "completed")
@@ -322,6 +148,20 @@ def test_states(store, plan):
         store.set_state(other, "running")
 
 
+def test_states_and_kinds_may_be_given_as_members_and_are_stored_as_text(store, plan):
+    run_id = store.create_run(store.add_plan(plan), "sim:fabric")
+    store.set_state(run_id, RunState.RUNNING)
+    run = store.get_run(run_id)
+    assert run["state"] == "running" and type(run["state"]) is str
+    raw = store._conn().execute("SELECT state, typeof(state) FROM runs WHERE id = ?", (run_id,)).fetchone()
+    assert raw == ("running", "text")
+    event = store.events(run_id)[-1]
+    assert event["kind"] == "state" and event["data"] == {"state": "running", "previous": "created", "reason": None}
+    device = store.add_device(DeviceKind.SIMULATOR, {"material": "fabric"})
+    assert store._conn().execute("SELECT kind, typeof(kind) FROM devices WHERE id = ?",
+                                 (device,)).fetchone() == ("simulator", "text")
+
+
 def test_bad_plans_and_runs_are_refused(store, plan):
     data = plan.to_dict()
     data["entries"][3]["cell"] = -1
@@ -336,7 +176,6 @@ def test_bad_plans_and_runs_are_refused(store, plan):
         store.create_run(plan_id, "sim:fabric", options=[1, 2])
     assert store.list_runs() == []
     assert [p["id"] for p in store.list_plans()] == [plan_id]
-
 
 # --------------------------------------------------------------------------- reading back
 
@@ -403,85 +242,19 @@ def test_events_and_calibrations(store, plan):
     with pytest.raises(InvalidInput):
         store.add_calibration(run_id, 10.0, 1, (1.0, math.nan, 1.0), 100.0)
 
-
-def test_exports(store, plan, tmp_path):
-    run_id = running_run(store, plan)
-    for i in range(6):
-        store.add_reading(run_id, **reading_args(plan, i, reflectance=None if i == 2 else (0.1 * i, 0.2, 1 / 3)))
-    store.export_csv(run_id, tmp_path / "run.csv")
-    with open(tmp_path / "run.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == 6
-    expected = store.readings(run_id)
-    for row, r in zip(rows, expected):
-        assert int(row["entry"]) == r["entry"] and int(row["cell"]) == r["cell"]
-        assert [float(row[k]) for k in ("la", "le", "sa", "se")] == r["pose_deg"]  # exact
-        assert [float(row[k]) for k in "rgb"] == r["counts"]
-        if r["reflectance"] is None:
-            assert row["reflectance_r"] == row["reflectance_g"] == ""
-        else:
-            assert float(row["reflectance_b"]) == 1 / 3
-    store.export_npz(run_id, tmp_path / "run.npz")
-    with np.load(tmp_path / "run.npz") as data:
-        arrays = store.reading_arrays(run_id)
-        assert int(data["run_id"]) == run_id
-        for key, value in arrays.items():
-            np.testing.assert_array_equal(data[key], value)
-    assert not list(tmp_path.glob(".*tmp"))
+# --------------------------------------------------------------------------- devices
 
 
-# --------------------------------------------------------------------------- threads
-
-
-def test_threads_share_a_store(store, plan):
-    run_id = running_run(store, plan)
-    errors, done = [], threading.Event()
-
-    def writer(rows):
-        try:
-            for i in rows:
-                store.add_reading(run_id, **reading_args(plan, i))
-                store.add_event(run_id, "progress", {"entry": int(plan.entry_ids[i])})
-        except Exception as error:  # noqa: BLE001 - reported below
-            errors.append(error)
-
-    def reader():
-        try:
-            while not done.is_set():
-                n = store.reading_count(run_id)
-                assert len(store.readings(run_id, limit=1000)) >= n
-                store.get_run(run_id)
-                store.events(run_id)
-        except Exception as error:  # noqa: BLE001
-            errors.append(error)
-
-    writers = [threading.Thread(target=writer, args=(range(k, 48, 4),)) for k in range(4)]
-    readers = [threading.Thread(target=reader) for _ in range(2)]
-    for t in writers + readers:
-        t.start()
-    for t in writers:
-        t.join(60)
-    done.set()
-    for t in readers:
-        t.join(60)
-    assert errors == []
-    assert store.reading_count(run_id) == 48
-    assert store.measured_entries(run_id) == {int(e) for e in plan.entry_ids[:48]}
-
-    # Two threads racing for the same entry: exactly one reading is stored.
-    outcomes = []
-
-    def racer(value):
-        try:
-            outcomes.append(store.add_reading(run_id, **reading_args(plan, 50, counts=(value, value, value))))
-        except DuplicateReading as error:
-            outcomes.append(error)
-
-    racers = [threading.Thread(target=racer, args=(float(v),)) for v in range(4)]
-    for t in racers:
-        t.start()
-    for t in racers:
-        t.join(60)
-    assert sum(isinstance(o, int) for o in outcomes) == 1
-    assert sum(isinstance(o, DuplicateReading) for o in outcomes) == 3
-    assert store.reading_count(run_id) == 49
+def test_devices_are_validated_and_listed(store):
+    port = store.add_device("port", {"url": "/dev/ttyUSB0"})
+    sim = store.add_device("simulator", {"material": "glossy-plastic", "noise": True, "speed": 0})
+    assert [d["id"] for d in store.list_devices()] == [port, sim]
+    assert store.get_device(sim)["kind"] == "simulator"
+    with pytest.raises(NotFound, match="no device with id 99"):
+        store.get_device(99)
+    with pytest.raises(InvalidInput, match="kind 'usb'"):
+        store.add_device("usb", {"url": "x"})
+    with pytest.raises(InvalidInput, match="'url'"):
+        store.add_device("port", {"path": "/dev/ttyUSB0"})
+    with pytest.raises(InvalidInput, match="JSON object"):
+        store.add_device("port", "/dev/ttyUSB0")

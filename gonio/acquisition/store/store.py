@@ -1,0 +1,469 @@
+"""The :class:`Store` class: the queries and writes of plans, runs, readings, calibrations, events and devices.
+
+Each method checks its arguments (:mod:`.checks`) before anything is
+written, and runs each write as one transaction on the calling thread's
+connection (:mod:`.connections`); rows read back as :mod:`.rows` says.
+Run states and the changes allowed between them are
+:class:`~gonio.acquisition.states.RunState` and
+:data:`~gonio.acquisition.states.TRANSITIONS`; every change is also
+recorded as an event of kind ``"state"``.  Times are Unix seconds
+(``time.time()``).
+"""
+
+from __future__ import annotations
+
+import json
+import time as _time
+from pathlib import Path
+
+from ..plan import Plan, PlanError
+from ..states import READING_STATES, STOPPED_STATES, TRANSITIONS, EventKind, RunState
+from . import checks, rows
+from .connections import Connections
+from .errors import DuplicateReading, InvalidInput, NotFound, StateError, StoreError
+from .export import export_csv, export_npz
+from .schema import DeviceKind, create_or_upgrade, schema_version
+
+__all__ = ["Store"]
+
+_INSERT_READING = (f"INSERT INTO readings ({', '.join(rows.READING_COLUMNS[1:])}) "
+                   f"VALUES ({', '.join('?' * len(rows.READING_COLUMNS[1:]))})")
+_SELECT_READINGS = f"SELECT {', '.join(rows.READING_COLUMNS)} FROM readings"
+_SELECT_RUNS = (f"SELECT {', '.join('r.' + name for name in rows.RUN_COLUMNS)}, "
+                "(SELECT COUNT(*) FROM readings WHERE run_id = r.id) FROM runs r")
+_SELECT_DEVICES = f"SELECT {', '.join(rows.DEVICE_COLUMNS)} FROM devices"
+_SELECT_EVENTS = f"SELECT {', '.join(rows.EVENT_COLUMNS)} FROM events"
+_INSERT_EVENT = "INSERT INTO events (run_id, time, kind, data) VALUES (?, ?, ?, ?)"
+
+
+def _state_event(state, previous, reason):
+    """The data of a state change event, as stored."""
+    return json.dumps({"state": state, "previous": previous, "reason": reason})
+
+
+class Store:
+    """The sample store in the SQLite file ``path`` (created with the schema if new).
+
+    Use as a context manager or call :meth:`close`.  Raises
+    :class:`StoreError` if the file is not a gonio store, or was written with
+    a newer schema than :data:`~gonio.acquisition.store.schema.SCHEMA_VERSION`.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._connections = Connections(self.path)
+        self._plan_entries = {}  # plan id -> {entry: cell}
+        self._run_plans = {}  # run id -> plan id
+        if self.path.is_dir():
+            raise StoreError(f"store {self.path}: is a folder; give a file name")
+        if not self.path.parent.is_dir():
+            raise StoreError(f"store {self.path}: folder {self.path.parent} does not exist")
+        try:
+            with self._write() as conn:
+                create_or_upgrade(conn, self.path)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- the file -------------------------------------------------------------
+
+    def _conn(self):
+        """This thread's connection."""
+        return self._connections.get()
+
+    def _write(self):
+        """A write transaction (``BEGIN IMMEDIATE``: takes the write lock at once, waiting up to the busy timeout)."""
+        return self._connections.write()
+
+    def _read(self):
+        """A read transaction: one consistent snapshot for several SELECTs."""
+        return self._connections.read()
+
+    def schema_version(self) -> int:
+        """The schema version recorded in the file."""
+        return schema_version(self._conn())
+
+    def journal_mode(self) -> str:
+        """SQLite's journal mode of this store (``"wal"``)."""
+        return self._conn().execute("PRAGMA journal_mode").fetchone()[0]
+
+    def close(self):
+        """Close every connection this store opened (any thread's); further calls raise StoreError."""
+        self._connections.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    # -- plans ----------------------------------------------------------------
+
+    def add_plan(self, plan) -> int:
+        """Store a plan (a :class:`Plan` or the plan file's dict, validated) and return its id.
+
+        Raises :class:`InvalidInput` (with the :class:`PlanError`'s message) for an invalid plan.
+        """
+        if isinstance(plan, Plan):
+            plan = plan.to_dict()
+        try:
+            checked = Plan.from_dict(plan, source="given to add_plan")
+        except PlanError as error:
+            raise InvalidInput(str(error)) from None
+        text = json.dumps(plan, allow_nan=False)
+        with self._write() as conn:
+            cursor = conn.execute("INSERT INTO plans (created, json) VALUES (?, ?)", (_time.time(), text))
+            plan_id = cursor.lastrowid
+        self._plan_entries[plan_id] = checked.entry_cells()
+        return plan_id
+
+    def get_plan(self, plan_id) -> dict:
+        """The plan file's dict of plan ``plan_id``; :class:`NotFound` if there is none."""
+        plan_id = checks.row_id(plan_id, "plan id")
+        row = self._conn().execute("SELECT json FROM plans WHERE id = ?", (plan_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"no plan with id {plan_id}")
+        return json.loads(row[0])
+
+    def list_plans(self) -> list[dict]:
+        """``[{"id", "created", "entries"}]`` of every stored plan, by id."""
+        found = self._conn().execute("SELECT id, created, json FROM plans ORDER BY id").fetchall()
+        return [{"id": r[0], "created": r[1], "entries": len(json.loads(r[2])["entries"])} for r in found]
+
+    def _entries_of_plan(self, plan_id):
+        entries = self._plan_entries.get(plan_id)
+        if entries is None:
+            data = self.get_plan(plan_id)
+            entries = {int(e["entry"]): int(e["cell"]) for e in data["entries"]}
+            self._plan_entries[plan_id] = entries
+        return entries
+
+    # -- devices --------------------------------------------------------------
+
+    def add_device(self, kind, spec) -> int:
+        """Register a device and return its id.
+
+        ``kind`` is a :class:`~gonio.acquisition.store.schema.DeviceKind`; ``spec`` a JSON object: for
+        ``"port"`` at least ``{"url": "socket://HOST:PORT" | "/dev/ttyUSB0" | ...}``,
+        for ``"simulator"`` at least ``{"material": NAME | PATH}`` (the
+        service adds its launch options).  Raises :class:`InvalidInput`.
+        """
+        if kind not in tuple(DeviceKind):
+            raise InvalidInput(f"device kind {kind!r} is not one of {', '.join(DeviceKind)}")
+        kind = DeviceKind(kind)
+        text = checks.json_text(spec, "device spec", require_object=True)
+        required = "url" if kind == DeviceKind.PORT else "material"
+        checks.text(spec.get(required), f"device spec {required!r}")
+        with self._write() as conn:
+            cursor = conn.execute("INSERT INTO devices (created, kind, spec) VALUES (?, ?, ?)",
+                                  (_time.time(), kind, text))
+            return cursor.lastrowid
+
+    def get_device(self, device_id) -> dict:
+        """Device ``device_id`` as ``{"id", "created", "kind", "spec"}``; :class:`NotFound` if there is none."""
+        device_id = checks.row_id(device_id, "device id")
+        row = self._conn().execute(_SELECT_DEVICES + " WHERE id = ?", (device_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"no device with id {device_id}")
+        return rows.device_dict(row)
+
+    def list_devices(self) -> list[dict]:
+        """Every registered device (as :meth:`get_device`), by id."""
+        found = self._conn().execute(_SELECT_DEVICES + " ORDER BY id").fetchall()
+        return [rows.device_dict(row) for row in found]
+
+    # -- runs -----------------------------------------------------------------
+
+    def create_run(self, plan_id, device, reference=None, options=None) -> int:
+        """A new run of plan ``plan_id`` in state ``created``; returns its id.
+
+        ``device`` is the port URL (``socket://host:port``, ``/dev/ttyUSB0``) or
+        ``"sim:<material>"``; ``reference`` the path or built-in name of a
+        ground-truth table to score against (optional); ``options`` a JSON
+        object of the engine's settings (exposure, ...).
+        """
+        plan_id = checks.row_id(plan_id, "plan id")
+        device = checks.text(device, "device")
+        reference = checks.text(reference, "reference", optional=True)
+        options_text = checks.json_text({} if options is None else options, "options", require_object=True)
+        with self._write() as conn:
+            if conn.execute("SELECT 1 FROM plans WHERE id = ?", (plan_id,)).fetchone() is None:
+                raise NotFound(f"no plan with id {plan_id}")
+            cursor = conn.execute(
+                "INSERT INTO runs (plan_id, device, state, created, reference, options) VALUES (?, ?, ?, ?, ?, ?)",
+                (plan_id, device, RunState.CREATED, _time.time(), reference, options_text))
+            run_id = cursor.lastrowid
+            conn.execute(_INSERT_EVENT, (run_id, _time.time(), EventKind.STATE,
+                                         _state_event(RunState.CREATED, None, None)))
+        self._run_plans[run_id] = plan_id
+        return run_id
+
+    def get_run(self, run_id) -> dict:
+        """Run ``run_id`` as a dict: id, plan_id, device, state, created, started, finished, reason,
+        reference, options (dict), ``readings`` (readings done) and ``planned`` (entries in its plan).
+        :class:`NotFound` if there is none."""
+        run_id = checks.row_id(run_id, "run id")
+        row = self._conn().execute(_SELECT_RUNS + " WHERE r.id = ?", (run_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"no run with id {run_id}")
+        return rows.run_dict(row[:-1], row[-1], len(self._entries_of_plan(row[1])))
+
+    def list_runs(self) -> list[dict]:
+        """Every run (as :meth:`get_run`), by id."""
+        found = self._conn().execute(_SELECT_RUNS + " ORDER BY r.id").fetchall()
+        return [rows.run_dict(row[:-1], row[-1], len(self._entries_of_plan(row[1]))) for row in found]
+
+    def _plan_of_run(self, conn, run_id):
+        plan_id = self._run_plans.get(run_id)
+        if plan_id is None:
+            row = conn.execute("SELECT plan_id FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise NotFound(f"no run with id {run_id}")
+            plan_id = self._run_plans[run_id] = row[0]
+        return plan_id
+
+    def _check_run(self, run_id):
+        run_id = checks.row_id(run_id, "run id")
+        self._plan_of_run(self._conn(), run_id)
+        return run_id
+
+    def set_state(self, run_id, state, reason=None):
+        """Change run ``run_id`` to ``state`` (a :class:`RunState` or its value), with an optional ``reason`` text.
+
+        Allowed changes are :data:`~gonio.acquisition.states.TRANSITIONS` (and
+        the present state again, which only updates the reason); others raise
+        :class:`StateError`.  ``started`` is set the first time a run becomes
+        ``running``; ``finished`` when it becomes one of
+        :data:`~gonio.acquisition.states.STOPPED_STATES` (completed, aborted
+        or failed; cleared when a failed run runs again).
+        Records an event ``{"state", "previous", "reason"}`` of kind ``"state"``.
+        """
+        run_id = checks.row_id(run_id, "run id")
+        if state not in tuple(RunState):
+            raise InvalidInput(f"state {state!r} is not a run state; accepted: {', '.join(RunState)}")
+        state = RunState(state)
+        reason = checks.text(reason, "reason", optional=True)
+        now = _time.time()
+        with self._write() as conn:
+            row = conn.execute("SELECT state FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise NotFound(f"no run with id {run_id}")
+            previous = row[0]
+            if state != previous and state not in TRANSITIONS[previous]:
+                allowed = ", ".join(TRANSITIONS[previous]) or "none, it is final"
+                raise StateError(f"run {run_id} is {previous}; it cannot become {state} (allowed: {allowed})")
+            running, stopped = state == RunState.RUNNING, state in STOPPED_STATES
+            conn.execute(
+                "UPDATE runs SET state = ?, reason = COALESCE(?, reason), "
+                "started = CASE WHEN ? AND started IS NULL THEN ? ELSE started END, "
+                "finished = CASE WHEN ? THEN COALESCE(finished, ?) WHEN ? THEN NULL ELSE finished END WHERE id = ?",
+                (state, reason, running, now, stopped, now, running, run_id))
+            conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE, _state_event(state, previous, reason)))
+
+    def mark_interrupted(self) -> list[int]:
+        """At service start: every run left ``running`` (the service died) becomes ``interrupted``.
+
+        Returns their ids.  Paused runs stay paused.
+        """
+        now = _time.time()
+        with self._write() as conn:
+            ids = [row[0] for row in conn.execute("SELECT id FROM runs WHERE state = ? ORDER BY id",
+                                                  (RunState.RUNNING,))]
+            reason = "the service stopped while the run was running"
+            for run_id in ids:
+                conn.execute("UPDATE runs SET state = ?, reason = ? WHERE id = ?",
+                             (RunState.INTERRUPTED, reason, run_id))
+                conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE,
+                                             _state_event(RunState.INTERRUPTED, RunState.RUNNING, reason)))
+        return ids
+
+    # -- readings -------------------------------------------------------------
+
+    def add_reading(self, run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain, flags, time,
+                    reflectance=None) -> int:
+        """Store one reading of plan entry ``entry`` (cell ``cell``) of run ``run_id``; returns its id.
+
+        Committed to disk when this returns.  ``pose_deg``: the four arm
+        angles in degrees; ``counts``: raw (r, g, b); ``dark``,
+        ``full_well``: counts; ``exposure_ms`` > 0; ``gain`` >= 1; ``flags``
+        the reply's status flags (int); ``time`` Unix seconds;
+        ``reflectance``: calibrated (r, g, b) or None.  Every number must be
+        finite.  Raises :class:`NotFound` (run), :class:`InvalidInput`
+        (a bad value, an entry not in the run's plan, a cell that is not the
+        entry's), :class:`StateError` (the run is not running or paused) and
+        :class:`DuplicateReading` (the entry has a reading; it is kept).
+        """
+        row = self._reading_row(run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain,
+                                flags, time, reflectance)
+        with self._write() as conn:
+            self._check_accepting(conn, row[0])
+            existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
+                                    (row[0], row[1])).fetchone()
+            if existing is not None:
+                raise DuplicateReading(row[0], row[1], existing[0])
+            return conn.execute(_INSERT_READING, row).lastrowid
+
+    def add_readings(self, run_id, readings) -> list[int | None]:
+        """Store several readings of run ``run_id`` in one transaction; their ids, in order.
+
+        ``readings``: tuples of :meth:`add_reading`'s arguments after the
+        run id (``reflectance`` last, or left out).  All are validated
+        before any is written, and all are committed to disk together when
+        this returns: one disk flush for the lot, which is what lets a run
+        store readings as fast as the rig takes them.  An entry that already
+        has a reading is skipped and its id is ``None`` (the stored reading
+        is kept), so a batch retried after a crash does not fail; every
+        other error is raised as by :meth:`add_reading` and stores nothing.
+        """
+        found = [self._reading_row(run_id, *reading) for reading in readings]
+        if not found:
+            return []
+        ids = []
+        with self._write() as conn:
+            self._check_accepting(conn, found[0][0])
+            for row in found:
+                existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
+                                        (row[0], row[1])).fetchone()
+                ids.append(None if existing is not None else conn.execute(_INSERT_READING, row).lastrowid)
+        return ids
+
+    def _reading_row(self, run_id, *reading):
+        """The checked values of one reading (:func:`.checks.reading_values`), after its run id."""
+        run_id = checks.row_id(run_id, "run id")
+        row = checks.reading_values(*reading)
+        entry, cell = row[:2]
+        entries = self._entries_of_plan(self._plan_of_run(self._conn(), run_id))
+        if entry not in entries:
+            raise InvalidInput(f"entry {entry} is not in the plan of run {run_id}")
+        if entries[entry] != cell:
+            raise InvalidInput(f"entry {entry} of run {run_id}'s plan is cell {entries[entry]}, not cell {cell}")
+        return (run_id, *row)
+
+    @staticmethod
+    def _check_accepting(conn, run_id):
+        state = conn.execute("SELECT state FROM runs WHERE id = ?", (run_id,)).fetchone()[0]
+        if state not in READING_STATES:
+            raise StateError(f"run {run_id} is {state}; readings are accepted while it is "
+                             f"{' or '.join(READING_STATES)}")
+
+    def measured_entries(self, run_id) -> set[int]:
+        """Entry numbers of run ``run_id`` that have a reading (what a resumed run skips)."""
+        run_id = self._check_run(run_id)
+        found = self._conn().execute("SELECT entry FROM readings WHERE run_id = ?", (run_id,))
+        return {row[0] for row in found}
+
+    def reading_count(self, run_id) -> int:
+        """Number of readings of run ``run_id``."""
+        run_id = self._check_run(run_id)
+        return self._conn().execute("SELECT COUNT(*) FROM readings WHERE run_id = ?", (run_id,)).fetchone()[0]
+
+    def readings(self, run_id, after=0, limit=1000) -> list[dict]:
+        """Up to ``limit`` (1..100000) readings of run ``run_id`` with id > ``after``, by id.
+
+        Page with ``after = last["id"]``.  Each is a dict: id, run_id, entry,
+        cell, pose_deg [4], counts [3], dark, full_well, exposure_ms, gain,
+        flags, time, reflectance [3] or None.
+        """
+        run_id = self._check_run(run_id)
+        after, limit = checks.page(after, limit)
+        found = self._conn().execute(_SELECT_READINGS + " WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?",
+                                    (run_id, after, limit)).fetchall()
+        return [rows.reading_dict(row) for row in found]
+
+    def reading_arrays(self, run_id) -> dict:
+        """Every reading of run ``run_id`` as numpy arrays, in measurement (id) order, for the reconstructor.
+
+        Keys: ``ids``, ``entries``, ``cells`` (int64 ``(n,)``), ``pose_deg``
+        ``(n, 4)``, ``counts`` ``(n, 3)``, ``dark``, ``full_well``,
+        ``exposure_ms``, ``time`` (float ``(n,)``), ``gain``, ``flags``
+        (int64 ``(n,)``), ``reflectance`` ``(n, 3)`` (NaN where not
+        calibrated).  A cell a plan measures twice appears twice; average
+        before reconstructing.
+        """
+        run_id = self._check_run(run_id)
+        found = self._conn().execute(_SELECT_READINGS + " WHERE run_id = ? ORDER BY id", (run_id,)).fetchall()
+        return rows.reading_arrays(found)
+
+    def reading_rows(self, run_id) -> tuple[int, list[tuple]]:
+        """``(plan_id, rows)`` of run ``run_id``, read in one snapshot: what the exports write.
+
+        ``rows``: every reading as the table holds it (a tuple in the order of
+        :data:`~gonio.acquisition.store.rows.READING_COLUMNS`, None where not
+        calibrated), in id order.
+        """
+        run_id = self._check_run(run_id)
+        with self._read() as conn:
+            found = conn.execute(_SELECT_READINGS + " WHERE run_id = ? ORDER BY id", (run_id,)).fetchall()
+            plan_id = conn.execute("SELECT plan_id FROM runs WHERE id = ?", (run_id,)).fetchone()[0]
+        return plan_id, found
+
+    def export_csv(self, run_id, path):
+        """Write run ``run_id``'s readings to a CSV file (atomically): :func:`.export.export_csv`."""
+        export_csv(self, run_id, path)
+
+    def export_npz(self, run_id, path):
+        """Write run ``run_id``'s readings to a NumPy ``.npz`` file (atomically): :func:`.export.export_npz`."""
+        export_npz(self, run_id, path)
+
+    # -- calibrations -----------------------------------------------------------
+
+    def add_calibration(self, run_id, exposure_ms, gain, ref, dark, time=None) -> int:
+        """Store a white-reference calibration of run ``run_id`` (``ref``: raw r, g, b counts); returns its id."""
+        run_id = self._check_run(run_id)
+        exposure_ms = checks.finite(exposure_ms, "exposure_ms", positive=True)
+        gain = checks.integer(gain, "gain", minimum=1)
+        ref = checks.vector(ref, "ref", 3)
+        dark = checks.finite(dark, "dark")
+        time = _time.time() if time is None else checks.finite(time, "time")
+        with self._write() as conn:
+            cursor = conn.execute(
+                "INSERT INTO calibrations (run_id, time, exposure_ms, gain, ref_r, ref_g, ref_b, dark) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (run_id, time, exposure_ms, gain, *ref, dark))
+            return cursor.lastrowid
+
+    def latest_calibration(self, run_id) -> dict | None:
+        """The last calibration of run ``run_id``, or None.
+
+        ``{"id", "run_id", "time", "exposure_ms", "gain", "ref": [r, g, b], "dark"}``.
+        """
+        run_id = self._check_run(run_id)
+        row = self._conn().execute(
+            f"SELECT {', '.join(rows.CALIBRATION_COLUMNS)} FROM calibrations WHERE run_id = ? ORDER BY id DESC LIMIT 1",
+            (run_id,)).fetchone()
+        if row is None:
+            return None
+        return rows.calibration_dict(row)
+
+    # -- events -----------------------------------------------------------------
+
+    def add_event(self, run_id, kind, data=None) -> int:
+        """Record an event (``kind``: short text such as ``"progress"``, ``data``: JSON value) of a run, or of
+        the service when ``run_id`` is None; returns its id."""
+        if run_id is not None:
+            run_id = self._check_run(run_id)
+        kind = checks.text(kind, "kind")
+        text = None if data is None else checks.json_text(data, "data")
+        with self._write() as conn:
+            cursor = conn.execute(_INSERT_EVENT, (run_id, _time.time(), kind, text))
+            return cursor.lastrowid
+
+    def last_event_id(self) -> int:
+        """The newest event's id (ids are one sequence over every run); 0 when there is none."""
+        row = self._conn().execute("SELECT MAX(id) FROM events").fetchone()
+        return int(row[0] or 0)
+
+    def events(self, run_id=None, after=0, limit=1000) -> list[dict]:
+        """Up to ``limit`` events with id > ``after``, by id: of run ``run_id``, or of everything when None.
+
+        Each is ``{"id", "run_id", "time", "kind", "data"}``.
+        """
+        after, limit = checks.page(after, limit)
+        if run_id is None:
+            found = self._conn().execute(_SELECT_EVENTS + " WHERE id > ? ORDER BY id LIMIT ?",
+                                         (after, limit)).fetchall()
+        else:
+            run_id = self._check_run(run_id)
+            found = self._conn().execute(_SELECT_EVENTS + " WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?",
+                                        (run_id, after, limit)).fetchall()
+        return [rows.event_dict(row) for row in found]
