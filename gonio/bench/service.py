@@ -28,12 +28,12 @@ import os
 import secrets
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+from ..self_command import gonio_command
 from . import common
 from .common import fmt, markdown_table
 
@@ -115,7 +115,7 @@ def _start_server(db, token):
     from ..api.server import LISTENING
 
     env = dict(os.environ, GONIO_TOKEN=token)
-    proc = subprocess.Popen([sys.executable, "-m", "gonio", "serve", "--db", str(db), "--port", "0"],
+    proc = subprocess.Popen(gonio_command("serve", "--db", db, "--port", 0),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True)
     lines = []
     deadline = time.monotonic() + START_TIMEOUT

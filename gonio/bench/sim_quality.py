@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import tempfile
 
+from ..self_command import gonio_command
 from . import common
 from .common import fmt, markdown_table, percent
 
@@ -41,8 +41,7 @@ def demo_run(table, rate, seed=0, workdir=None) -> dict:
     """One ``gonio demo --json`` on ``table`` (None: the built-in default) in a fresh process; its record."""
     with tempfile.TemporaryDirectory(dir=workdir) as out:
         material = [] if table is None else ["--material", str(table)]
-        command = [sys.executable, "-m", "gonio", "demo", *material, "--rate", str(rate),
-                   "--seed", str(seed), "--out", out, "--json"]
+        command = gonio_command("demo", *material, "--rate", rate, "--seed", seed, "--out", out, "--json")
         done = subprocess.run(command, capture_output=True, text=True)
         if done.returncode != 0:
             tail = (done.stderr or done.stdout).strip().splitlines()[-3:]

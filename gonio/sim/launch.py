@@ -8,7 +8,7 @@
         rig = SerialRig(url)          # socket://127.0.0.1:PORT (or /dev/pts/N with pty=True)
         ...
 
-:func:`start_simulator` runs ``sys.executable -m gonio sim --material
+:func:`start_simulator` runs ``python -P -m gonio sim --material
 MATERIAL [EXTRA...]`` (adding ``--listen socket://127.0.0.1:0``, or
 ``--pty``, unless the extra arguments already say where to listen), waits
 for its one ``listening on ADDRESS`` line on stdout and returns the process
@@ -29,11 +29,11 @@ import contextlib
 import os
 import select
 import subprocess
-import sys
 import tempfile
 import time
 
 from ..errors import GonioError
+from ..self_command import gonio_command
 
 LISTENING = "listening on "
 #: Seconds to wait for the ``listening on`` line (building a built-in table takes ~1-2 s).
@@ -69,7 +69,7 @@ def stderr_text(proc):
 
 def _command(material, extra_args, pty):
     args = [str(a) for a in extra_args]
-    command = [sys.executable, "-m", "gonio", "sim", "--material", str(material), *args]
+    command = gonio_command("sim", "--material", material, *args)
     if "--until-stdin-closes" not in args:
         command.append("--until-stdin-closes")  # ends with us: we hold its stdin pipe
     if "--listen" not in args and "--pty" not in args and not any(a.startswith("--listen=") for a in args):
