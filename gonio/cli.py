@@ -704,7 +704,7 @@ def _run_to_end(engine, online, run_id, desc):
 
 
 def _add_acquire(sub):
-    from .acquisition.plan import DEFAULT_EXPOSURE_MS
+    from .acquisition.estimate import DEFAULT_EXPOSURE_MS
 
     p = sub.add_parser("acquire", help="measure a plan on a rig, reconstructing online",
                        description="Run a plan on a rig (SerialRig, protocol v1) into a SQLite sample store, "
@@ -736,7 +736,8 @@ def _cmd_acquire(args):
 
     from .acquisition.engine import DeviceBusy, EngineError, RunEngine
     from .acquisition.online import OnlineReconstruction
-    from .acquisition.plan import Plan, PlanError
+    from .acquisition.plan import Plan
+    from .acquisition.plan_file import PlanError
     from .acquisition.store import Store
 
     _check_output(args.output)
@@ -803,7 +804,7 @@ def _cmd_acquire(args):
 
 
 def _add_demo(sub):
-    from .acquisition.plan import DEFAULT_EXPOSURE_MS
+    from .acquisition.estimate import DEFAULT_EXPOSURE_MS
 
     p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
                        description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
@@ -864,7 +865,7 @@ def _cmd_demo(args):
 
     from .acquisition.engine import RunEngine
     from .acquisition.online import OnlineReconstruction, background
-    from .acquisition.plan import make_plan
+    from .acquisition.planner import make_plan
     from .acquisition.store import Store
     from .devices.geometry import RigModel
     from .reconstruction.pictures import comparison_png
@@ -1012,7 +1013,7 @@ def _cmd_rig(args):
 
 
 def _add_plan(sub):
-    from .acquisition.plan import DEFAULT_EXPOSURE_MS, READOUT_MS
+    from .acquisition.estimate import DEFAULT_EXPOSURE_MS, READOUT_MS
 
     p = sub.add_parser(
         "plan", help="plan a sparse measurement run: cells, order, arm angles, duration",
@@ -1039,8 +1040,10 @@ def _add_plan(sub):
 
 
 def _cmd_plan(args):
-    from .acquisition.plan import DEFAULT_BLOCK, format_duration, make_plan
+    from .acquisition.estimate import format_duration
+    from .acquisition.planner import make_plan
     from .devices.geometry import RigConfigError, RigModel
+    from .reconstruction.sampling import DEFAULT_BLOCK
 
     _check_output(args.output)
     try:

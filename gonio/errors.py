@@ -1,7 +1,7 @@
 """The root of every error gonio raises on purpose.
 
 Each layer has its own error classes (:class:`~gonio.devices.base.DeviceError`,
-:class:`~gonio.acquisition.plan.PlanError`, :class:`~gonio.acquisition.store.StoreError`,
+:class:`~gonio.acquisition.plan_file.PlanError`, :class:`~gonio.acquisition.store.StoreError`,
 ...), and every one of them derives from :class:`GonioError`, combined with the
 builtin that fits (``ValueError`` for bad input, ``RuntimeError`` for a device
 or an engine that cannot go on, ``KeyError`` for an unknown id), as ophyd's

@@ -17,7 +17,7 @@ import pytest
 
 from gonio.api.app import create_app
 from gonio.api.auth import MUTATING, token_path
-from gonio.acquisition.plan import make_plan
+from gonio.acquisition.planner import make_plan
 
 from api_support import TOKEN, client, thread_server
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from gonio.acquisition.engine import ALLOWED, STATES
-from gonio.acquisition.plan import make_plan
+from gonio.acquisition.planner import make_plan
 from gonio.acquisition.store import Store
 
 from api_support import client, thread_server, wait_for_run

@@ -26,7 +26,7 @@ import pytest
 from gonio.acquisition.engine import ALLOWED, DeviceBusy, InvalidTransition, RunEngine
 from gonio.acquisition import online as online_module
 from gonio.acquisition.online import OnlineReconstruction, held_out
-from gonio.acquisition.plan import make_plan
+from gonio.acquisition.planner import make_plan
 from gonio.acquisition.store import Store
 from gonio.devices.geometry import RigModel
 from gonio.reconstruction.fast import FastSettings

@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 from gonio import cli
-from gonio.acquisition import plan as plan_module
-from gonio.acquisition.plan import (DEFAULT_EXPOSURE_MS, READOUT_MS, Plan, PlanError, format_duration,
-                                    full_grid_seconds, make_plan)
+from gonio.acquisition import planner
+from gonio.acquisition.estimate import DEFAULT_EXPOSURE_MS, READOUT_MS, format_duration, full_grid_seconds
+from gonio.acquisition.plan import Plan
+from gonio.acquisition.plan_file import PlanError
+from gonio.acquisition.planner import make_plan
 from gonio.devices.base import Pose
 from gonio.devices.geometry import RigModel
 from gonio.reconstruction.geometry import geometric_valid_mask
@@ -252,7 +254,7 @@ def test_broken_files(small_plan, tmp_path):
 
 def test_plan_on_another_rig_with_a_limit_on_a_grid_angle(monkeypatch):
     """A rig whose shadow limit lies exactly on a grid angle (theta_d = 3 deg) and a narrower sensor azimuth."""
-    monkeypatch.setattr(plan_module, "full_grid_seconds", lambda *args, **kwargs: 1e6)  # not under test here
+    monkeypatch.setattr(planner, "full_grid_seconds", lambda *args, **kwargs: 1e6)  # not under test here
     data = RigModel.default().as_dict()
     data["min_arm_angle"] = 6.0
     data["axes"]["sensor_azimuth"].update(min=-120.0, max=100.0)

@@ -14,7 +14,8 @@ import threading
 import numpy as np
 import pytest
 
-from gonio.acquisition.plan import Plan, _checked_degrees
+from gonio.acquisition.plan import Plan
+from gonio.acquisition.planner import _checked_degrees
 from gonio.acquisition.store import (SCHEMA_VERSION, STATES, DuplicateReading, InvalidInput, NotFound,
                                      StateError, Store, StoreError)
 from gonio.devices.geometry import RigModel

@@ -89,7 +89,7 @@ from ..devices.base import DeviceError, Pose
 from ..devices.calibration import Calibration, CalibrationError, reflectance
 from ..devices.geometry import RigModel, cos_theta_i
 from . import store as _store
-from .plan import DEFAULT_EXPOSURE_MS
+from .estimate import DEFAULT_EXPOSURE_MS
 from .states import ALLOWED_ACTIONS, FINAL_STATES, RunState
 
 log = logging.getLogger(__name__)

@@ -62,7 +62,8 @@ import numpy as np
 
 from ..errors import GonioError
 from ..files import write_atomic
-from .plan import Plan, PlanError
+from .plan import Plan
+from .plan_file import PlanError
 from .states import FINAL_STATES, READING_STATES, STOPPED_STATES, TRANSITIONS, RunState
 
 __all__ = [

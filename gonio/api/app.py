@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 from .. import __version__
 from ..acquisition import engine as _engine
 from ..acquisition import store as _store
-from ..acquisition.plan import PlanError
+from ..acquisition.plan_file import PlanError
 from ..devices.geometry import RigConfigError
 from ..reconstruction.merl import MerlFormatError
 from .auth import BearerTokenMiddleware, resolve_token

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ..acquisition.plan import DEFAULT_EXPOSURE_MS
+from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..reconstruction.materials import BUILTIN, is_builtin
 
 #: Most readings or events one page may hold.

@@ -42,7 +42,8 @@ from ..errors import GonioError
 from ..acquisition import store as _store
 from ..acquisition.engine import ALLOWED, RunEngine
 from ..acquisition.online import OnlineReconstruction
-from ..acquisition.plan import format_duration, make_plan
+from ..acquisition.estimate import format_duration
+from ..acquisition.planner import make_plan
 from ..devices.base import DeviceConnectionError
 from ..devices.geometry import RigModel
 from ..files import write_atomic

@@ -1,0 +1,206 @@
+"""Making a plan: which cells a run measures, in which order, at which arm angles, and how long it takes.
+
+:func:`make_plan` turns a sampling rate into a :class:`~gonio.acquisition.plan.Plan`:
+
+1. **cells** -- :func:`gonio.reconstruction.sampling.sample_cells` on the
+   valid mask (:func:`gonio.reconstruction.geometry.geometric_valid_mask`):
+   ``round(rate * valid)`` cells, drawn at random per block.  The ones the
+   rig cannot reach at any half-vector azimuth
+   (:meth:`gonio.devices.geometry.RigModel.poses_for_cells`) are dropped and
+   counted (``counts.unreachable``); the reconstruction fills them in with
+   the cells nobody sampled.
+2. **order** -- a greedy nearest-neighbour tour
+   (:func:`gonio.acquisition.tour.order_cells`) in a space where distance
+   follows the rig's move time, starting next to the home pose, then
+3. **poses** -- :meth:`RigModel.poses_for_cells` with ``chain=True`` in that
+   order: each cell's free half-vector azimuth is the one of the quickest
+   move from the pose before it, written as degrees the rig accepts
+   (:func:`_checked_degrees`; a cell whose pose no rounding keeps inside
+   the rig's limits is dropped and counted unreachable).
+4. **time** -- the moves from the home pose through every entry plus a
+   fixed overhead per reading (:mod:`gonio.acquisition.estimate`), and the
+   same for every reachable valid cell in serpentine order
+   (``full_grid_seconds``) for comparison.
+5. **saving** -- ``travel_saved`` compares the plan's move seconds with
+   those of the same cells in a random order (drawn from the plan's seed),
+   poses re-chosen along it by the same chained rule -- what the ordering
+   alone saves (:func:`gonio.acquisition.tour.random_order_seconds`; from a
+   random stretch of 8,192 entries for a longer plan, within 1-2 %).
+
+Examples
+--------
+>>> plan = make_plan(0.01, seed=3)                  # 1 % of the valid cells, reference rig
+>>> plan.counts["planned"] + plan.counts["unreachable"] == plan.counts["sampled"]
+True
+>>> plan.save("plan.json")                          # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+
+import numpy as np
+
+from ..devices.geometry import RigConfigError, RigModel
+from ..reconstruction.geometry import geometric_valid_mask
+from ..reconstruction.sampling import DEFAULT_BLOCK, sample_cells
+from ..sim.rig import HOME_POSE_DEG
+from .estimate import (
+    DEFAULT_EXPOSURE_MS,
+    READOUT_MS,
+    full_grid_seconds,
+    home_radians,
+    move_seconds,
+    seconds_per_reading,
+)
+from .plan import Plan
+from .tour import order_cells, random_order_seconds
+
+__all__ = ["make_plan"]
+
+#: Decimals of the angles written to a plan file: 1e-9 degrees, as many as
+#: the wire protocol's 12 significant digits carry for angles of 100 degrees
+#: and more (``gonio.devices.protocol.format_number``).
+POSE_DECIMALS = 9
+
+
+def _rig_dict(rig):
+    """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig."""
+    data = rig.as_dict()
+
+    def rounded(value):
+        if isinstance(value, dict):
+            return {k: rounded(v) for k, v in value.items()}
+        if isinstance(value, float):
+            return float(f"{value:.12g}")
+        return value
+
+    tidy = rounded(data)
+    try:
+        return tidy if RigModel.from_dict(tidy) == rig else data
+    except RigConfigError:  # pragma: no cover - rounding a valid rig keeps it valid
+        return data
+
+
+def _pose_degrees(poses, rig):
+    """Poses (radians) as the degrees written to a plan, each still a pose ``rig`` accepts.
+
+    Rounded to :data:`POSE_DECIMALS`; an angle that the rounding (or the
+    trip through degrees) moved past an axis limit is stepped back inside.
+    """
+    deg = np.round(np.degrees(poses), POSE_DECIMALS)
+    for _ in range(64):
+        rad = np.radians(deg)
+        low = rad < rig.lower
+        high = rad > rig.upper
+        if not (low.any() or high.any()):
+            break
+        deg = np.where(low, np.nextafter(deg, np.inf), deg)
+        deg = np.where(high, np.nextafter(deg, -np.inf), deg)
+    return deg
+
+
+def _bad_poses(rig, cells, poses_deg):
+    """Bool mask of the entries whose pose (degrees) the rig refuses or that measure another cell."""
+    if len(cells) == 0:
+        return np.zeros(0, dtype=bool)
+    rad = np.radians(poses_deg)
+    bad = rig.check_poses(rad) != None  # noqa: E711 - object array of None / reason codes
+    ok = ~bad
+    bad[ok] = rig.cells_of_poses(rad[ok]) != np.asarray(cells)[ok]
+    return bad
+
+
+def _checked_degrees(rig, cells, poses):
+    """The poses (radians) of ``cells`` as plan degrees the rig accepts; ``(degrees, kept)``.
+
+    Rounded degrees first (:func:`_pose_degrees`); an entry the rounding
+    spoilt keeps full precision; one whose chained pose the rig still refuses
+    (an angle exactly on a limit, e.g. theta_d on ``min_arm_angle / 2``,
+    that the phi_h rotation moved across it by a rounding error) takes the
+    cell's first reachable phi_h instead, and if even that fails it is
+    dropped (``kept`` False) and counted unreachable.
+    """
+    deg = _pose_degrees(poses, rig)
+    bad = _bad_poses(rig, cells, deg)
+    if bad.any():
+        deg[bad] = np.degrees(poses[bad])
+        bad[bad] = _bad_poses(rig, cells[bad], deg[bad])
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        alternative, reachable = rig.poses_for_cells(cells[rows])
+        for row, pose, ok in zip(rows, alternative, reachable):
+            if not ok:
+                continue
+            for candidate in (_pose_degrees(pose[None, :], rig)[0], np.degrees(pose)):
+                if not _bad_poses(rig, cells[row:row + 1], candidate[None, :])[0]:
+                    deg[row] = candidate
+                    bad[row] = False
+                    break
+    return deg, ~bad
+
+
+def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_EXPOSURE_MS,
+              readout_ms=READOUT_MS, note=None) -> Plan:
+    """Plan a run measuring ``round(rate * valid cells)`` cells (module docstring for the steps).
+
+    Parameters
+    ----------
+    rate : float in (0, 1]
+    seed : int >= 0
+        Seed of the draw of the cells (and of the random order the saving
+        is measured against).
+    block : three ints
+        Block shape of the per-block draw.
+    rig : RigModel, optional
+        Default: the reference rig (:meth:`RigModel.default`).
+    exposure_ms, readout_ms : float
+        Time per reading for the estimate (exposure > 0, readout >= 0).
+
+    Raises ValueError for a bad rate, seed, block or exposure, or when no
+    sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
+    plan on an idle 2-core machine, plus about 2 s once per process (the
+    valid mask, and the full-grid estimate per rig, are cached).
+    """
+    rig = RigModel.default() if rig is None else rig
+    rate = float(rate)
+    if not (math.isfinite(rate) and 0 < rate <= 1):
+        raise ValueError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed {seed!r} is not an integer >= 0")
+    block = tuple(int(b) for b in block)
+    if len(block) != 3 or min(block) < 1:
+        raise ValueError(f"block {block} is not three integers >= 1")
+    exposure_ms, readout_ms = float(exposure_ms), float(readout_ms)
+    if not (math.isfinite(exposure_ms) and exposure_ms > 0):
+        raise ValueError(f"exposure {exposure_ms!r} ms is not a number > 0")
+    if not (math.isfinite(readout_ms) and readout_ms >= 0):
+        raise ValueError(f"readout {readout_ms!r} ms is not a number >= 0")
+    home = home_radians()
+    valid = geometric_valid_mask()
+    sampled = sample_cells(valid, rate, seed=int(seed), block=block)
+    first, reachable = rig.poses_for_cells(sampled)
+    cells = sampled[reachable]
+    if cells.size == 0:
+        raise ValueError(f"rate {rate:g} samples {sampled.size} cells and the rig {rig.name!r} reaches none of "
+                         "them; give a higher rate")
+    order, poses = order_cells(cells, rig, first_poses=first[reachable])
+    cells = cells[order]
+    poses_deg, kept = _checked_degrees(rig, cells, poses)
+    cells, poses_deg = cells[kept], poses_deg[kept]
+    planned_moves = move_seconds(rig, np.radians(poses_deg), home)
+    random_moves = random_order_seconds(rig, cells, home, seed)
+    per_reading = seconds_per_reading(exposure_ms, readout_ms)
+    saved = random_moves - planned_moves
+    return Plan(
+        rate=rate, seed=int(seed), block=block, rig=_rig_dict(rig), exposure_ms=exposure_ms, readout_ms=readout_ms,
+        counts={"valid": int(valid.sum()), "sampled": int(sampled.size), "planned": int(cells.size),
+                "unreachable": int(sampled.size - cells.size)},
+        estimated_seconds=planned_moves + cells.size * per_reading,
+        full_grid_seconds=full_grid_seconds(rig, exposure_ms, readout_ms),
+        travel_saved={"random_order_seconds": random_moves, "planned_seconds": planned_moves,
+                      "seconds": saved, "fraction": saved / random_moves if random_moves > 0 else 0.0},
+        entry_ids=np.arange(cells.size, dtype=np.int64), cells=cells.astype(np.int64), poses_deg=poses_deg,
+        created=datetime.now(UTC).isoformat(timespec="seconds"), ordering="nearest-neighbour",
+        home_pose_deg=tuple(float(a) for a in HOME_POSE_DEG), note=note, source="<new plan>")
