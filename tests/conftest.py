@@ -1,4 +1,4 @@
-"""Shared fixtures: generated MERL tables.
+"""Shared fixtures: generated MERL tables, and the reference rig and plans of the plan tests.
 
 Real measured MERL tables cannot be downloaded here and generated ones must
 never be committed, so tests that need a real table read it from the folder
@@ -77,3 +77,33 @@ def merl_table(merl_file):
         return cache[name]
 
     return get
+
+
+@pytest.fixture(scope="session")
+def reference_rig():
+    """The reference rig (:meth:`gonio.devices.geometry.RigModel.default`)."""
+    from gonio.devices.geometry import RigModel
+
+    return RigModel.default()
+
+
+def _shared_plan(rate, seed):
+    """``make_plan(rate, seed=seed)`` with read-only arrays: a test that wants to change it must copy it first."""
+    from gonio.acquisition.planner import make_plan
+
+    plan = make_plan(rate, seed=seed)
+    for array in (plan.entry_ids, plan.cells, plan.poses_deg):
+        array.setflags(write=False)
+    return plan
+
+
+@pytest.fixture(scope="session")
+def reference_plan():
+    """A 1 % plan on the reference rig (``make_plan(0.01, seed=3)``), made once per session."""
+    return _shared_plan(0.01, seed=3)
+
+
+@pytest.fixture(scope="session")
+def small_plan():
+    """A 0.1 % plan (``make_plan(0.001, seed=1)``, 878 entries) whose file the plan-file tests edit and break."""
+    return _shared_plan(0.001, seed=1)
