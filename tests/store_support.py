@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gonio.acquisition.plan import Plan, _checked_degrees
+from gonio.acquisition.plan import Plan
+from gonio.acquisition.planner import _checked_degrees
 from gonio.acquisition.store import Store
 from gonio.devices.geometry import RigModel
 

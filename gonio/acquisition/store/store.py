@@ -16,7 +16,8 @@ import json
 import time as _time
 from pathlib import Path
 
-from ..plan import Plan, PlanError
+from ..plan import Plan
+from ..plan_file import PlanError
 from ..states import READING_STATES, STOPPED_STATES, TRANSITIONS, EventKind, RunState
 from . import checks, rows
 from .connections import Connections
