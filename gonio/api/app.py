@@ -26,9 +26,10 @@ from ..devices.geometry import RigConfigError
 from ..reconstruction.merl import MerlFormatError
 from .auth import BearerTokenMiddleware, resolve_token
 from .dashboard import install as install_dashboard
+from .errors import ServiceError
 from .events import StreamHub
 from .routes import router
-from .service import Service, ServiceError
+from .service import Service
 
 log = logging.getLogger(__name__)
 

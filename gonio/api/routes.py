@@ -22,10 +22,21 @@ from starlette.background import BackgroundTask
 
 from .. import __version__
 from .auth import bearer_scheme
+from .errors import ServiceError
 from .events import event_stream, parse_cursor
-from .schemas import (MAX_PAGE, AbortRequest, DeviceCreate, DeviceOut, EventsPage, PlanCreate, PlanSummary,
-                      ReadingsPage, RunCreate, RunOut)
-from .service import Service, ServiceError
+from .schemas import (
+    MAX_PAGE,
+    AbortRequest,
+    DeviceCreate,
+    DeviceOut,
+    EventsPage,
+    PlanCreate,
+    PlanSummary,
+    ReadingsPage,
+    RunCreate,
+    RunOut,
+)
+from .service import Service
 
 router = APIRouter()
 
