@@ -40,9 +40,10 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
+from ..acquisition.states import EventKind
 from ..jsonable import jsonable
 from ..reconstruction.grid import GRID_SHAPE
-from .routes import RunId, ServiceDep
+from .deps import RunId, ServiceDep
 
 log = logging.getLogger(__name__)
 #: The dashboard's files, shipped in the package (pyproject.toml's package-data).
@@ -188,9 +189,9 @@ def history(service, run_id):
         events = service.store.events(run_id, after=after, limit=EVENTS_PAGE)
         for event in events:
             data = event["data"] if isinstance(event["data"], dict) else {}
-            if event["kind"] == "estimate":
+            if event["kind"] == EventKind.ESTIMATE:
                 estimates.append({"event_id": event["id"], **data, "time": data.get("time", event["time"])})
-            elif event["kind"] == "reconstruction":
+            elif event["kind"] == EventKind.RECONSTRUCTION:
                 final = {"event_id": event["id"], "time": event["time"], **data}
         if len(events) < EVENTS_PAGE:
             break

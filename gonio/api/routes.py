@@ -15,17 +15,17 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Request
+from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.background import BackgroundTask
 
 from .. import __version__
-from .auth import bearer_scheme
+from .dashboard import page, prefers_html
+from .deps import MUTATING, After, DeviceId, Limit, PlanId, RunId, ServiceDep
 from .errors import ServiceError
 from .events import event_stream, parse_cursor
 from .schemas import (
-    MAX_PAGE,
     AbortRequest,
     DeviceCreate,
     DeviceOut,
@@ -36,25 +36,8 @@ from .schemas import (
     RunCreate,
     RunOut,
 )
-from .service import Service
 
 router = APIRouter()
-
-#: Dependencies of a route that changes the service (documents the bearer token in OpenAPI).
-MUTATING = [Depends(bearer_scheme)]
-
-RunId = Annotated[int, Path(ge=1, description="a run id (GET /runs lists them)")]
-PlanId = Annotated[int, Path(ge=1, description="a plan id (GET /plans lists them)")]
-DeviceId = Annotated[int, Path(ge=1, description="a device id (GET /devices lists them)")]
-After = Annotated[int, Query(ge=0, description="only items with an id greater than this (the cursor)")]
-Limit = Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"items per page, 1..{MAX_PAGE}")]
-
-
-def service_of(request: Request) -> Service:
-    return request.app.state.service
-
-
-ServiceDep = Annotated[Service, Depends(service_of)]
 
 
 # --------------------------------------------------------------------------- service
@@ -63,8 +46,6 @@ ServiceDep = Annotated[Service, Depends(service_of)]
 @router.get("/", tags=["service"], summary="what this service is and where its documentation is "
                                           "(a browser asking for HTML gets the dashboard)")
 def index(request: Request):
-    from .dashboard import page, prefers_html  # imports this module
-
     if prefers_html(request):
         return page()
     return {"service": "gonio", "version": __version__, "docs": "/docs", "openapi": "/openapi.json",
