@@ -33,9 +33,8 @@ does all the time.
 from __future__ import annotations
 
 import asyncio
-import time
-
 import json
+import time
 
 import anyio
 from fastapi.sse import format_sse_event
@@ -108,7 +107,10 @@ def parse_cursor(after, last_event_id, latest):
 
 
 async def event_stream(service, hub, run_id=None, after=0, heartbeat_s=15.0):
-    """The bytes of the stream: the events of run ``run_id`` (every run when None) with id > ``after``, then live ones."""
+    """The bytes of the stream: the events of run ``run_id`` (every run when None) with id > ``after``, then live.
+
+    Live: the events stored from then on, progress events and heartbeats (module docstring).
+    """
 
     cursor = after
     yield format_sse_event(comment=f"gonio events after id {after}", retry=RETRY_MS)

@@ -112,8 +112,9 @@ class PlanCreate(_Request):
 
     rate: float | None = Field(None, gt=0, le=1, allow_inf_nan=False,
                                description="share of the valid cells to measure, in (0, 1]; e.g. 0.05")
-    block: tuple[int, int, int] | str = Field((10, 10, 10), validate_default=True, description="block shape of the per-block draw: "
-                                                                      "\"10x10x10\" or [10, 10, 10]")
+    block: tuple[int, int, int] | str = Field((10, 10, 10), validate_default=True,
+                                              description="block shape of the per-block draw: "
+                                                          "\"10x10x10\" or [10, 10, 10]")
     seed: int = Field(0, ge=0, description="seed of the draw")
     rig: dict[str, Any] | None = Field(None, description="a rig geometry (RigModel.as_dict(), the TOML file's "
                                                          "tables as JSON); default the reference rig")
