@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import pytest
 
-from gonio.acquisition.engine import ALLOWED, STATES
 from gonio.acquisition.plan import make_plan
+from gonio.acquisition.states import ALLOWED_ACTIONS, RunState
 from gonio.acquisition.store import Store
 
 from api_support import client, thread_server, wait_for_run
@@ -62,12 +62,12 @@ def refused(s, run_id, state):
     """Every action the state does not allow is a 409 naming the state and what it allows."""
     assert s["http"].get(f"/runs/{run_id}").json()["state"] == state
     for action in ACTIONS:
-        if action in ALLOWED[state]:
+        if action in ALLOWED_ACTIONS[state]:
             continue
         response = s["http"].post(f"/runs/{run_id}/{action}")
         assert response.status_code == 409, (state, action, response.text)
         body = response.json()
-        assert body["state"] == state and body["allowed"] == list(ALLOWED[state]), body
+        assert body["state"] == state and body["allowed"] == list(ALLOWED_ACTIONS[state]), body
         assert f"is {state}: cannot {action}" in body["detail"], body["detail"]
     assert s["http"].get(f"/runs/{run_id}").json()["state"] == state, "a refused action changed the state"
 
@@ -77,7 +77,7 @@ def until(s, run_id, *states):
 
 
 def test_every_state_is_covered():
-    assert set(STATES) == {"created", "running", "paused", "completed", "aborted", "failed", "interrupted"}
+    assert set(RunState) == {"created", "running", "paused", "completed", "aborted", "failed", "interrupted"}
 
 
 def test_created_running_paused(server):
