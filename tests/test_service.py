@@ -24,6 +24,9 @@ from gonio.api.reconstructions import MIN_EVERY, Reconstructions
 from gonio.api.service import Service
 from gonio.reconstruction.merl import read_merl
 
+#: A service thread that dies of an exception fails the test.
+pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")
+
 SIMULATOR = {"material": "glossy-plastic", "noise": True, "speed": 0.0, "seed": 0}
 ENTRIES = 30
 TIMEOUT = 90.0

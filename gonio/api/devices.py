@@ -121,7 +121,8 @@ class DeviceRegistry:
         return self.data_dir / "simulators.json"
 
     def _write_pids(self):
-        pids = {str(s.id): s.proc.pid for s in self._devices.values() if s.proc is not None and s.proc.poll() is None}
+        procs = [(s.id, s.proc) for s in list(self._devices.values())]  # read once: close() may clear one now
+        pids = {str(i): proc.pid for i, proc in procs if proc is not None and proc.poll() is None}
         try:
             write_atomic(self._pid_file(), json.dumps(pids))
         except OSError:
