@@ -618,7 +618,8 @@ def _sim_table(material):
 def _cmd_sim(args):
     import signal
 
-    from .devices.geometry import RigConfigError, RigModel
+    from .devices.rig_file import RigConfigError
+    from .devices.rig_model import RigModel
     from .sim import server
     from .sim.rig import SimulatedRig
 
@@ -866,7 +867,7 @@ def _cmd_demo(args):
     from .acquisition.online import OnlineReconstruction, background
     from .acquisition.plan import make_plan
     from .acquisition.store import Store
-    from .devices.geometry import RigModel
+    from .devices.rig_model import RigModel
     from .reconstruction.pictures import comparison_png
     from .sim.launch import SimulatorStartError, start_simulator, stop_simulator
 
@@ -986,7 +987,8 @@ def _add_rig(sub):
 
 
 def _cmd_rig(args):
-    from .devices.geometry import RigConfigError, RigModel
+    from .devices.rig_file import RigConfigError
+    from .devices.rig_model import RigModel
 
     try:
         rig = RigModel.load(args.rig) if args.rig else RigModel.default()
@@ -1040,7 +1042,8 @@ def _add_plan(sub):
 
 def _cmd_plan(args):
     from .acquisition.plan import DEFAULT_BLOCK, format_duration, make_plan
-    from .devices.geometry import RigConfigError, RigModel
+    from .devices.rig_file import RigConfigError
+    from .devices.rig_model import RigModel
 
     _check_output(args.output)
     try:

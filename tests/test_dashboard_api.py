@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from gonio.devices.geometry import RigModel
+from gonio.devices.rig_model import RigModel
 
 from api_support import client, cut_plan, thread_server, wait_for_run
 

@@ -28,7 +28,7 @@ from gonio.acquisition import online as online_module
 from gonio.acquisition.online import OnlineReconstruction, held_out
 from gonio.acquisition.plan import make_plan
 from gonio.acquisition.store import Store
-from gonio.devices.geometry import RigModel
+from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import write_merl

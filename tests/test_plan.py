@@ -15,10 +15,9 @@ from gonio.acquisition import plan as plan_module
 from gonio.acquisition.plan import (DEFAULT_EXPOSURE_MS, READOUT_MS, Plan, PlanError, format_duration,
                                     full_grid_seconds, make_plan)
 from gonio.devices.base import Pose
-from gonio.devices.geometry import RigModel
+from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import geometric_valid_mask
 from gonio.reconstruction.sampling import sample_cells
-from gonio.sim.rig import HOME_POSE_DEG
 
 RATE = 0.01
 
@@ -46,7 +45,7 @@ def small_plan():
 
 def chained_moves(rig, cells):
     """Move seconds of measuring ``cells`` in the given order, poses chained from the home pose."""
-    home = np.radians(HOME_POSE_DEG)
+    home = np.radians(rig.home_pose_deg)
     poses, reachable = rig.poses_for_cells(cells, previous=home, chain=True)
     assert reachable.all()
     path = np.vstack([home, poses])
@@ -97,7 +96,7 @@ def test_ordering_beats_random_and_grid_order(plan, rig):
 def test_time_estimate(plan, rig):
     per_reading = (DEFAULT_EXPOSURE_MS + READOUT_MS) / 1000
     assert plan.estimated_seconds == pytest.approx(plan.travel_saved["planned_seconds"] + len(plan) * per_reading)
-    poses = np.vstack([np.radians(HOME_POSE_DEG), plan.poses()])
+    poses = np.vstack([np.radians(rig.home_pose_deg), plan.poses()])
     moves = sum(rig.move_time(Pose(*a), Pose(*b)) for a, b in zip(poses[:-1], poses[1:]))
     assert plan.travel_saved["planned_seconds"] == pytest.approx(moves)
     # Every reachable valid cell: about the planned fraction of the sampled ones.

@@ -19,7 +19,8 @@ import pytest
 
 from gonio.devices.base import DeviceFault, DeviceRejected, Pose, Reading
 from gonio.devices.calibration import Calibration, reflectance
-from gonio.devices.geometry import RigModel, cos_theta_i
+from gonio.devices.kinematics import cos_theta_i
+from gonio.devices.rig_model import RigModel
 from gonio.devices.serial_rig import SerialRig
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import read_merl, write_merl

@@ -25,12 +25,13 @@ import numpy as np
 import pytest
 
 from gonio.devices.base import Pose
-from gonio.devices.geometry import RigModel, cos_theta_i
+from gonio.devices.kinematics import cos_theta_i
 from gonio.devices.protocol import Flag, ProtocolError, Request, checksum, decode_reply
+from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.grid import TABLE_SHAPE
 from gonio.sim.launch import simulator, start_simulator
 from gonio.sim.optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE, expected_sd
-from gonio.sim.rig import HOME_POSE_DEG, HOME_TIME, SimulatedRig
+from gonio.sim.rig import HOME_TIME, SimulatedRig
 
 MATERIAL = "glossy-plastic"
 TIMEOUT = 5.0
@@ -166,7 +167,7 @@ def test_boot_state(noisy):
     assert url.startswith("socket://127.0.0.1:") and int(url.rsplit(":", 1)[1]) > 0
     assert ident.ok and ident.data == ("gonio-sim", "1", __import__("gonio").__version__, "SIM-0007")
     assert status.ok and not status.busy and status.flags == Flag.NOT_HOMED | Flag.LAMP_OFF
-    assert tuple(float(x) for x in pos.data) == HOME_POSE_DEG
+    assert tuple(float(x) for x in pos.data) == RigModel.default().home_pose_deg
 
 
 def test_launcher_reports_a_failed_start():
@@ -481,7 +482,7 @@ def test_timing_busy_interpolation_and_stop(flat_table, rig):
     assert ask("STATUS").busy and ask("MOVE", 0, 30, 120, 30).reason == "BUSY"
     clock.t += HOME_TIME * 0.5 * 0.5 + 1e-6
     assert not ask("STATUS").busy and not ask("STATUS").flags & Flag.NOT_HOMED
-    a, b = Pose.from_degrees(*HOME_POSE_DEG), Pose.from_degrees(0, 30, 120, 30)
+    a, b = rig.home_pose, Pose.from_degrees(0, 30, 120, 30)
     duration = rig.move_time(a, b)  # rig seconds; 0.5 wall seconds each
     assert ask("MOVE", 0, 30, 120, 30).busy
     for command, args in [("MOVE", (0, 30, 120, 30)), ("MOVE", (0, 90, 120, 30)), ("HOME", ()), ("MEAS", (10,)),
@@ -553,6 +554,23 @@ def test_drop_and_corrupt_are_seeded_and_the_reply_is_cached(flat_table):
     assert home.ok and home.busy and home.message_id == 5
     assert sim.now() == HOME_TIME  # the virtual clock saw one homing, not two
     assert decode_reply(sim.handle(frame("06 STATUS"))).flags == Flag.LAMP_OFF
+
+
+def test_the_home_pose_is_the_rig_models(flat_table, rig):
+    data = rig.as_dict()
+    data["home"] = [10.0, 20.0, -30.0, 40.0]
+    other = RigModel.from_dict(data)
+    sim, clock, ask = _rig(flat_table, speed=1.0, rig=other)
+    assert [float(x) for x in ask("POS").data] == pytest.approx([10.0, 20.0, -30.0, 40.0])  # boots parked there
+    assert ask("HOME").busy
+    clock.t += HOME_TIME
+    assert ask("MOVE", 0, 30, 120, 30).busy
+    clock.t += other.move_time(other.home_pose, Pose.from_degrees(0, 30, 120, 30)) + 1e-6
+    assert [float(x) for x in ask("POS").data] == pytest.approx([0.0, 30.0, 120.0, 30.0])
+    home = ask("HOME")
+    assert home.ok and home.busy
+    clock.t += HOME_TIME
+    assert [float(x) for x in ask("POS").data] == pytest.approx([10.0, 20.0, -30.0, 40.0])  # and homes there
 
 
 def test_stall_happens_halfway_through_the_axis_profile(flat_table, rig):

@@ -17,8 +17,8 @@ import pytest
 from gonio.acquisition.plan import Plan, _checked_degrees
 from gonio.acquisition.store import (SCHEMA_VERSION, STATES, DuplicateReading, InvalidInput, NotFound,
                                      StateError, Store, StoreError)
-from gonio.devices.geometry import RigModel
 from gonio.devices.protocol import Flag
+from gonio.devices.rig_model import RigModel
 
 N_ENTRIES = 60
 

@@ -87,7 +87,8 @@ import time
 from ..errors import GonioError
 from ..devices.base import DeviceError, Pose
 from ..devices.calibration import Calibration, CalibrationError, reflectance
-from ..devices.geometry import RigModel, cos_theta_i
+from ..devices.kinematics import cos_theta_i
+from ..devices.rig_model import RigModel
 from . import store as _store
 from .plan import DEFAULT_EXPOSURE_MS
 from .states import ALLOWED_ACTIONS, FINAL_STATES, RunState

@@ -6,7 +6,7 @@
    valid mask (:func:`gonio.reconstruction.geometry.geometric_valid_mask`):
    ``round(rate * valid)`` cells, drawn at random per block.  The ones the
    rig cannot reach at any half-vector azimuth
-   (:meth:`gonio.devices.geometry.RigModel.poses_for_cells`) are dropped and
+   (:meth:`gonio.devices.rig_model.RigModel.poses_for_cells`) are dropped and
    counted (``counts.unreachable``); the reconstruction fills them in with
    the cells nobody sampled.
 2. **order** -- a greedy nearest-neighbour tour (:func:`order_cells`) in a
@@ -16,7 +16,7 @@
    order: each cell's free half-vector azimuth is the one of the quickest
    move from the pose before it.
 4. **time** -- the sum of the move times (:meth:`RigModel.move_times`) from
-   the home pose (:data:`HOME_POSE_DEG`, where the rig parks after ``HOME``)
+   the home pose (the rig's ``home_pose_deg``, where it parks after ``HOME``)
    through every entry, plus a fixed overhead per reading:
    ``exposure_ms + READOUT_MS`` (:data:`READOUT_MS`, the sensor's readout and
    the serial round trips of ``MEAS``).  Homing, calibration and retries are
@@ -86,7 +86,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from functools import lru_cache
 from pathlib import Path
@@ -95,16 +95,15 @@ import numpy as np
 
 from ..errors import GonioError
 from ..files import read_text, write_atomic
-from ..devices.geometry import RigConfigError, RigModel
+from ..devices.rig_file import RigConfigError
+from ..devices.rig_model import RigModel
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS
 from ..reconstruction.sampling import DEFAULT_BLOCK, sample_cells
-from ..sim.rig import HOME_POSE_DEG
 
 __all__ = [
     "DEFAULT_EXPOSURE_MS",
     "FORMAT",
-    "HOME_POSE_DEG",
     "Plan",
     "PlanError",
     "READOUT_MS",
@@ -187,8 +186,12 @@ def format_duration(seconds) -> str:
 
 
 def _rig_dict(rig):
-    """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig."""
+    """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig.
+
+    Without ``home``: a plan keeps the home pose in ``home_pose_deg`` (:meth:`Plan.rig_model` puts it back).
+    """
     data = rig.as_dict()
+    data.pop("home")
 
     def rounded(value):
         if isinstance(value, dict):
@@ -199,12 +202,12 @@ def _rig_dict(rig):
 
     tidy = rounded(data)
     try:
-        return tidy if RigModel.from_dict(tidy) == rig else data
+        return tidy if RigModel.from_dict({**tidy, "home": list(rig.home_pose_deg)}) == rig else data
     except RigConfigError:  # pragma: no cover - rounding a valid rig keeps it valid
         return data
 
 
-def _home_radians(home_pose_deg=HOME_POSE_DEG):
+def _home_radians(home_pose_deg):
     return np.radians(np.asarray(home_pose_deg, dtype=float))
 
 
@@ -301,7 +304,7 @@ def _greedy_tour(points, start, neighbours=_NEIGHBOURS):
     return np.asarray(order, dtype=np.intp)
 
 
-def order_cells(cells, rig, home_pose_deg=HOME_POSE_DEG, first_poses=None):
+def order_cells(cells, rig, home_pose_deg=None, first_poses=None):
     """Order reachable cells to cut arm travel; returns ``(order, poses)``.
 
     ``order`` is a permutation of ``range(len(cells))``; ``poses`` ``(n, 4)``
@@ -315,7 +318,7 @@ def order_cells(cells, rig, home_pose_deg=HOME_POSE_DEG, first_poses=None):
     caller has it.  Raises ValueError if a cell is unreachable.
     """
     cells = np.asarray(cells, dtype=np.intp).reshape(-1)
-    home = _home_radians(home_pose_deg)
+    home = _home_radians(rig.home_pose_deg if home_pose_deg is None else home_pose_deg)
     if cells.size == 0:
         return np.zeros(0, dtype=np.intp), np.zeros((0, 4))
     if first_poses is None:
@@ -349,7 +352,7 @@ def _full_grid(rig, home_pose_deg):
 
 
 def full_grid_seconds(rig=None, exposure_ms=DEFAULT_EXPOSURE_MS, readout_ms=READOUT_MS,
-                      home_pose_deg=HOME_POSE_DEG):
+                      home_pose_deg=None):
     """Estimated seconds to measure every valid cell the rig can reach, for comparison with a plan.
 
     Serpentine order over the grid (``theta_h`` slowest, ``theta_d`` and
@@ -358,6 +361,7 @@ def full_grid_seconds(rig=None, exposure_ms=DEFAULT_EXPOSURE_MS, readout_ms=READ
     plus ``exposure_ms + readout_ms`` per reading.
     """
     rig = RigModel.default() if rig is None else rig
+    home_pose_deg = rig.home_pose_deg if home_pose_deg is None else home_pose_deg
     n, moves = _full_grid(rig, tuple(float(a) for a in home_pose_deg))
     return moves + n * _reading_seconds(exposure_ms, readout_ms)
 
@@ -490,7 +494,7 @@ class Plan:
     poses_deg: np.ndarray
     created: str = ""
     ordering: str = "nearest-neighbour"
-    home_pose_deg: tuple = HOME_POSE_DEG
+    home_pose_deg: tuple = field(default_factory=lambda: RigModel.default().home_pose_deg)
     note: str | None = None
     source: str = field(default="<plan>", repr=False)
 
@@ -514,8 +518,13 @@ class Plan:
         return np.radians(self.poses_deg)
 
     def rig_model(self) -> RigModel:
-        """The plan's rig as a :class:`RigModel` (validated)."""
-        return RigModel.from_dict(self.rig, source=f"{self.source} rig")
+        """The plan's rig as a :class:`RigModel` (validated), its home pose the plan's ``home_pose_deg``.
+
+        The plan's home pose is taken as the file gives it (not checked against the rig's limits, as it
+        never was), so every plan that loads keeps its rig.
+        """
+        rig = RigModel.from_dict(self.rig, source=f"{self.source} rig")
+        return replace(rig, home_pose_deg=tuple(float(a) for a in self.home_pose_deg))
 
     def reading_seconds(self):
         """Seconds per reading besides the move: ``(exposure_ms + readout_ms) / 1000``."""
@@ -812,7 +821,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
         raise ValueError(f"exposure {exposure_ms!r} ms is not a number > 0")
     if not (math.isfinite(readout_ms) and readout_ms >= 0):
         raise ValueError(f"readout {readout_ms!r} ms is not a number >= 0")
-    home = _home_radians()
+    home = _home_radians(rig.home_pose_deg)
     valid = geometric_valid_mask()
     sampled = sample_cells(valid, rate, seed=int(seed), block=block)
     first, reachable = rig.poses_for_cells(sampled)
@@ -838,4 +847,4 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
                       "seconds": saved, "fraction": saved / random_moves if random_moves > 0 else 0.0},
         entry_ids=np.arange(cells.size, dtype=np.int64), cells=cells.astype(np.int64), poses_deg=poses_deg,
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"), ordering="nearest-neighbour",
-        home_pose_deg=tuple(float(a) for a in HOME_POSE_DEG), note=note, source="<new plan>")
+        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>")

@@ -22,7 +22,7 @@ from .. import __version__
 from ..acquisition import engine as _engine
 from ..acquisition import store as _store
 from ..acquisition.plan import PlanError
-from ..devices.geometry import RigConfigError
+from ..devices.rig_file import RigConfigError
 from ..reconstruction.merl import MerlFormatError
 from .auth import BearerTokenMiddleware, resolve_token
 from .dashboard import install as install_dashboard

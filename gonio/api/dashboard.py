@@ -106,7 +106,7 @@ class Coverage:
         return cached
 
     def _compute_rig(self, key, rig_dict):
-        from ..devices.geometry import RigModel
+        from ..devices.rig_model import RigModel
         from ..reconstruction.geometry import geometric_valid_mask
 
         counts = None

@@ -44,7 +44,7 @@ from ..acquisition.engine import ALLOWED, RunEngine
 from ..acquisition.online import OnlineReconstruction
 from ..acquisition.plan import format_duration, make_plan
 from ..devices.base import DeviceConnectionError
-from ..devices.geometry import RigModel
+from ..devices.rig_model import RigModel
 from ..files import write_atomic
 from ..jsonable import jsonable
 

@@ -63,7 +63,7 @@ def reachable_only(table, rate, seed=0) -> dict:
     from every sampled cell and once without the cells the reference rig
     cannot reach.
     """
-    from ..devices.geometry import RigModel
+    from ..devices.rig_model import RigModel
     from ..reconstruction.merl import read_merl
     from ..reconstruction.metrics import render_psnr
     from ..reconstruction.reconstruct import reconstruct

@@ -16,8 +16,6 @@ import abc
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from ..errors import GonioError
 from .protocol import Flag
 
@@ -44,13 +42,6 @@ class Pose:
         if len(angles) == 1:
             angles = tuple(angles[0])
         return cls(*(math.radians(float(a)) for a in angles))
-
-    def directions(self):
-        """``(wi, wo)`` unit vectors of the light and the sensor in the sample frame."""
-        def unit(azimuth, elevation):
-            return np.array([math.sin(elevation) * math.cos(azimuth),
-                             math.sin(elevation) * math.sin(azimuth), math.cos(elevation)])
-        return unit(self.light_azimuth, self.light_elevation), unit(self.sensor_azimuth, self.sensor_elevation)
 
 
 @dataclass(frozen=True)

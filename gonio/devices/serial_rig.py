@@ -240,7 +240,7 @@ class SerialRig(Device):
     def rig(self):
         """The rig's geometry (``RigModel.default()`` unless one was given)."""
         if self._rig is None:
-            from .geometry import RigModel
+            from .rig_model import RigModel
 
             self._rig = RigModel.default()
         return self._rig

@@ -63,14 +63,14 @@ class Optics:
 
     def __init__(self, table, rig, *, lamp=DEFAULT_LAMP, dark=DEFAULT_DARK, full_well=DEFAULT_FULL_WELL,
                  noise=True, read_noise=DEFAULT_READ_NOISE, drift=0.0, rng=None):
-        from ..devices import geometry
+        from ..devices.kinematics import cos_theta_i
 
         table = np.asarray(table, dtype=float)
         if table.shape != TABLE_SHAPE:
             raise ValueError(f"a reflectance table has shape {TABLE_SHAPE}, got {table.shape}")
         self.flat = table.reshape(-1, 3)
         self.rig = rig
-        self._cos_theta_i = geometry.cos_theta_i
+        self._cos_theta_i = cos_theta_i
         self.lamp = float(lamp)
         self.dark = float(dark)
         self.full_well = float(full_well)

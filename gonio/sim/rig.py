@@ -26,7 +26,7 @@ Motion
     profiles.  ``HOME`` drives every axis to the home pose in
     ``home_time`` rig seconds (2 s; linear in time), then clears
     ``NOT_HOMED``, ``LIMIT`` and ``STALL``.  The rig boots parked at the home
-    pose (:data:`HOME_POSE_DEG`), not homed.  ``STOP`` and ``RESET`` freeze
+    pose (its rig model's ``home_pose_deg``, a key of the rig file), not homed.  ``STOP`` and ``RESET`` freeze
     the axes where they are at once (no deceleration time); stopping a
     ``HOME`` leaves the rig ``NOT_HOMED``.
 
@@ -83,13 +83,20 @@ import numpy as np
 
 from .. import __version__
 from ..devices.base import AXES, Pose
-from ..devices.protocol import (PROTOCOL_VERSION, REQUEST_START, Flag, ProtocolError, Reason, Reply,
-                                decode_request, format_number)
+from ..devices.motion import trapezoid_travelled
+from ..devices.protocol import (
+    PROTOCOL_VERSION,
+    REQUEST_START,
+    Flag,
+    ProtocolError,
+    Reason,
+    Reply,
+    decode_request,
+    format_number,
+)
 from .optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE, Optics
 
 MODEL = "gonio-sim"
-#: Where HOME parks the arms (degrees LA, LE, SA, SE): light at the zenith, sensor 30 degrees off it.
-HOME_POSE_DEG = (0.0, 0.0, 0.0, 30.0)
 #: Rig seconds a HOME takes.
 HOME_TIME = 2.0
 MAX_EXPOSURE_MS = 10000.0
@@ -111,28 +118,6 @@ def axis_index(name):
     if text.lower() in AXES:
         return AXES.index(text.lower())
     raise ValueError(f"no axis {name!r}; axes: {', '.join(AXIS_SYMBOLS)} ({', '.join(AXES)})")
-
-
-def _profile_time(distance, speed, accel):
-    """Rest-to-rest time of a trapezoidal profile over ``distance`` >= 0 (the rig model's formula)."""
-    ramp = speed * speed / accel
-    return 2.0 * math.sqrt(distance / accel) if distance <= ramp else distance / speed + speed / accel
-
-
-def _profile_position(distance, speed, accel, t):
-    """Distance covered after ``t`` seconds on the trapezoidal profile over ``distance`` >= 0."""
-    total = _profile_time(distance, speed, accel)
-    if t <= 0.0:
-        return 0.0
-    if t >= total:
-        return distance
-    t_acc = min(speed / accel, total / 2.0)
-    if t <= t_acc:
-        return 0.5 * accel * t * t
-    if t >= total - t_acc:
-        rest = total - t
-        return distance - 0.5 * accel * rest * rest
-    return 0.5 * accel * t_acc * t_acc + speed * (t - t_acc)
 
 
 class _Reject(Exception):
@@ -169,7 +154,7 @@ class _Motion:
                 out.append(b)
                 continue
             axis = rig.axes[i]
-            s = _profile_position(d, axis.speed, axis.accel, t)
+            s = trapezoid_travelled(d, axis.speed, axis.accel, t)
             out.append(a + math.copysign(s, b - a))
         return tuple(out)
 
@@ -200,7 +185,7 @@ class SimulatedRig:
                  drift=0.0, lamp=DEFAULT_LAMP, dark=DEFAULT_DARK, full_well=DEFAULT_FULL_WELL,
                  corrupt_rate=0.0, drop_rate=0.0, stall_axis=None, stall_after=0, home_time=HOME_TIME,
                  clock=time.monotonic, sleep=time.sleep):
-        from ..devices.geometry import RigModel
+        from ..devices.rig_model import RigModel
 
         if not (math.isfinite(speed) and speed >= 0):
             raise ValueError(f"speed must be a number >= 0, got {speed!r}")
@@ -224,7 +209,7 @@ class SimulatedRig:
         self._sleep = sleep
         self._wall0 = clock()
         self._virtual = 0.0
-        self.home_pose = tuple(math.radians(a) for a in HOME_POSE_DEG)
+        self.home_pose = self.rig.home_pose.as_tuple()
         self._id_data = (MODEL, str(PROTOCOL_VERSION), __version__, f"SIM-{self.seed:04d}")
         #: Requests handled (lines with a start character), for the server's disconnect-after.
         self.requests = 0
@@ -418,8 +403,7 @@ class SimulatedRig:
         start = self._position
         goal = target.as_tuple()
         duration = self.rig.move_time(Pose(*start), target)
-        durations = [_profile_time(abs(b - a), ax.speed, ax.accel)
-                     for a, b, ax in zip(start, goal, self.rig.axes)]
+        durations = [ax.travel_time(b - a) for a, b, ax in zip(start, goal, self.rig.axes)]
         now = self.now()
         self.accepted_moves += 1
         stall_axis = t_stall = None
@@ -501,4 +485,4 @@ class SimulatedRig:
         return (), None
 
 
-__all__ = ["SimulatedRig", "HOME_POSE_DEG", "HOME_TIME", "MODEL", "AXIS_SYMBOLS", "axis_index"]
+__all__ = ["SimulatedRig", "HOME_TIME", "MODEL", "AXIS_SYMBOLS", "axis_index"]
