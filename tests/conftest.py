@@ -100,8 +100,8 @@ def merl_table(merl_file):
 
 @pytest.fixture(scope="session")
 def reference_rig():
-    """The reference rig (:meth:`gonio.devices.geometry.RigModel.default`)."""
-    from gonio.devices.geometry import RigModel
+    """The reference rig (:meth:`gonio.devices.rig_model.RigModel.default`)."""
+    from gonio.devices.rig_model import RigModel
 
     return RigModel.default()
 

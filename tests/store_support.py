@@ -14,7 +14,7 @@ import pytest
 from gonio.acquisition.plan import Plan
 from gonio.acquisition.planner import _checked_degrees
 from gonio.acquisition.store import Store
-from gonio.devices.geometry import RigModel
+from gonio.devices.rig_model import RigModel
 
 N_ENTRIES = 60
 

@@ -15,14 +15,13 @@ from gonio.acquisition.estimate import (
     seconds_per_reading,
 )
 from gonio.devices.base import Pose
-from gonio.sim.rig import HOME_POSE_DEG
 
 
 def test_time_estimate(reference_plan, reference_rig):
     plan, rig = reference_plan, reference_rig
     per_reading = (DEFAULT_EXPOSURE_MS + READOUT_MS) / 1000
     assert plan.estimated_seconds == pytest.approx(plan.travel_saved["planned_seconds"] + len(plan) * per_reading)
-    poses = np.vstack([np.radians(HOME_POSE_DEG), plan.poses()])
+    poses = np.vstack([np.radians(rig.home_pose_deg), plan.poses()])
     moves = sum(rig.move_time(Pose(*a), Pose(*b)) for a, b in zip(poses[:-1], poses[1:]))
     assert plan.travel_saved["planned_seconds"] == pytest.approx(moves)
     # Every reachable valid cell: about the planned fraction of the sampled ones.
@@ -34,8 +33,8 @@ def test_time_estimate(reference_plan, reference_rig):
 
 def test_move_seconds_and_seconds_per_reading(reference_plan, reference_rig):
     plan, rig = reference_plan, reference_rig
-    home = home_radians()
-    assert np.array_equal(home, np.radians(HOME_POSE_DEG))
+    home = home_radians(rig.home_pose_deg)
+    assert np.array_equal(home, np.radians(rig.home_pose_deg))
     assert move_seconds(rig, np.zeros((0, 4)), home) == 0.0
     poses = plan.poses()[:50]
     path = np.vstack([home, poses])

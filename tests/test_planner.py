@@ -9,7 +9,7 @@ from gonio.acquisition import planner
 from gonio.acquisition.plan import Plan
 from gonio.acquisition.planner import make_plan
 from gonio.devices.base import Pose
-from gonio.devices.geometry import RigModel
+from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import geometric_valid_mask
 from gonio.reconstruction.sampling import sample_cells
 

@@ -12,6 +12,7 @@ from store_support import N_ENTRIES, reading_args, reading_tuple, running_run
 from gonio.acquisition.states import RunState
 from gonio.acquisition.store import DeviceKind, DuplicateReading, InvalidInput, NotFound, StateError, Store
 from gonio.devices.protocol import Flag
+from gonio.devices.rig_model import RigModel
 
 plan, store = store_support.plan, store_support.store  # the fixtures
 

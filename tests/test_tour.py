@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from gonio.acquisition.tour import order_cells
-from gonio.sim.rig import HOME_POSE_DEG
 
 
 def chained_moves(rig, cells):
     """Move seconds of measuring ``cells`` in the given order, poses chained from the home pose."""
-    home = np.radians(HOME_POSE_DEG)
+    home = np.radians(rig.home_pose_deg)
     poses, reachable = rig.poses_for_cells(cells, previous=home, chain=True)
     assert reachable.all()
     path = np.vstack([home, poses])
@@ -40,7 +39,7 @@ def test_order_cells_is_a_permutation_with_chained_poses(reference_rig):
     assert np.array_equal(rig.cells_of_poses(poses), cells[order])
     assert all(reason is None for reason in rig.check_poses(poses))
     # The poses are those chained along the tour from the home pose.
-    chained, _ = rig.poses_for_cells(cells[order], previous=np.radians(HOME_POSE_DEG), chain=True)
+    chained, _ = rig.poses_for_cells(cells[order], previous=np.radians(rig.home_pose_deg), chain=True)
     assert np.array_equal(poses, chained)
     assert chained_moves(rig, cells[order]) < 0.9 * chained_moves(rig, cells)
 

@@ -1,15 +1,15 @@
 """How long a run takes: the move time along a list of poses, the time per reading, the full-grid comparison.
 
 A run's estimated duration is the sum of the move times
-(:meth:`gonio.devices.geometry.RigModel.move_times`) from the home pose
-(:data:`HOME_POSE_DEG`, where the rig parks after ``HOME``) through every
+(:meth:`gonio.devices.rig_model.RigModel.move_times`) from the home pose
+(the rig's ``home_pose_deg``, where it parks after ``HOME``) through every
 entry, plus a fixed overhead per reading: ``exposure_ms + readout_ms``
 (:data:`READOUT_MS`, the sensor's readout and the serial round trips of
 ``MEAS``).  Homing, calibration and retries are not included.
 
 Examples
 --------
->>> from gonio.devices.geometry import RigModel
+>>> from gonio.devices.rig_model import RigModel
 >>> rig = RigModel.default()
 >>> format_duration(full_grid_seconds(rig))     # every reachable valid cell, serpentine order
 '3 d 14 h'
@@ -24,10 +24,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..devices.geometry import RigModel
+from ..devices.rig_model import RigModel
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.grid import GRID_SHAPE
-from ..sim.rig import HOME_POSE_DEG
 
 __all__ = [
     "DEFAULT_EXPOSURE_MS",
@@ -67,7 +66,7 @@ def format_duration(seconds) -> str:
     return f"{days} d {hours} h"
 
 
-def home_radians(home_pose_deg=HOME_POSE_DEG):
+def home_radians(home_pose_deg):
     """The home pose (degrees) as the ``(4,)`` radians an estimate starts from."""
     return np.radians(np.asarray(home_pose_deg, dtype=float))
 
@@ -100,7 +99,7 @@ def _full_grid(rig, home_pose_deg):
 
 
 def full_grid_seconds(rig=None, exposure_ms=DEFAULT_EXPOSURE_MS, readout_ms=READOUT_MS,
-                      home_pose_deg=HOME_POSE_DEG):
+                      home_pose_deg=None):
     """Estimated seconds to measure every valid cell the rig can reach, for comparison with a plan.
 
     Serpentine order over the grid (``theta_h`` slowest, ``theta_d`` and
@@ -109,5 +108,6 @@ def full_grid_seconds(rig=None, exposure_ms=DEFAULT_EXPOSURE_MS, readout_ms=READ
     plus ``exposure_ms + readout_ms`` per reading.
     """
     rig = RigModel.default() if rig is None else rig
+    home_pose_deg = rig.home_pose_deg if home_pose_deg is None else home_pose_deg
     n, moves = _full_grid(rig, tuple(float(a) for a in home_pose_deg))
     return moves + n * seconds_per_reading(exposure_ms, readout_ms)

@@ -61,15 +61,14 @@ nothing about how well they are filled in.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
-
-import contextlib
-import os
 
 from ..jsonable import jsonable
 from ..reconstruction.fast import FastSettings, reconstruct_fast_log

@@ -27,14 +27,13 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..devices.geometry import RigModel
+from ..devices.rig_model import RigModel
 from ..files import read_text, write_atomic
-from ..sim.rig import HOME_POSE_DEG
 from .estimate import home_radians, move_seconds, seconds_per_reading
 from .plan_file import COUNT_KEYS, FORMAT, TRAVEL_KEYS, VERSION, PlanError, parse_json, plan_fields
 
@@ -67,7 +66,7 @@ class Plan:
     poses_deg: np.ndarray
     created: str = ""
     ordering: str = "nearest-neighbour"
-    home_pose_deg: tuple = HOME_POSE_DEG
+    home_pose_deg: tuple = field(default_factory=lambda: RigModel.default().home_pose_deg)
     note: str | None = None
     source: str = field(default="<plan>", repr=False)
 
@@ -91,8 +90,13 @@ class Plan:
         return np.radians(self.poses_deg)
 
     def rig_model(self) -> RigModel:
-        """The plan's rig as a :class:`RigModel` (validated)."""
-        return RigModel.from_dict(self.rig, source=f"{self.source} rig")
+        """The plan's rig as a :class:`RigModel` (validated), its home pose the plan's ``home_pose_deg``.
+
+        The plan's home pose is taken as the file gives it (not checked against the rig's limits, as it
+        never was), so every plan that loads keeps its rig.
+        """
+        rig = RigModel.from_dict(self.rig, source=f"{self.source} rig")
+        return replace(rig, home_pose_deg=tuple(float(a) for a in self.home_pose_deg))
 
     def reading_seconds(self):
         """Seconds per reading besides the move: ``(exposure_ms + readout_ms) / 1000``."""

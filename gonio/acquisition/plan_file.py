@@ -63,7 +63,8 @@ import math
 
 import numpy as np
 
-from ..devices.geometry import RigConfigError, RigModel
+from ..devices.rig_file import RigConfigError
+from ..devices.rig_model import RigModel
 from ..errors import GonioError
 from ..reconstruction.grid import N_CELLS
 

@@ -6,7 +6,7 @@
    valid mask (:func:`gonio.reconstruction.geometry.geometric_valid_mask`):
    ``round(rate * valid)`` cells, drawn at random per block.  The ones the
    rig cannot reach at any half-vector azimuth
-   (:meth:`gonio.devices.geometry.RigModel.poses_for_cells`) are dropped and
+   (:meth:`gonio.devices.rig_model.RigModel.poses_for_cells`) are dropped and
    counted (``counts.unreachable``); the reconstruction fills them in with
    the cells nobody sampled.
 2. **order** -- a greedy nearest-neighbour tour
@@ -42,10 +42,10 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from ..devices.geometry import RigConfigError, RigModel
+from ..devices.rig_file import RigConfigError
+from ..devices.rig_model import RigModel
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.sampling import DEFAULT_BLOCK, sample_cells
-from ..sim.rig import HOME_POSE_DEG
 from .estimate import (
     DEFAULT_EXPOSURE_MS,
     READOUT_MS,
@@ -66,8 +66,12 @@ POSE_DECIMALS = 9
 
 
 def _rig_dict(rig):
-    """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig."""
+    """``rig.as_dict()`` with the degrees' float noise (59.99999999999999) rounded off where that gives the same rig.
+
+    Without ``home``: a plan keeps the home pose in ``home_pose_deg`` (:meth:`Plan.rig_model` puts it back).
+    """
     data = rig.as_dict()
+    data.pop("home")
 
     def rounded(value):
         if isinstance(value, dict):
@@ -78,7 +82,7 @@ def _rig_dict(rig):
 
     tidy = rounded(data)
     try:
-        return tidy if RigModel.from_dict(tidy) == rig else data
+        return tidy if RigModel.from_dict({**tidy, "home": list(rig.home_pose_deg)}) == rig else data
     except RigConfigError:  # pragma: no cover - rounding a valid rig keeps it valid
         return data
 
@@ -177,7 +181,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
         raise ValueError(f"exposure {exposure_ms!r} ms is not a number > 0")
     if not (math.isfinite(readout_ms) and readout_ms >= 0):
         raise ValueError(f"readout {readout_ms!r} ms is not a number >= 0")
-    home = home_radians()
+    home = home_radians(rig.home_pose_deg)
     valid = geometric_valid_mask()
     sampled = sample_cells(valid, rate, seed=int(seed), block=block)
     first, reachable = rig.poses_for_cells(sampled)
@@ -203,4 +207,4 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
                       "seconds": saved, "fraction": saved / random_moves if random_moves > 0 else 0.0},
         entry_ids=np.arange(cells.size, dtype=np.int64), cells=cells.astype(np.int64), poses_deg=poses_deg,
         created=datetime.now(UTC).isoformat(timespec="seconds"), ordering="nearest-neighbour",
-        home_pose_deg=tuple(float(a) for a in HOME_POSE_DEG), note=note, source="<new plan>")
+        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>")

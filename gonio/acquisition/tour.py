@@ -4,7 +4,7 @@
 (:func:`_greedy_tour`) in a space where distance follows the rig's move
 time (:func:`_embedding`), starting next to the home pose, and chooses each
 cell's free half-vector azimuth along it: the one of the quickest move from
-the pose before (:meth:`gonio.devices.geometry.RigModel.poses_for_cells`
+the pose before (:meth:`gonio.devices.rig_model.RigModel.poses_for_cells`
 with ``chain=True``).  :func:`random_order_seconds` estimates the move time
 of the same cells in a random order, poses chained by the same rule: what a
 plan's ``travel_saved`` measures the ordering against.  The orderings
@@ -12,7 +12,7 @@ compared when this one was chosen are in ``docs/plan_ordering.md``.
 
 Examples
 --------
->>> from gonio.devices.geometry import RigModel
+>>> from gonio.devices.rig_model import RigModel
 >>> rig = RigModel.default()
 >>> cells = np.flatnonzero(rig.reachable_mask().ravel())[::1000]
 >>> order, poses = order_cells(cells, rig)       # measure cells[order], at poses (radians)
@@ -26,7 +26,6 @@ import math
 
 import numpy as np
 
-from ..sim.rig import HOME_POSE_DEG
 from .estimate import home_radians
 
 __all__ = ["order_cells", "random_order_seconds"]
@@ -121,7 +120,7 @@ def _greedy_tour(points, start, neighbours=_NEIGHBOURS):
     return np.asarray(order, dtype=np.intp)
 
 
-def order_cells(cells, rig, home_pose_deg=HOME_POSE_DEG, first_poses=None):
+def order_cells(cells, rig, home_pose_deg=None, first_poses=None):
     """Order reachable cells to cut arm travel; returns ``(order, poses)``.
 
     ``order`` is a permutation of ``range(len(cells))``; ``poses`` ``(n, 4)``
@@ -135,7 +134,7 @@ def order_cells(cells, rig, home_pose_deg=HOME_POSE_DEG, first_poses=None):
     caller has it.  Raises ValueError if a cell is unreachable.
     """
     cells = np.asarray(cells, dtype=np.intp).reshape(-1)
-    home = home_radians(home_pose_deg)
+    home = home_radians(rig.home_pose_deg if home_pose_deg is None else home_pose_deg)
     if cells.size == 0:
         return np.zeros(0, dtype=np.intp), np.zeros((0, 4))
     if first_poses is None:

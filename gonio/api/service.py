@@ -37,7 +37,7 @@ from ..acquisition.engine import RunEngine
 from ..acquisition.estimate import format_duration
 from ..acquisition.planner import make_plan
 from ..acquisition.states import ALLOWED_ACTIONS, EventKind, RunState
-from ..devices.geometry import RigModel
+from ..devices.rig_model import RigModel
 from ..jsonable import jsonable
 from .devices import DEVICE_PREFIX, DeviceRegistry, device_id_of
 from .errors import ServiceError
