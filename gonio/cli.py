@@ -734,9 +734,10 @@ def _add_acquire(sub):
 def _cmd_acquire(args):
     import time
 
-    from .acquisition.engine import DeviceBusy, EngineError, RunEngine
+    from .acquisition.engine import RunEngine
     from .acquisition.online import OnlineReconstruction
     from .acquisition.plan import Plan, PlanError
+    from .acquisition.run_errors import DeviceBusy, EngineError
     from .acquisition.store import Store
 
     _check_output(args.output)

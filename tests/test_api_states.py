@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import pytest
 
-from gonio.acquisition.engine import ALLOWED, STATES
 from gonio.acquisition.plan import make_plan
+from gonio.acquisition.states import ALLOWED_ACTIONS as ALLOWED
+from gonio.acquisition.states import RunState as STATES
 from gonio.acquisition.store import Store
 
 from api_support import client, thread_server, wait_for_run

@@ -23,7 +23,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from gonio.acquisition.engine import ALLOWED, DeviceBusy, InvalidTransition, RunEngine
+from gonio.acquisition.engine import RunEngine
+from gonio.acquisition.run_errors import DeviceBusy, InvalidTransition
+from gonio.acquisition.states import ALLOWED_ACTIONS
 from gonio.acquisition import online as online_module
 from gonio.acquisition.online import OnlineReconstruction, held_out
 from gonio.acquisition.plan import make_plan
@@ -236,7 +238,7 @@ def test_abort_from_running_and_from_paused(store, sims, base_plan, rig):
     assert engine.wait(paused, TIMEOUT) == "aborted"
     states = [e["data"]["state"] for e in store.events(paused) if e["kind"] == "state"]
     assert states == ["created", "running", "paused", "aborted"]
-    assert ALLOWED["aborted"] == ()
+    assert ALLOWED_ACTIONS["aborted"] == ()
 
 
 def test_second_run_on_a_busy_device_is_refused(store, sims, base_plan, rig):
@@ -255,6 +257,29 @@ def test_second_run_on_a_busy_device_is_refused(store, sims, base_plan, rig):
     engine.abort(first)
     engine.start(second)
     assert engine.wait(second, TIMEOUT) == "completed"
+
+
+def test_shutdown_leaves_running_and_paused_runs_interrupted_and_resumable(store, sims, base_plan, rig):
+    engine = RunEngine(store, rig=rig)
+    plan = cut(base_plan, LONG_PLAN)
+    running = new_run(store, plan, sims["main"])
+    paused = new_run(store, cut(base_plan, 200), sims["exact"])
+    at_reading(engine, paused, 20, lambda: engine.pause(paused, wait=False))
+    engine.start(paused)
+    wait_for(lambda: engine.state(paused) == "paused")
+    engine.start(running)
+    wait_for(lambda: store.reading_count(running) >= 30)
+    engine.shutdown(timeout=TIMEOUT)
+    assert engine.active_runs() == []
+    for run_id, before in ((running, "running"), (paused, "paused")):
+        run = store.get_run(run_id)
+        assert run["state"] == "interrupted" and run["reason"] == "the service shut down", run
+        states = [e["data"]["state"] for e in store.events(run_id) if e["kind"] == "state"]
+        assert states[-2:] == [before, "interrupted"]
+    assert store.reading_count(running) < LONG_PLAN
+    engine.start(running)  # interrupted is resumable: it goes on at its first unmeasured entry
+    assert engine.wait(running, TIMEOUT) == "completed"
+    check_readings(store, running, plan)
 
 
 # --------------------------------------------------------------------------- faults and crashes

@@ -19,7 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .. import __version__
-from ..acquisition import engine as _engine
+from ..acquisition import run_errors as _engine
 from ..acquisition import store as _store
 from ..acquisition.plan import PlanError
 from ..devices.geometry import RigConfigError

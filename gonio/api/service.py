@@ -40,9 +40,10 @@ from pathlib import Path
 
 from ..errors import GonioError
 from ..acquisition import store as _store
-from ..acquisition.engine import ALLOWED, RunEngine
+from ..acquisition.engine import RunEngine
 from ..acquisition.online import OnlineReconstruction
 from ..acquisition.plan import format_duration, make_plan
+from ..acquisition.states import ALLOWED_ACTIONS as ALLOWED
 from ..devices.base import DeviceConnectionError
 from ..devices.geometry import RigModel
 from ..files import write_atomic
