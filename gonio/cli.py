@@ -863,8 +863,9 @@ def _cmd_demo(args):
     import threading
     import time
 
+    from .acquisition.background import background
     from .acquisition.engine import RunEngine
-    from .acquisition.online import OnlineReconstruction, background
+    from .acquisition.online import OnlineReconstruction
     from .acquisition.plan import make_plan
     from .acquisition.store import Store
     from .devices.geometry import RigModel

@@ -23,12 +23,12 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
+from gonio.acquisition import online as online_module
 from gonio.acquisition.engine import RunEngine
+from gonio.acquisition.online import OnlineReconstruction
+from gonio.acquisition.plan import make_plan
 from gonio.acquisition.run_errors import DeviceBusy, InvalidTransition
 from gonio.acquisition.states import ALLOWED_ACTIONS
-from gonio.acquisition import online as online_module
-from gonio.acquisition.online import OnlineReconstruction, held_out
-from gonio.acquisition.plan import make_plan
 from gonio.acquisition.store import Store
 from gonio.devices.geometry import RigModel
 from gonio.reconstruction.fast import FastSettings
@@ -348,16 +348,8 @@ def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path, sims, base_p
         assert states == ["created", "running", "interrupted", "running", "completed"]
 
 
-# --------------------------------------------------------------------------- online reconstruction
-
-
-def test_held_out_cells_do_not_depend_on_order():
-    cells = np.arange(200_000)
-    mask = held_out(cells, 0.05, seed=3)
-    assert 0.045 < mask.mean() < 0.055
-    order = np.random.default_rng(0).permutation(cells.size)
-    np.testing.assert_array_equal(held_out(cells[order], 0.05, seed=3), mask[order])
-    assert not np.array_equal(held_out(cells, 0.05, seed=4), mask)
+# --------------------------------------------------------------------------- online reconstruction of a run
+# (the online reconstruction on its own: tests/test_online.py)
 
 
 def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base_plan, rig, truth, tmp_path,

@@ -18,19 +18,12 @@ completes.  Neither the engine nor an API request waits for it: they read
 the latest finished estimate.
 
 **Held-out error estimate** (no ground truth needed): a fixed random share
-(``holdout``, 5 %) of the cells -- chosen by a hash of the cell index and
-``seed``, so a cell is held out in every version whatever the order of the
-readings -- is kept out of the intermediate reconstructions, and the estimate
-is scored at those cells against their readings:
-
-* ``log_rmse``: RMS over the held-out cells and the three channels of
-  ``log(rho_hat + eps) - log(rho + eps)``, the solver's own log domain
-  (``eps`` is 1 % of each channel's median reading).  It includes the
-  readings' own noise, so it levels off at the noise floor.
-* ``psnr``: a render-like figure, the PSNR of tone-mapped radiance
-  ``(rho cos theta_i / e) ** (1 / 2.2)`` at the held-out cells (``e`` the
-  99th percentile of the held-out readings' radiance, as the protocol's
-  renders expose by the reference), peak 1.
+(``holdout``, 5 %) of the cells, the same in every version whatever the
+order of the readings, is kept out of the intermediate reconstructions, and
+the estimate is scored at those cells against their readings (held-out log
+RMS and a render-like PSNR, :mod:`gonio.acquisition.holdout`); each version
+is stored as an event ``estimate``, the final table as an event
+``reconstruction``.
 
 Held-out readings still go into every published table (written over the
 estimate at their cells); the **final** table is a fresh cold ``fast``
@@ -46,8 +39,8 @@ held-out estimate at the final number of readings, written as MERL
 solve cut to :data:`PREVIEW_SETTINGS` (12 iterations instead of 36: about
 a third of the time, within about 1 dB of render PSNR of the full solve on
 a 5 % glossy-plastic run), and while the run is still measuring it runs on
-one core (the thread's CPU affinity, which ``scipy.fft``'s worker count
-follows) and at a lower priority, leaving the rest to the acquisition.  A warm start from the
+one core and at a lower priority (:func:`~gonio.acquisition.background.background`),
+leaving the rest to the acquisition.  A warm start from the
 previous version was measured and left out: plans are ordered as a tour, so
 each new batch of readings lies mostly where the previous estimate was an
 extrapolation, and a short solve from it came out worse than the cold
@@ -61,6 +54,7 @@ nothing about how well they are filled in.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -68,14 +62,16 @@ from pathlib import Path
 
 import numpy as np
 
-import contextlib
-import os
-
 from ..jsonable import jsonable
 from ..reconstruction.fast import FastSettings, reconstruct_fast_log
-from ..reconstruction.geometry import geometric_valid_mask, incoming_cosine
+from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.reconstruct import log_table, reconstruct, table_from_log
-from ..reconstruction.transforms import from_log, to_log
+from .background import background
+from .holdout import held_out, held_out_error, unique_readings
+from .states import EventKind, RunState
+
+__all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "MIN_READINGS", "OnlineReconstruction", "POLL_INTERVAL",
+           "PREVIEW_SETTINGS"]
 
 log = logging.getLogger(__name__)
 
@@ -89,47 +85,8 @@ MIN_READINGS = 100
 PREVIEW_SETTINGS = FastSettings(iterations=12)
 #: Seconds between looks at the store when nothing woke the worker.
 POLL_INTERVAL = 0.5
-#: Display gamma and exposure percentile of the held-out render-like PSNR (as EVALUATION.md).
-GAMMA = 2.2
-EXPOSURE_PERCENTILE = 99.0
-
-_STATES_WITHOUT_MORE = ("aborted",)
-
-
-def held_out(cells, share, seed=0):
-    """Bool mask over ``cells``: the cells kept out of the intermediate reconstructions.
-
-    A hash (splitmix64) of the cell index and the seed, so the choice of a
-    cell never changes while readings accumulate, in any order.
-    """
-    if share <= 0:
-        return np.zeros(np.shape(cells), dtype=bool)
-    with np.errstate(over="ignore"):
-        z = np.asarray(cells, dtype=np.uint64) + np.uint64((int(seed) * 0x9E3779B97F4A7C15 + 1) % 2**64)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(11)).astype(np.float64) / float(2**53) < share
-
-
-def unique_readings(cells, values):
-    """Cells once each, repeated readings of a cell averaged; rows with a missing value dropped."""
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-    values = np.asarray(values, dtype=float).reshape(-1, 3)
-    keep = np.isfinite(values).all(axis=1)
-    cells, values = cells[keep], values[keep]
-    unique, inverse, counts = np.unique(cells, return_inverse=True, return_counts=True)
-    if unique.size == cells.size:
-        order = np.argsort(cells, kind="stable")
-        return cells[order], values[order]
-    sums = np.zeros((unique.size, 3))
-    np.add.at(sums, inverse, values)
-    return unique, sums / counts[:, None]
-
-
-def _cosines():
-    cos = np.clip(incoming_cosine(), 0.0, 1.0).reshape(-1)
-    return cos
+#: A run in these states gets no more readings: the worker ends without a final table.
+_STATES_WITHOUT_MORE = (RunState.ABORTED,)
 
 
 class OnlineReconstruction:
@@ -229,7 +186,7 @@ class OnlineReconstruction:
     def _on_event(self, event):
         if event.get("run_id") != self.run_id:
             return
-        if event.get("kind") == "reading":
+        if event.get("kind") == EventKind.READING:
             done = event.get("done", 0)
             if done - self._readings_in_estimate < self.every:
                 return
@@ -317,13 +274,13 @@ class OnlineReconstruction:
                 run = self.store.get_run(self.run_id)
                 state = run["state"] if run else None
                 count = self.store.reading_count(self.run_id)
-                if state == "completed":
+                if state == RunState.COMPLETED:
                     self.finish()
                     return
                 if state in _STATES_WITHOUT_MORE:
                     return
                 if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
-                    self.update(one_core=self.one_core and state == "running")
+                    self.update(one_core=self.one_core and state == RunState.RUNNING)
         except BaseException as error:  # reported by wait_final / status
             log.exception("online reconstruction of run %s failed", self.run_id)
             self.error = error
@@ -341,25 +298,6 @@ class OnlineReconstruction:
         measured, logs, eps = log_table(cells, values)
         estimate = reconstruct_fast_log(measured, logs, settings=PREVIEW_SETTINGS)
         return estimate, eps
-
-    def _error_estimate(self, estimate, eps, cells, values):
-        """Held-out ``log_rmse`` and render-like ``psnr`` of a log estimate at cells not used in it."""
-        if cells.size == 0:
-            return None, None
-        predicted_log = estimate.reshape(3, -1)[:, cells].T.astype(np.float64)
-        diff = predicted_log - to_log(values, eps)
-        log_rmse = float(np.sqrt(np.mean(diff * diff)))
-        cos = _cosines()[cells][:, None]
-        predicted = from_log(predicted_log, eps)
-        radiance, predicted_radiance = np.maximum(values, 0.0) * cos, predicted * cos
-        e = float(np.percentile(radiance, EXPOSURE_PERCENTILE))
-        psnr = None
-        if e > 0:
-            t = np.clip(radiance / e, 0, 1) ** (1 / GAMMA)
-            t_hat = np.clip(predicted_radiance / e, 0, 1) ** (1 / GAMMA)
-            mse = float(np.mean((t - t_hat) ** 2))
-            psnr = float("inf") if mse == 0 else float(10 * np.log10(1.0 / mse))
-        return log_rmse, psnr
 
     def _reference_table(self):
         if self._reference is not None:
@@ -391,7 +329,7 @@ class OnlineReconstruction:
         train_cells, train_values = cells[~out], values[~out]
         with (background() if one_core else contextlib.nullcontext()):
             estimate, eps = self._solve(train_cells, train_values)
-        log_rmse, psnr = self._error_estimate(estimate, eps, cells[out], values[out])
+        log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
         table = table_from_log(estimate, eps, self._valid, cells, values)
         table.setflags(write=False)
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
@@ -409,7 +347,7 @@ class OnlineReconstruction:
             self._table = table
             self._readings_in_estimate = count
             self._history.append(record)
-        self._record("estimate", record)
+        self._record(EventKind.ESTIMATE, record)
         return record
 
     def finish(self):
@@ -443,7 +381,7 @@ class OnlineReconstruction:
             self._readings_in_estimate = count
             if self._history:
                 self._history[-1]["final_version"] = self._version
-        self._record("reconstruction", {"version": self._version, "readings": count,
+        self._record(EventKind.RECONSTRUCTION, {"version": self._version, "readings": count,
                                         "seconds": self.final_seconds,
                                         "path": None if path is None else str(path), "metrics": metrics})
         return table
@@ -455,50 +393,3 @@ class OnlineReconstruction:
             self.store.add_event(self.run_id, kind, jsonable(data))
         except Exception:
             log.exception("could not store the %s event of run %s", kind, self.run_id)
-
-
-#: How much the background work's thread is niced.
-BACKGROUND_NICE = 10
-
-
-@contextlib.contextmanager
-def background():
-    """Run the calling thread's work in the background: one CPU and ``nice`` + 10, both restored after.
-
-    On Linux affinity and nice are per thread, so only this thread is
-    affected (``scipy.fft`` follows the thread's affinity for its worker
-    count).  Restoring the priority needs the right to raise it again; without
-    it the thread stays niced.  Elsewhere a no-op.
-    """
-    saved_cpus = saved_nice = None
-    tid = threading.get_native_id()
-    try:
-        cpus = os.sched_getaffinity(0)
-        if len(cpus) > 1:
-            os.sched_setaffinity(0, {max(cpus)})
-            saved_cpus = cpus
-    except (AttributeError, OSError):
-        pass
-    try:
-        saved_nice = os.getpriority(os.PRIO_PROCESS, tid)
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, saved_nice + BACKGROUND_NICE))
-    except (AttributeError, OSError):
-        saved_nice = None
-    try:
-        yield
-    finally:
-        if saved_nice is not None:
-            try:
-                os.setpriority(os.PRIO_PROCESS, tid, saved_nice)
-            except OSError:
-                pass
-        if saved_cpus is not None:
-            try:
-                os.sched_setaffinity(0, saved_cpus)
-            except OSError:
-                pass
-
-
-
-__all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "OnlineReconstruction", "PREVIEW_SETTINGS", "background", "held_out",
-           "unique_readings"]
