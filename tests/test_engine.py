@@ -243,7 +243,7 @@ def test_abort_from_running_and_from_paused(store, sims, base_plan, rig):
 
 def test_second_run_on_a_busy_device_is_refused(store, sims, base_plan, rig):
     engine = RunEngine(store, rig=rig)
-    plan = cut(base_plan, 200)
+    plan = cut(base_plan, LONG_PLAN)  # paused mid-run: long enough not to be finished by then
     first = new_run(store, plan, sims["main"])
     second = new_run(store, cut(base_plan, 50), sims["main"])
     at_reading(engine, first, 10, lambda: engine.pause(first, wait=False))
@@ -263,7 +263,7 @@ def test_shutdown_leaves_running_and_paused_runs_interrupted_and_resumable(store
     engine = RunEngine(store, rig=rig)
     plan = cut(base_plan, LONG_PLAN)
     running = new_run(store, plan, sims["main"])
-    paused = new_run(store, cut(base_plan, 200), sims["exact"])
+    paused = new_run(store, plan, sims["exact"])
     at_reading(engine, paused, 20, lambda: engine.pause(paused, wait=False))
     engine.start(paused)
     wait_for(lambda: engine.state(paused) == "paused")

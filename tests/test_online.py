@@ -52,6 +52,15 @@ def store(tmp_path):
         yield s
 
 
+@pytest.fixture
+def workers(store):
+    """Online reconstructions to stop after the test, before its store closes (also when it failed)."""
+    started = []
+    yield started
+    for online in started:
+        online.stop(timeout=TIMEOUT)
+
+
 def running_run(store, plan):
     run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
     store.set_state(run_id, "running")
@@ -70,6 +79,10 @@ def add_readings(store, run_id, plan, truth, start, stop, scale=None):
     store.add_readings(run_id, rows)
 
 
+def estimates_of(store, run_id):
+    return [e["data"] for e in store.events(run_id) if e["kind"] == "estimate"]
+
+
 def wait_for(predicate, timeout=TIMEOUT):
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -79,12 +92,13 @@ def wait_for(predicate, timeout=TIMEOUT):
 
 
 def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_table(store, plan, truth,
-                                                                                   tmp_path):
+                                                                                   tmp_path, workers):
     before = set(threading.enumerate())
     run_id = running_run(store, plan)
     output = tmp_path / "final.binary"
     online = OnlineReconstruction(store, run_id, every=300, output=output, one_core=False,
                                   poll_interval=0.01).start()
+    workers.append(online)
     add_readings(store, run_id, plan, truth, 0, 250)
     time.sleep(0.2)  # twenty polls
     assert online.version == 0 and online.current()["table"] is None, "reconstructed before 300 readings"
@@ -95,13 +109,14 @@ def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_ta
     assert online.version == 1
     add_readings(store, run_id, plan, truth, 550, 700)
     wait_for(lambda: online.version == 2)
+    wait_for(lambda: len(estimates_of(store, run_id)) == 2)  # stored just after the version is out
     history = online.history
     assert [h["readings"] for h in history] == [350, 700]
     assert [h["version"] for h in history] == [1, 2]
     assert all(h["held_out"] > 0 and h["training"] + h["held_out"] == h["readings"] for h in history)
     assert online.current()["table"].shape == (90, 90, 180, 3) and not online.current()["final"]
     # every version is an "estimate" event with the figures of the history
-    estimates = [e["data"] for e in store.events(run_id) if e["kind"] == "estimate"]
+    estimates = estimates_of(store, run_id)
     assert [(e["version"], e["readings"], e["held_out"]) for e in estimates] == \
         [(h["version"], h["readings"], h["held_out"]) for h in history]
     assert estimates[-1]["log_rmse"] == pytest.approx(history[-1]["log_rmse"])
@@ -141,11 +156,12 @@ def test_held_out_cells_are_kept_out_of_the_fit(store, plan, truth):
     assert store.events(run_id) and not [e for e in store.events(run_id) if e["kind"] == "estimate"]
 
 
-def test_wake_reconstructs_at_once_and_stop_ends_the_thread(store, plan, truth):
+def test_wake_reconstructs_at_once_and_stop_ends_the_thread(store, plan, truth, workers):
     before = set(threading.enumerate())
     run_id = running_run(store, plan)
     add_readings(store, run_id, plan, truth, 0, 400)
     online = OnlineReconstruction(store, run_id, every=300, poll_interval=60.0, one_core=False).start()
+    workers.append(online)
     assert len(set(threading.enumerate()) - before) == 1
     time.sleep(0.2)
     assert online.version == 0, "the worker looked before its next poll, a minute away, without a wake"
@@ -159,11 +175,12 @@ def test_wake_reconstructs_at_once_and_stop_ends_the_thread(store, plan, truth):
     assert online.done.is_set() and online.wait_final(0) is None
 
 
-def test_an_aborted_run_ends_the_worker_without_a_final_table(store, plan, truth):
+def test_an_aborted_run_ends_the_worker_without_a_final_table(store, plan, truth, workers):
     before = set(threading.enumerate())
     run_id = running_run(store, plan)
     add_readings(store, run_id, plan, truth, 0, 50)  # fewer than min_readings: nothing to reconstruct
     online = OnlineReconstruction(store, run_id, every=10, poll_interval=0.01).start()
+    workers.append(online)
     store.set_state(run_id, "aborted")
     assert online.wait_final(TIMEOUT) is None
     assert set(threading.enumerate()) == before
