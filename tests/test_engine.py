@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from run_support import TIMEOUT, wait_for
 
 from gonio.acquisition import online as online_module
 from gonio.acquisition.engine import RunEngine
@@ -44,7 +45,6 @@ SIMULATORS = {
     "stalling": ("--stall-axis", "LA", "--stall-after", "5"),
     "flaky": ("--corrupt-rate", "0.0005"),  # per byte: a few per cent of the replies garbled
 }
-TIMEOUT = 60.0
 
 
 @pytest.fixture(scope="module")
@@ -110,14 +110,6 @@ def store(tmp_path):
 
 def new_run(store, plan, url, **kwargs):
     return store.create_run(store.add_plan(plan), url, **kwargs)
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.01)
 
 
 def at_reading(engine, run_id, n, action):

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from run_support import TIMEOUT, running_run, wait_for
 
 from gonio.acquisition import online as online_module
 from gonio.acquisition.holdout import held_out
@@ -25,8 +26,6 @@ from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import load_material
 from gonio.reconstruction.merl import read_merl
 from gonio.reconstruction.reconstruct import reconstruct
-
-TIMEOUT = 60.0
 
 
 @pytest.fixture(scope="module")
@@ -61,12 +60,6 @@ def workers(store):
         online.stop(timeout=TIMEOUT)
 
 
-def running_run(store, plan):
-    run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
-    store.set_state(run_id, "running")
-    return run_id
-
-
 def add_readings(store, run_id, plan, truth, start, stop, scale=None):
     """Readings of the plan's entries ``start:stop``: the table's value at each cell (times ``scale(cell)``)."""
     flat = truth.reshape(-1, 3)
@@ -81,14 +74,6 @@ def add_readings(store, run_id, plan, truth, start, stop, scale=None):
 
 def estimates_of(store, run_id):
     return [e["data"] for e in store.events(run_id) if e["kind"] == "estimate"]
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.01)
 
 
 def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_table(store, plan, truth,

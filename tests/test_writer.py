@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import pytest
+from run_support import running_run
 
 from gonio.acquisition.plan import make_plan
 from gonio.acquisition.store import InvalidInput, Store
@@ -26,12 +27,6 @@ def plan():
     plan = make_plan(0.002, seed=0).to_dict()
     plan["entries"] = plan["entries"][:ENTRIES]
     return plan
-
-
-def running_run(store, plan):
-    run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
-    store.set_state(run_id, "running")
-    return run_id
 
 
 def args_of(entry, n=0):
