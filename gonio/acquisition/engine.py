@@ -69,7 +69,7 @@ import threading
 
 from ..devices.geometry import RigModel
 from . import store as _store
-from .live_run import LiveRun, progress
+from .live_run import LiveRun, live_progress
 from .plan import DEFAULT_EXPOSURE_MS
 from .recorder import RunRecorder
 from .run_errors import DeviceBusy, InvalidTransition, RunNotFound
@@ -196,7 +196,7 @@ class RunEngine:
         if live is not None and live.finished.is_set():
             # The thread has ended: the store has the last word on the state
             # (a failed run may since have been aborted), the counters stay.
-            return dict(progress(live), state=self._get_run(run_id)["state"])
+            return dict(live_progress(live), state=self._get_run(run_id)["state"])
         if live is None:
             run = self._get_run(run_id)
             planned, done = run["planned"], run["readings"]
@@ -204,7 +204,7 @@ class RunEngine:
                     "fraction": done / planned if planned else 1.0, "readings_per_s": None,
                     "eta_s": 0.0 if done >= planned else None, "session_readings": 0,
                     "saturation_retries": 0, "saturated_readings": 0, "calibrations": 0}
-        return progress(live)
+        return live_progress(live)
 
     # ------------------------------------------------------------------ actions
 

@@ -9,7 +9,7 @@ once the thread has stored the run's end state and let go of the device::
     with live.condition:
         live.pause_requested = True
         live.condition.notify_all()
-    progress(live)       # {"run_id", "state", "done", "planned", "readings_per_s", "eta_s", ...}
+    live_progress(live)  # {"run_id", "state", "done", "planned", "readings_per_s", "eta_s", ...}
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 
 from .states import RunState
 
-__all__ = ["LiveRun", "RATE_WINDOW", "progress"]
+__all__ = ["LiveRun", "RATE_WINDOW", "live_progress"]
 
 #: Readings per second are measured over this many recent readings.
 RATE_WINDOW = 200
@@ -58,7 +58,7 @@ class LiveRun:
         self.times.append(time.monotonic())
 
 
-def progress(live):
+def live_progress(live):
     """``{"run_id", "state", "done", "planned", "fraction", "readings_per_s", "eta_s", ...}`` of a live run.
 
     ``readings_per_s`` is over the last :data:`RATE_WINDOW` readings of
