@@ -20,9 +20,9 @@ import shlex
 import sys
 from pathlib import Path
 
-from .errors import GonioError
 from . import __version__
 from .bench import common
+from .errors import GonioError
 from .jsonable import jsonable
 
 PROG = "gonio"
@@ -735,10 +735,11 @@ def _add_acquire(sub):
 def _cmd_acquire(args):
     import time
 
-    from .acquisition.engine import DeviceBusy, EngineError, RunEngine
+    from .acquisition.engine import RunEngine
     from .acquisition.online import OnlineReconstruction
     from .acquisition.plan import Plan
     from .acquisition.plan_file import PlanError
+    from .acquisition.run_errors import DeviceBusy, EngineError
     from .acquisition.store import Store
 
     _check_output(args.output)
@@ -864,8 +865,9 @@ def _cmd_demo(args):
     import threading
     import time
 
+    from .acquisition.background import background
     from .acquisition.engine import RunEngine
-    from .acquisition.online import OnlineReconstruction, background
+    from .acquisition.online import OnlineReconstruction
     from .acquisition.planner import make_plan
     from .acquisition.store import Store
     from .devices.rig_model import RigModel

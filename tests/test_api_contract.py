@@ -14,12 +14,11 @@ import stat
 
 import httpx
 import pytest
+from api_support import TOKEN, client, thread_server
 
+from gonio.acquisition.planner import make_plan
 from gonio.api.app import create_app
 from gonio.api.auth import MUTATING, token_path
-from gonio.acquisition.planner import make_plan
-
-from api_support import TOKEN, client, thread_server
 
 UNKNOWN = 987654
 

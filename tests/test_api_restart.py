@@ -15,9 +15,9 @@ import signal
 import threading
 import time
 
-from gonio.acquisition.store import Store
-
 from api_support import ServeProcess, client, cut_plan, read_sse, wait_for_run
+
+from gonio.acquisition.store import Store
 
 ENTRIES = 3000
 

@@ -16,13 +16,12 @@ import time
 
 import numpy as np
 import pytest
+from api_support import TIMEOUT, client, read_sse, thread_server, wait_for_run
 from PIL import Image
 
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import read_merl
 from gonio.reconstruction.metrics import evaluate
-
-from api_support import TIMEOUT, client, read_sse, thread_server, wait_for_run
 
 MATERIAL = "glossy-plastic"
 POLLERS = 20

@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gonio.reconstruction.paper import DEFAULT_PAPER_BLOCK
-
 from gonio import cli
 from gonio.bench import common, generalisation, paper_blocks, paper_table
 from gonio.reconstruction.merl import HEADER_BYTES, read_merl, write_merl
+from gonio.reconstruction.paper import DEFAULT_PAPER_BLOCK
 
 N_VALID_DARK_RED = 1111432
 

@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from api_support import TOKEN, ServeProcess, client
 
 MATERIAL = "glossy-plastic"

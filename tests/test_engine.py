@@ -22,11 +22,14 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from run_support import TIMEOUT, wait_for
 
-from gonio.acquisition.engine import ALLOWED, DeviceBusy, InvalidTransition, RunEngine
 from gonio.acquisition import online as online_module
-from gonio.acquisition.online import OnlineReconstruction, held_out
+from gonio.acquisition.engine import RunEngine
+from gonio.acquisition.online import OnlineReconstruction
 from gonio.acquisition.planner import make_plan
+from gonio.acquisition.run_errors import DeviceBusy, InvalidTransition
+from gonio.acquisition.states import ALLOWED_ACTIONS
 from gonio.acquisition.store import Store
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.fast import FastSettings
@@ -42,7 +45,6 @@ SIMULATORS = {
     "stalling": ("--stall-axis", "LA", "--stall-after", "5"),
     "flaky": ("--corrupt-rate", "0.0005"),  # per byte: a few per cent of the replies garbled
 }
-TIMEOUT = 60.0
 
 
 @pytest.fixture(scope="module")
@@ -108,14 +110,6 @@ def store(tmp_path):
 
 def new_run(store, plan, url, **kwargs):
     return store.create_run(store.add_plan(plan), url, **kwargs)
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.01)
 
 
 def at_reading(engine, run_id, n, action):
@@ -236,12 +230,12 @@ def test_abort_from_running_and_from_paused(store, sims, base_plan, rig):
     assert engine.wait(paused, TIMEOUT) == "aborted"
     states = [e["data"]["state"] for e in store.events(paused) if e["kind"] == "state"]
     assert states == ["created", "running", "paused", "aborted"]
-    assert ALLOWED["aborted"] == ()
+    assert ALLOWED_ACTIONS["aborted"] == ()
 
 
 def test_second_run_on_a_busy_device_is_refused(store, sims, base_plan, rig):
     engine = RunEngine(store, rig=rig)
-    plan = cut(base_plan, 200)
+    plan = cut(base_plan, LONG_PLAN)  # paused mid-run: long enough not to be finished by then
     first = new_run(store, plan, sims["main"])
     second = new_run(store, cut(base_plan, 50), sims["main"])
     at_reading(engine, first, 10, lambda: engine.pause(first, wait=False))
@@ -255,6 +249,29 @@ def test_second_run_on_a_busy_device_is_refused(store, sims, base_plan, rig):
     engine.abort(first)
     engine.start(second)
     assert engine.wait(second, TIMEOUT) == "completed"
+
+
+def test_shutdown_leaves_running_and_paused_runs_interrupted_and_resumable(store, sims, base_plan, rig):
+    engine = RunEngine(store, rig=rig)
+    plan = cut(base_plan, LONG_PLAN)
+    running = new_run(store, plan, sims["main"])
+    paused = new_run(store, plan, sims["exact"])
+    at_reading(engine, paused, 20, lambda: engine.pause(paused, wait=False))
+    engine.start(paused)
+    wait_for(lambda: engine.state(paused) == "paused")
+    engine.start(running)
+    wait_for(lambda: store.reading_count(running) >= 30)
+    engine.shutdown(timeout=TIMEOUT)
+    assert engine.active_runs() == []
+    for run_id, before in ((running, "running"), (paused, "paused")):
+        run = store.get_run(run_id)
+        assert run["state"] == "interrupted" and run["reason"] == "the service shut down", run
+        states = [e["data"]["state"] for e in store.events(run_id) if e["kind"] == "state"]
+        assert states[-2:] == [before, "interrupted"]
+    assert store.reading_count(running) < LONG_PLAN
+    engine.start(running)  # interrupted is resumable: it goes on at its first unmeasured entry
+    assert engine.wait(running, TIMEOUT) == "completed"
+    check_readings(store, running, plan)
 
 
 # --------------------------------------------------------------------------- faults and crashes
@@ -323,16 +340,8 @@ def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path, sims, base_p
         assert states == ["created", "running", "interrupted", "running", "completed"]
 
 
-# --------------------------------------------------------------------------- online reconstruction
-
-
-def test_held_out_cells_do_not_depend_on_order():
-    cells = np.arange(200_000)
-    mask = held_out(cells, 0.05, seed=3)
-    assert 0.045 < mask.mean() < 0.055
-    order = np.random.default_rng(0).permutation(cells.size)
-    np.testing.assert_array_equal(held_out(cells[order], 0.05, seed=3), mask[order])
-    assert not np.array_equal(held_out(cells, 0.05, seed=4), mask)
+# --------------------------------------------------------------------------- online reconstruction of a run
+# (the online reconstruction on its own: tests/test_online.py)
 
 
 def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base_plan, rig, truth, tmp_path,

@@ -5,8 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from gonio.devices.protocol import (
-    Flag, ProtocolError, Reply, Request, checksum, decode_reply, decode_request)
+from gonio.devices.protocol import Flag, ProtocolError, Reply, Request, checksum, decode_reply, decode_request
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 

@@ -15,9 +15,9 @@ from link_support import REJECTS, ScriptedLink, expected_protocol
 
 from gonio.devices import serial_rig as sr
 from gonio.devices.base import DeviceConnectionError, DeviceFault, DeviceRejected, DeviceTimeout, Pose, Status
-from gonio.devices.rig_model import RigModel
 from gonio.devices.link import SerialLink
 from gonio.devices.protocol import Flag, Reply
+from gonio.devices.rig_model import RigModel
 from gonio.devices.serial_rig import ProtocolVersionError, SerialRig
 
 ID = ("ID", "OK IDLE 0041 gonio-sim 1 0.1.0 SIM-0001")

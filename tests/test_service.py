@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from gonio.acquisition.engine import InvalidTransition
-from gonio.acquisition.plan import make_plan
+from gonio.acquisition.planner import make_plan
 from gonio.acquisition.states import ALLOWED_ACTIONS, EventKind, RunState
 from gonio.acquisition.store import NotFound, Store
 from gonio.api.devices import device_id_of

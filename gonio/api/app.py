@@ -19,7 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .. import __version__
-from ..acquisition import engine as _engine
+from ..acquisition import run_errors
 from ..acquisition import store as _store
 from ..acquisition.plan_file import PlanError
 from ..devices.rig_file import RigConfigError
@@ -35,10 +35,10 @@ log = logging.getLogger(__name__)
 
 #: Status of each error type a request can raise (Starlette picks the handler of the most specific class).
 ERROR_STATUS = (
-    (_engine.RunNotFound, 404),
+    (run_errors.RunNotFound, 404),
     (_store.NotFound, 404),
-    (_engine.InvalidTransition, 409),
-    (_engine.DeviceBusy, 409),
+    (run_errors.InvalidTransition, 409),
+    (run_errors.DeviceBusy, 409),
     (_store.StateError, 409),
     (_store.DuplicateReading, 409),
     (_store.InvalidInput, 422),
@@ -137,13 +137,13 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
                        "'Content-Type: application/json')")
         return _error_response(422, detail, errors=_plain_errors(errors))
 
-    @app.exception_handler(_engine.InvalidTransition)
-    async def invalid_transition(request: Request, error: _engine.InvalidTransition):
+    @app.exception_handler(run_errors.InvalidTransition)
+    async def invalid_transition(request: Request, error: run_errors.InvalidTransition):
         return _error_response(409, str(error), state=error.state, action=error.action,
                                allowed=list(error.allowed))
 
-    @app.exception_handler(_engine.DeviceBusy)
-    async def device_busy(request: Request, error: _engine.DeviceBusy):
+    @app.exception_handler(run_errors.DeviceBusy)
+    async def device_busy(request: Request, error: run_errors.DeviceBusy):
         return _error_response(409, str(error), busy_run=error.busy_run)
 
     def mapped(status):
@@ -152,7 +152,7 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
         return handler
 
     for error_type, status in ERROR_STATUS:
-        if error_type not in (_engine.InvalidTransition, _engine.DeviceBusy):
+        if error_type not in (run_errors.InvalidTransition, run_errors.DeviceBusy):
             app.add_exception_handler(error_type, mapped(status))
     return app
 
