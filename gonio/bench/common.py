@@ -279,11 +279,6 @@ def markdown_table(headers, rows, left=1) -> str:
     return "\n".join(lines)
 
 
-def percent(rate) -> str:
-    """``0.025`` -> ``"2.5 %"``."""
-    return f"{rate * 100:g} %"
-
-
 # --------------------------------------------------------------------------- files
 
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..reconstruction.merl import read_merl
-from ..reconstruction.trial import run_trial
+from ..reconstruction.trial import percent, run_trial
 from . import common
-from .common import fmt, markdown_table, median, percent
+from .common import fmt, markdown_table, median
 
 NAME = "generalisation"
 METHOD = "fast"

@@ -22,9 +22,9 @@ import sys
 
 from ..reconstruction.paper import DEFAULT_PAPER_BLOCK
 from ..reconstruction.sampling import DEFAULT_BLOCK
-from ..reconstruction.trial import format_block, run_trial
+from ..reconstruction.trial import format_block, percent, run_trial
 from . import common
-from .common import fmt, markdown_table, mean, median, percent
+from .common import fmt, markdown_table, mean, median
 
 NAME = "paper_table"
 METHODS = ("fast", "paper")

@@ -34,6 +34,7 @@ import threading
 import time
 from pathlib import Path
 
+from ..reconstruction.trial import percent
 from . import common
 from .common import fmt, markdown_table
 
@@ -269,7 +270,7 @@ def render_markdown(data) -> str:
         common.header_markdown(data["runs"][-1], data["runs"]),
         "",
         f"A `gonio serve` process and a `gonio sim --material {data['material']} --speed 0` process on a socket; "
-        f"through the HTTP API a {common.percent(data['rate'])} plan ({data['planned']:,} entries, planned in "
+        f"through the HTTP API a {percent(data['rate'])} plan ({data['planned']:,} entries, planned in "
         f"{data['plan_seconds']:.1f} s), the simulator's port as the device, a run with the material as its "
         f"reference, started; the service reconstructs online while it measures "
         f"({data['online_reconstructions']} online reconstructions, {data['online_reconstruction_seconds']:.1f} s "

@@ -25,8 +25,9 @@ import subprocess
 import sys
 import tempfile
 
+from ..reconstruction.trial import percent
 from . import common
-from .common import fmt, markdown_table, percent
+from .common import fmt, markdown_table
 
 NAME = "sim_quality"
 TARGET_MATERIAL = "dark-red-paint"

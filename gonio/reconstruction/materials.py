@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GonioError
 from .geometry import geometric_valid_mask, io_from_half_diff
 from .grid import CHANNEL_SCALE, TABLE_SHAPE, cell_angles
 
@@ -120,3 +121,22 @@ def load_material(name_or_path):
     from .merl import read_merl
 
     return read_merl(name_or_path)
+
+
+class UnknownMaterial(GonioError, ValueError):
+    """A material that is neither a built-in name nor a MERL ``.binary`` file."""
+
+    def __init__(self, name):
+        super().__init__(f"unknown material {name!r}: give a built-in ({', '.join(BUILTIN)}) "
+                         "or a MERL file NAME.binary")
+
+
+def material_table(name):
+    """The table of a material given by a user: a built-in name (:func:`is_builtin`) or a ``.binary`` file.
+
+    Anything else is an :class:`UnknownMaterial`; a missing or malformed file
+    fails as :func:`~gonio.reconstruction.merl.read_merl` does.
+    """
+    if is_builtin(name) or name.endswith(".binary"):
+        return load_material(name)
+    raise UnknownMaterial(name)

@@ -376,3 +376,24 @@ def evaluate(reference, candidate) -> dict[str, float]:
         "paper_psnr": _paper_psnr_images(ref_images, cand_images),
         "log_rmse": log_rmse(reference, candidate),
     }
+
+
+def _format_db(value) -> str:
+    return "inf dB" if math.isinf(value) else f"{value:.2f} dB"
+
+
+def metric_lines(values) -> list[str]:
+    """The three metrics of ``values`` (as :func:`evaluate` returns them) as aligned report lines.
+
+    ::
+
+        render PSNR (metric 1)  40.51 dB
+        paper PSNR (metric 2)   41.50 dB
+        log RMSE (metric 3)     0.3527
+    """
+    rows = [
+        ("render PSNR (metric 1)", _format_db(values["render_psnr"])),
+        ("paper PSNR (metric 2)", _format_db(values["paper_psnr"])),
+        ("log RMSE (metric 3)", f"{values['log_rmse']:.4f}"),
+    ]
+    return [f"{label:<22}  {value}" for label, value in rows]

@@ -1,0 +1,168 @@
+"""``gonio acquire`` and ``gonio demo``: measure a plan on a rig, reconstructing online.
+
+The flows live in the library (:func:`gonio.acquisition.session.acquire`,
+:func:`gonio.acquisition.demo.run_demo`); these commands parse the options,
+follow the run on a progress bar (:class:`RunBar`: tqdm on stderr, only when
+it is a terminal) and print the outcome.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..bench import common
+from ..reconstruction.trial import percent
+from . import options
+from .options import JSON_NOTE, UsageError, check_output, print_json, print_metrics
+
+
+class RunBar:
+    """A run's readings on a tqdm bar with the live held-out error estimate: an ``on_progress`` callback.
+
+    The bar appears at the first report (the run's total and the readings
+    already done are known then) and goes at :meth:`close`.
+    """
+
+    def __init__(self, desc):
+        self.desc = desc
+        self.bar = None
+
+    def __call__(self, progress):
+        if self.bar is None:
+            self.bar = common.progress_bar(total=progress["planned"], initial=progress["done"], desc=self.desc,
+                                           unit="reading", leave=False)
+        self.bar.update(progress["done"] - self.bar.n)
+        last = progress.get("estimate")
+        postfix = {}
+        if progress["readings_per_s"]:
+            postfix["rate"] = f"{progress['readings_per_s']:.0f}/s"
+        if last and last.get("log_rmse") is not None:
+            psnr = last.get("psnr")
+            postfix["held-out"] = (f"{last['log_rmse']:.3f} log"
+                                   + (f", {psnr:.1f} dB" if psnr is not None else "") + f" (v{last['version']})")
+        if postfix:
+            self.bar.set_postfix(postfix, refresh=False)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --------------------------------------------------------------------------- acquire
+
+
+def add_acquire(sub):
+    from ..acquisition.plan import DEFAULT_EXPOSURE_MS
+
+    p = sub.add_parser("acquire", help="measure a plan on a rig, reconstructing online",
+                       description="Run a plan on a rig (SerialRig, protocol v1) into a SQLite sample store, "
+                                   "with an online reconstruction and its held-out error estimate on the "
+                                   "progress bar. Ctrl-C pauses the run; --run ID goes on with it later, at "
+                                   "its first unmeasured entry.")
+    p.add_argument("--device", required=True, metavar="URL",
+                   help="the rig's port: socket://HOST:PORT, /dev/ttyUSB0, a pty path")
+    p.add_argument("--plan", type=Path, metavar="PLAN.json", help="the plan to measure (gonio plan)")
+    p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
+    p.add_argument("--run", type=options.positive_int, metavar="ID",
+                   help="go on with this run of the store (paused, failed or interrupted) instead of a new one")
+    p.add_argument("--exposure", type=options.positive_float, default=None, metavar="MS",
+                   help="exposure of a reading and of the lamp reference in ms (default: the plan's, "
+                        f"{DEFAULT_EXPOSURE_MS:g} unless the plan names another)")
+    p.add_argument("--every", type=options.positive_int, default=5000, metavar="K",
+                   help="reconstruct online every K readings (default 5000)")
+    p.add_argument("--reference", metavar="NAME|PATH.binary",
+                   help="ground truth to score the final table against (a built-in material or a table)")
+    p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
+                        "estimate, metrics (with --reference), table")
+    p.set_defaults(func=cmd_acquire)
+
+
+def cmd_acquire(args):
+    from ..acquisition.plan import Plan
+    from ..acquisition.session import AcquireSession
+    from ..acquisition.store import Store
+
+    check_output(args.output)
+    if (args.plan is None) == (args.run is None):
+        raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")
+    plan = Plan.load(args.plan) if args.plan is not None else None
+    session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=args.exposure,
+                             every=args.every, reference=args.reference, output=args.output)
+    run_id = session.run_id
+    try:
+        with RunBar(f"run {run_id}") as bar:
+            result = session.run(on_progress=bar)
+    except KeyboardInterrupt:
+        print(f"{options.PROG}: run {run_id} paused; go on with: gonio acquire --device {args.device} "
+              f"--db {args.db} --run {run_id}", file=sys.stderr)
+        raise
+    if args.json:
+        print_json(result.as_dict())
+    else:
+        print(f"run {run_id}: {result.state}, {result.readings:,} of {result.planned:,} readings in "
+              f"{result.seconds:.1f} s")
+        if result.reason:
+            print(f"  reason: {result.reason}")
+        last = result.error_estimate
+        if last and last.get("log_rmse") is not None:
+            print(f"held-out log error {last['log_rmse']:.4f} at {last['readings']:,} readings")
+        if result.metrics:
+            print_metrics(result.metrics)
+        if result.table:
+            print(f"wrote {result.table}")
+    if not result.completed:
+        raise UsageError(f"run {run_id} ended {result.state}" + (f": {result.reason}" if result.reason else ""))
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def add_demo(sub):
+    from ..acquisition.plan import DEFAULT_EXPOSURE_MS
+
+    p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
+                       description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
+                                   "run, measure it over the serial protocol into a SQLite store, reconstruct "
+                                   "the table online and write the table, a comparison picture against the "
+                                   "truth and a report to --out; print the metrics against the truth.",
+                       epilog=JSON_NOTE)
+    p.add_argument("--material", default="glossy-plastic", metavar="NAME|PATH",
+                   help="a built-in material (" + ", ".join(options.builtin_names()) + ") or a MERL .binary table "
+                        "(default glossy-plastic)")
+    p.add_argument("--rate", type=options.rate, default=0.05,
+                   help="share of the valid cells to measure (default 0.05)")
+    p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the plan's draw (default 0)")
+    p.add_argument("--exposure", type=options.positive_float, default=None, metavar="MS",
+                   help=f"exposure of a reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
+    p.add_argument("--every", type=options.positive_int, default=None, metavar="K",
+                   help="reconstruct online every K readings (default: four times per run)")
+    p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",
+                   help="folder of the store, table, picture and report (default ./gonio-demo)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: render_psnr, paper_psnr, log_rmse, readings, seconds, table, ...")
+    p.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(args):
+    from ..acquisition.demo import material_name, run_demo
+
+    with RunBar(f"demo {material_name(args.material)}") as bar:
+        result = run_demo(args.material, args.rate, args.seed, exposure_ms=args.exposure, every=args.every,
+                          out_dir=args.out, on_progress=bar, command=args.command)
+    if args.json:
+        print_json(result.as_dict())
+        return
+    print(f"{result.material}: {result.readings:,} readings ({percent(args.rate)} plan) in "
+          f"{result.acquisition_seconds:.1f} s ({result.readings_per_s:.0f}/s), total {result.seconds:.1f} s")
+    print_metrics(result.metrics)
+    for path in (result.table, result.png, result.report):
+        print(f"wrote {path}")

@@ -1,0 +1,250 @@
+"""``gonio bench``: the reproducible benchmarks, each writing NAME.json and NAME.md.
+
+Each benchmark is one ``add_bench_<name>`` function registering its parser
+under ``gonio bench`` and one ``cmd_bench_<name>`` function calling
+``gonio.bench.<name>.run`` and printing its verdicts; the benchmarks
+themselves live in :mod:`gonio.bench`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..bench import common
+from . import options
+from .options import print_json
+
+
+def add_bench(sub):
+    p = sub.add_parser("bench", help="run a benchmark and write its report to benchmarks/results/",
+                       description="Reproducible benchmarks. Each writes NAME.json (every trial; inf as "
+                                   "null) and NAME.md (the report) into --out, rewritten after every trial "
+                                   "so an interrupted run leaves a partial report; --resume skips the "
+                                   "trials already recorded. See benchmarks/README.md.")
+    benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for add in (add_bench_paper_table, add_bench_generalisation, add_bench_paper_blocks, add_bench_rig,
+                add_bench_service, add_bench_sim_quality):
+        add(benches)
+
+
+def _common_bench_options(p, tables=True):
+    if tables:
+        p.add_argument("--merl-dir", type=Path, default=None, metavar="DIR",
+                       help="folder of <material>.binary tables; missing ones are generated there "
+                            f"(default ${common.MERL_DIR_VAR} or {common.CACHE_ROOT})")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.add_argument("--resume", action="store_true", help="keep the trials already in the JSON file")
+    p.add_argument("--tools-dir", type=Path, default=None, metavar="DIR",
+                   help=f"folder of {common.TOOL_NAME} (default ${common.SHARED_DIR_VAR}/tools, else "
+                        "../shared/tools next to the gonio checkout)")
+
+
+def _print_outputs(out, name):
+    for suffix in ("md", "json"):
+        print(f"wrote {Path(out) / f'{name}.{suffix}'}")
+
+
+def add_bench_paper_table(benches):
+    p = benches.add_parser(
+        "paper-table", help="fast vs paper vs the seed's published figures, with the targets",
+        description="For each material, rate and seed: fast and paper on the same samples, the three "
+                    "metrics and the reconstruction time; then a speed check (fast and paper 3 times "
+                    "each at 5 % on dark-red-paint, alternating) and a memory check (peak RSS of a fresh "
+                    "process running one fast 5 % reconstruction); PASS/FAIL for each target. Slow: paper takes "
+                    "a minute or more per trial.")
+    p.add_argument("--rates", type=options.rate, nargs="+", default=list(common.PROTOCOL_RATES), metavar="RATE",
+                   help="sampling rates (default " + " ".join(f"{r:g}" for r in common.PROTOCOL_RATES) + ")")
+    p.add_argument("--seeds", type=options.positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="materials (default the seed's six)")
+    p.add_argument("--remeasure-speed", action="store_true",
+                   help="with --resume: time the speed and memory checks again (paper included) "
+                        "instead of reusing the table's trial times")
+    _common_bench_options(p)
+    p.set_defaults(func=cmd_bench_paper_table)
+
+
+def cmd_bench_paper_table(args):
+    from ..bench import paper_table
+
+    data = paper_table.run(merl_dir=args.merl_dir or common.default_merl_dir(), rates=args.rates,
+                           seeds=args.seeds, materials=args.materials, out=args.out, command=args.command,
+                           resume=args.resume, tools_dir=args.tools_dir,
+                           remeasure_speed=args.remeasure_speed)
+    for t in data["targets"]:
+        print(f"({t['id']}) {paper_table._status(t['passed'], t['complete'])}: {t['target']}: {t['detail']}")
+    _print_outputs(args.out, paper_table.NAME)
+
+
+def add_bench_generalisation(benches):
+    p = benches.add_parser(
+        "generalisation", help="fast on every material of the MERL, RGL and Nielsen sets",
+        description="Run fast at one rate (seed 0) on every material of each database, generating missing "
+                    "tables with nbrdf_to_merl.py into the cache; report min / median / max of metric 1, "
+                    "the worst materials, how many fall under 40 dB, and the time per material.")
+    p.add_argument("--db", nargs="+", choices=common.DATABASES, default=list(common.DATABASES),
+                   help="databases (default all three)")
+    p.add_argument("--rate", type=options.rate, default=0.05, help="sampling rate (default 0.05)")
+    p.add_argument("--cache", type=Path, default=None, metavar="DIR",
+                   help=f"root of the table cache; tables go to DIR/<db> (default {common.CACHE_ROOT})")
+    p.add_argument("--limit", type=options.positive_int, default=None, metavar="N",
+                   help="only the first N materials of each database")
+    _common_bench_options(p, tables=False)
+    p.set_defaults(func=cmd_bench_generalisation)
+
+
+def cmd_bench_generalisation(args):
+    from ..bench import generalisation
+
+    data = generalisation.run(dbs=args.db, rate=args.rate, cache=args.cache, limit=args.limit, out=args.out,
+                              command=args.command, resume=args.resume, tools_dir=args.tools_dir)
+    for db, s in data["summary"].items():
+        print(f"{db}: {s['materials']} materials, metric 1 min {common.fmt(s['render_psnr_min'])} / median "
+              f"{common.fmt(s['render_psnr_median'])} / max {common.fmt(s['render_psnr_max'])} dB, "
+              f"{s['under_40_db']} under 40 dB; worst: {', '.join(s['worst'])}")
+    _print_outputs(args.out, generalisation.NAME)
+
+
+def add_bench_paper_blocks(benches):
+    from ..bench import paper_blocks
+
+    p = benches.add_parser(
+        "paper-blocks", help="the paper baseline at several block shapes",
+        description="Run the paper method at several block shapes (each used both to draw the samples per "
+                    "block and to reconstruct) and report metrics 1-3 and the time, documenting the "
+                    "baseline's block choice.")
+    p.add_argument("--materials", nargs="+", default=list(paper_blocks.DEFAULT_MATERIALS), metavar="NAME",
+                   help="materials (default " + " ".join(paper_blocks.DEFAULT_MATERIALS) + ")")
+    p.add_argument("--rate", type=options.rate, default=paper_blocks.DEFAULT_RATE, help="sampling rate (default 0.05)")
+    p.add_argument("--blocks", type=options.block, nargs="+", default=list(paper_blocks.DEFAULT_BLOCKS),
+                   metavar="AxBxC", help="block shapes (default "
+                   + " ".join("x".join(map(str, b)) for b in paper_blocks.DEFAULT_BLOCKS) + ")")
+    p.add_argument("--seeds", type=options.positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    _common_bench_options(p)
+    p.set_defaults(func=cmd_bench_paper_blocks)
+
+
+def cmd_bench_paper_blocks(args):
+    from ..bench import paper_blocks
+
+    paper_blocks.run(merl_dir=args.merl_dir or common.default_merl_dir(), materials=args.materials,
+                     rate=args.rate, blocks=args.blocks, seeds=args.seeds, out=args.out, command=args.command,
+                     resume=args.resume, tools_dir=args.tools_dir)
+    _print_outputs(args.out, paper_blocks.NAME)
+
+
+def add_bench_sim_quality(benches):
+    from ..bench import sim_quality
+
+    p = benches.add_parser(
+        "sim-quality", help="gonio demo on the six seed materials, scored against the clean tables",
+        description="For each material, one gonio demo --material TABLE in a fresh process (simulator with "
+                    "its default noise, a plan on the reference rig, acquisition over the serial protocol "
+                    "into SQLite, online fast reconstruction), scored against the clean table. Target: "
+                    f"Metric 1 of {sim_quality.TARGET_MATERIAL} at 5 % >= {sim_quality.TARGET_DB:g} dB. Then "
+                    "times the README's gonio demo (built-in material) --demo-runs times; target: every run "
+                    f"under {sim_quality.TARGET_DEMO_SECONDS:g} s.")
+    p.add_argument("--demo-runs", type=options.non_negative_int, default=sim_quality.DEFAULT_DEMO_RUNS, metavar="N",
+                   help=f"fresh default demos to time (default {sim_quality.DEFAULT_DEMO_RUNS}; 0 skips)")
+    p.add_argument("--rate", type=options.rate, default=sim_quality.DEFAULT_RATE,
+                   help=f"share of the valid cells to plan (default {sim_quality.DEFAULT_RATE:g})")
+    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="materials (default the seed's six)")
+    _common_bench_options(p)
+    p.set_defaults(func=cmd_bench_sim_quality)
+
+
+def cmd_bench_sim_quality(args):
+    from ..bench import sim_quality
+
+    data = sim_quality.run(merl_dir=args.merl_dir or common.default_merl_dir(), rate=args.rate,
+                           materials=args.materials, out=args.out, command=args.command, resume=args.resume,
+                           tools_dir=args.tools_dir, demo_runs=args.demo_runs)
+    for r in data["results"]:
+        print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB, metric 2 "
+              f"{common.fmt(r['paper_psnr'])} dB, metric 3 {common.fmt(r['log_rmse'], '.4f')}")
+    for target in (data["target"], data["demo_target"]):
+        print(f"{target['target']}: {common.verdict(target['passed'])}")
+    _print_outputs(args.out, sim_quality.NAME)
+
+
+def add_bench_rig(benches):
+    from ..bench import rig
+
+    p = benches.add_parser(
+        "rig", help="move + measure round trips per second of SerialRig against the simulator",
+        description="Start a fresh simulator (gonio sim --speed 0) over a socket, then over a pty; connect "
+                    "SerialRig, home, and time N cycles of move_to (alternating reachable poses) + measure. "
+                    f"Target: at least {rig.TARGET:.0f} round trips per second over the socket.")
+    p.add_argument("--round-trips", type=options.positive_int, default=rig.DEFAULT_ROUND_TRIPS, metavar="N",
+                   help=f"timed move + measure cycles per transport (default {rig.DEFAULT_ROUND_TRIPS})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {socket_round_trips_per_s, pty_round_trips_per_s, ...}")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=cmd_bench_rig)
+
+
+def cmd_bench_rig(args):
+    from ..bench import rig
+    from ..devices.base import DeviceError
+
+    try:
+        data = rig.run(round_trips=args.round_trips, out=args.out, command=args.command)
+    except DeviceError as error:
+        raise common.BenchError(f"the rig bench failed: {str(error).splitlines()[0]}") from None
+    if args.json:
+        print_json({"socket_round_trips_per_s": data["socket_round_trips_per_s"],
+                     "pty_round_trips_per_s": data["pty_round_trips_per_s"],
+                     "round_trips": args.round_trips, "target_passed": data["target_passed"]})
+        return
+    for r in data["results"]:
+        print(f"{r['transport']}: {r['round_trips']} round trips in {r['seconds']:.2f} s = "
+              f"{r['round_trips_per_s']:.0f} round trips/s ({r['mean_round_trip_ms']:.3f} ms each)")
+    status = "PASS" if data["target_passed"] else "FAIL"
+    print(f"{status}: at least {rig.TARGET:.0f} round trips/s over the socket")
+    _print_outputs(args.out, rig.NAME)
+
+
+def add_bench_service(benches):
+    from ..bench import service
+
+    p = benches.add_parser(
+        "service", help="readings per second through the REST API, and progress-poll latency",
+        description="Start gonio serve and a simulator (--speed 0, socket), create and start a run through the HTTP "
+                    "API, and poll GET /runs/ID from several threads while it measures and reconstructs online. "
+                    f"Targets: at least {service.TARGET_READINGS_PER_S:.0f} readings stored per second end to end, "
+                    f"poll p99 under {service.TARGET_POLL_P99_MS:.0f} ms.")
+    p.add_argument("--material", default=service.DEFAULT_MATERIAL, metavar="NAME|PATH",
+                   help=f"the simulator's material (default {service.DEFAULT_MATERIAL})")
+    p.add_argument("--rate", type=options.rate, default=service.DEFAULT_RATE, help="the plan's rate (default 0.05)")
+    p.add_argument("--pollers", type=options.positive_int, default=service.DEFAULT_POLLERS, metavar="N",
+                   help=f"polling threads (default {service.DEFAULT_POLLERS})")
+    p.add_argument("--interval", type=options.non_negative_float, default=service.DEFAULT_INTERVAL, metavar="S",
+                   help=f"seconds between two polls of a thread (default {service.DEFAULT_INTERVAL:g})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {readings_per_s, poll_p50_ms, poll_p99_ms, ...}")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=cmd_bench_service)
+
+
+def cmd_bench_service(args):
+    from ..bench import service
+
+    data = service.run(material=args.material, rate=args.rate, pollers=args.pollers, interval=args.interval,
+                       out=args.out, command=args.command)
+    keys = ("readings_per_s", "poll_p50_ms", "poll_p99_ms", "poll_p99_reconstructing_ms", "poll_p99_final_ms",
+            "readings", "acquisition_seconds", "polls_acquiring", "poll_failures", "metrics", "target_passed")
+    if args.json:
+        print_json({key: data[key] for key in keys})
+        return
+    print(f"{data['readings']:,} readings in {data['acquisition_seconds']:.1f} s = {data['readings_per_s']:.0f} "
+          f"readings/s stored end to end ({'PASS' if data['readings_passed'] else 'FAIL'}: >= "
+          f"{service.TARGET_READINGS_PER_S:.0f})")
+    print(f"{data['polls_acquiring']:,} polls during the acquisition: p50 {common.fmt(data['poll_p50_ms'], '.1f')} ms, "
+          f"p99 {common.fmt(data['poll_p99_ms'], '.1f')} ms ({'PASS' if data['poll_passed'] else 'FAIL'}: < "
+          f"{service.TARGET_POLL_P99_MS:.0f} ms); p99 while reconstructing "
+          f"{common.fmt(data['poll_p99_reconstructing_ms'], '.1f')} ms")
+    _print_outputs(args.out, service.NAME)

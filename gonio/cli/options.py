@@ -1,0 +1,184 @@
+"""What every ``gonio`` command shares: the parser class, the option types and the output helpers.
+
+The option types are ``type=`` callables for argparse: each turns the text
+of an option into its value or raises :class:`argparse.ArgumentTypeError`
+with a message that says what is accepted, which the parser turns into one
+line ``gonio: error: argument --rate: ...``::
+
+    p.add_argument("--rate", type=options.rate, required=True)
+    p.add_argument("--seeds", type=options.positive_int, default=1)
+
+:class:`UsageError` is what a command raises for a request it cannot do;
+:func:`gonio.cli.main` prints it as one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from ..errors import GonioError
+from ..jsonable import jsonable
+
+PROG = "gonio"
+
+JSON_NOTE = ("With --json, infinite figures (a perfect match: PSNR of identical renders) are "
+             "written as null, since JSON has no infinity.")
+
+
+class UsageError(GonioError):
+    """Something the user asked for cannot be done; the message says what and what is accepted."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, ``gonio: error: ...``."""
+
+    def error(self, message):
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+# --------------------------------------------------------------------------- option types
+
+
+def rate(text):
+    """A sampling rate: a fraction in (0, 1] such as ``0.05``, or a percentage such as ``5%``."""
+    from ..reconstruction.trial import check_rate
+
+    t = str(text).strip()
+    try:
+        value = float(t[:-1]) / 100 if t.endswith("%") else float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"rate {text!r} is not a number; give a fraction in (0, 1], e.g. 0.05 (or 5%)") from None
+    try:
+        return check_rate(value)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def block(text):
+    """A block shape ``AxBxC`` (``10x10x10``)."""
+    from ..reconstruction.sampling import parse_block
+
+    try:
+        return parse_block(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def non_negative_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 0")
+    return value
+
+
+def positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 1")
+    return value
+
+
+def noise(text):
+    """A relative standard deviation >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(
+            f"noise {text!r} is not a relative standard deviation >= 0 (e.g. 0.01 for 1 %)")
+    return value
+
+
+def non_negative_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number >= 0")
+    return value
+
+
+def positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number > 0")
+    return value
+
+
+def finite_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    return value
+
+
+def probability(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a probability in [0, 1]")
+    return value
+
+
+def port(text):
+    """A TCP port, 0 for any free one."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port {text!r} is not an integer in 0..65535 (0: any free port)")
+    return value
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def builtin_names():
+    """The built-in materials' names, for choices and help texts."""
+    from ..reconstruction.materials import BUILTIN
+
+    return list(BUILTIN)
+
+
+def check_output(path):
+    """Fail now, not after a long reconstruction, if ``path`` cannot be written."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{path}: is a folder; give a file name to write")
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: folder {path.parent} does not exist")
+
+
+def print_json(obj):
+    """Print ``obj`` as one line of strict JSON (infinities and NaN as null)."""
+    print(json.dumps(jsonable(obj), allow_nan=False))
+
+
+def print_metrics(values):
+    """Print the three metrics of ``values``, one per line."""
+    from ..reconstruction.metrics import metric_lines
+
+    print("\n".join(metric_lines(values)))

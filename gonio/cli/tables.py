@@ -1,0 +1,147 @@
+"""``gonio render``, ``gonio eval`` and ``gonio trial``: the commands that work on MERL tables.
+
+``render`` draws a table's three protocol spheres, ``eval`` scores a
+candidate table against a reference with the three metrics of EVALUATION.md,
+and ``trial`` samples a reference, reconstructs it
+(:func:`gonio.reconstruction.trial.run_trial`) and scores the result.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..bench import common
+from ..reconstruction.trial import percent
+from . import options
+from .options import JSON_NOTE, UsageError, check_output, print_json, print_metrics
+
+# --------------------------------------------------------------------------- render
+
+
+def add_render(sub):
+    p = sub.add_parser("render", help="render a table's three protocol spheres to a PNG",
+                       description="Render the three spheres of the evaluation protocol (lights L1, L2, L3) "
+                                   "of a MERL table side by side, each with its own exposure.")
+    p.add_argument("table", metavar="TABLE.binary", help="MERL .binary table")
+    p.add_argument("-o", "--output", metavar="OUT.png", required=True, help="PNG file to write")
+    p.set_defaults(func=cmd_render)
+
+
+def cmd_render(args):
+    from ..reconstruction.merl import read_merl
+    from ..reconstruction.pictures import render_png
+
+    check_output(args.output)
+    render_png(read_merl(args.table), args.output)
+    print(f"wrote {args.output}")
+
+
+# --------------------------------------------------------------------------- eval
+
+
+def add_eval(sub):
+    p = sub.add_parser("eval", help="score a candidate table against a reference (EVALUATION.md)",
+                       description="Print the three metrics of EVALUATION.md: render PSNR (metric 1, the "
+                                   "headline), paper-style 8-bit PSNR (metric 2) and cosine-weighted log "
+                                   "RMSE (metric 3). The exposure comes from the reference.",
+                       epilog=JSON_NOTE)
+    p.add_argument("reference", metavar="REFERENCE.binary")
+    p.add_argument("candidate", metavar="CANDIDATE.binary")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {render_psnr, paper_psnr, log_rmse} (inf as null)")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args):
+    from ..reconstruction.merl import read_merl
+    from ..reconstruction.metrics import evaluate
+
+    values = evaluate(read_merl(args.reference), read_merl(args.candidate))
+    if args.json:
+        print_json(values)
+    else:
+        print_metrics(values)
+
+
+# --------------------------------------------------------------------------- trial
+
+
+def add_trial(sub):
+    p = sub.add_parser(
+        "trial", help="sample a reference, reconstruct it and score the result",
+        description="Sample round(RATE x valid cells) cells of a reference table (drawn per block), "
+                    "reconstruct the whole table from them and score it against the reference with the "
+                    "three metrics of EVALUATION.md.",
+        epilog="With --noise SIGMA each sampled value is multiplied by (1 + SIGMA * N(0, 1)) (relative "
+               "Gaussian noise drawn with numpy.random.default_rng(SEED)) and SIGMA is declared to the "
+               "reconstructor; the score is always against the clean reference. " + JSON_NOTE)
+    p.add_argument("reference", metavar="REFERENCE.binary", nargs="?",
+                   help="MERL .binary table to sample (or the name of a built-in material)")
+    p.add_argument("--builtin", metavar="NAME", choices=options.builtin_names(),
+                   help="use a built-in analytic material instead of a file: " + ", ".join(options.builtin_names()))
+    p.add_argument("--rate", type=options.rate, required=True,
+                   help="fraction of the valid cells measured, in (0, 1] (e.g. 0.05 or 5%%)")
+    p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the draw (default 0)")
+    p.add_argument("--method", choices=("fast", "paper"), default="fast",
+                   help="fast: gonio's global solver (default); paper: the seed's block-wise SPGL1 (slow)")
+    p.add_argument("--noise", type=options.noise, default=0.0, metavar="SIGMA",
+                   help="relative Gaussian noise of each reading (default 0: exact readings)")
+    p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
+                   help="block shape of the per-block draw (default 10x10x10); with --method paper "
+                        "also the reconstruction block")
+    p.add_argument("-o", "--output", metavar="OUT.binary", help="write the reconstruction as a MERL table")
+    p.add_argument("--png", metavar="OUT.png", help="write a reference / reconstruction / error picture")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: the three metrics, samples, seconds (reconstruction "
+                        "only), method, rate, seed, noise, block, material")
+    p.set_defaults(func=cmd_trial)
+
+
+def _reference(args):
+    """``(table, material name)`` of ``REFERENCE.binary`` or ``--builtin NAME``."""
+    from ..reconstruction.materials import builtin_table, is_builtin
+    from ..reconstruction.merl import read_merl
+
+    if (args.reference is None) == (args.builtin is None):
+        raise UsageError("give either REFERENCE.binary or --builtin NAME (see 'gonio trial --help')")
+    name = args.builtin
+    if name is None and is_builtin(args.reference):
+        name = args.reference
+    if name is not None:
+        return builtin_table(name), name
+    return read_merl(args.reference), Path(args.reference).name.removesuffix(".binary")
+
+
+def cmd_trial(args):
+    from ..reconstruction.merl import write_merl
+    from ..reconstruction.pictures import comparison_png
+    from ..reconstruction.trial import run_trial
+
+    check_output(args.output)
+    check_output(args.png)
+    reference, material = _reference(args)
+    with common.fraction_bar(f"{args.method} {percent(args.rate)}") as progress:
+        try:
+            record, table = run_trial(reference, args.rate, seed=args.seed, method=args.method,
+                                      noise=args.noise, block=args.block, progress=progress)
+        except ValueError as error:  # e.g. a table with no valid cell to sample
+            raise UsageError(f"{args.reference or args.builtin}: {error}") from None
+    record["material"] = material
+    if args.output:
+        write_merl(args.output, table)
+    if args.png:
+        noise = f", noise {args.noise:g}" if args.noise else ""
+        title = (f"{material}: {args.method}, {percent(args.rate)} sampling "
+                 f"({record['samples']:,} cells, seed {args.seed}{noise})")
+        metrics = {k: record[k] for k in ("render_psnr", "paper_psnr", "log_rmse")}
+        comparison_png(reference, table, args.png, metrics=metrics, title=title)
+    if args.json:
+        print_json(record)
+        return
+    noise = f", noise {args.noise:g}" if args.noise else ""
+    print(f"{material}: {args.method}, {percent(args.rate)} sampling = {record['samples']:,} cells "
+          f"(seed {args.seed}{noise}), reconstructed in {record['seconds']:.2f} s")
+    print_metrics(record)
+    for path in (args.output, args.png):
+        if path:
+            print(f"wrote {path}")
