@@ -31,7 +31,7 @@ from ..devices.geometry import RigModel
 from ..reconstruction.materials import BUILTIN, UnknownMaterial, material_table
 from ..reconstruction.metrics import metric_lines
 from ..reconstruction.pictures import comparison_png
-from ..reconstruction.trial import percent
+from ..reconstruction.sampling import percent
 from ..sim.launch import SimulatorStartError, start_simulator, stop_simulator
 from .engine import RunEngine
 from .online import OnlineReconstruction, background

@@ -15,7 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..reconstruction.merl import read_merl
-from ..reconstruction.trial import percent, run_trial
+from ..reconstruction.sampling import percent
+from ..reconstruction.trial import run_trial
 from . import common
 from .common import fmt, markdown_table, median
 

@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 
 from ..reconstruction.paper import DEFAULT_PAPER_BLOCK
-from ..reconstruction.trial import format_block, percent, run_trial
+from ..reconstruction.sampling import percent
+from ..reconstruction.trial import format_block, run_trial
 from . import common
 from .common import fmt, markdown_table, mean
 

@@ -21,8 +21,8 @@ import subprocess
 import sys
 
 from ..reconstruction.paper import DEFAULT_PAPER_BLOCK
-from ..reconstruction.sampling import DEFAULT_BLOCK
-from ..reconstruction.trial import format_block, percent, run_trial
+from ..reconstruction.sampling import DEFAULT_BLOCK, percent
+from ..reconstruction.trial import format_block, run_trial
 from . import common
 from .common import fmt, markdown_table, mean, median
 

@@ -34,7 +34,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..reconstruction.trial import percent
+from ..reconstruction.sampling import percent
 from . import common
 from .common import fmt, markdown_table
 

@@ -25,7 +25,7 @@ import subprocess
 import sys
 import tempfile
 
-from ..reconstruction.trial import percent
+from ..reconstruction.sampling import percent
 from . import common
 from .common import fmt, markdown_table
 

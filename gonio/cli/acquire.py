@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from ..bench import common
-from ..reconstruction.trial import percent
+from ..reconstruction.sampling import percent
 from . import options
 from .options import JSON_NOTE, UsageError, check_output, print_json, print_metrics
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..reconstruction.trial import percent
+from ..reconstruction.sampling import percent
 from . import options
 from .options import UsageError, check_output, print_json
 

@@ -28,6 +28,11 @@ def parse_block(text):
     return block
 
 
+def percent(rate) -> str:
+    """A sampling rate as people read it: ``0.025`` -> ``"2.5 %"``."""
+    return f"{rate * 100:g} %"
+
+
 def _block_ids(block):
     """Block number of every grid cell, in C order over ``GRID_SHAPE``."""
     axes = [np.arange(n) // b for n, b in zip(GRID_SHAPE, block)]

@@ -27,7 +27,7 @@ from .paper import DEFAULT_PAPER_BLOCK
 from .reconstruct import DEFAULT_METHOD, DEFAULT_NOISE, METHODS, reconstruct
 from .sampling import DEFAULT_BLOCK, sample_cells
 
-__all__ = ["run_trial", "check_rate", "percent", "sample_reference", "format_block"]
+__all__ = ["run_trial", "check_rate", "sample_reference", "format_block"]
 
 
 def check_rate(rate) -> float:
@@ -39,11 +39,6 @@ def check_rate(rate) -> float:
     if not (np.isfinite(value) and 0 < value <= 1):
         raise ValueError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
     return value
-
-
-def percent(rate) -> str:
-    """A rate as people read it: ``0.025`` -> ``"2.5 %"``."""
-    return f"{rate * 100:g} %"
 
 
 def format_block(block) -> str:
