@@ -37,8 +37,9 @@ def test_the_error_table():
     from gonio.devices.base import DeviceConnectionError
     from gonio.reconstruction.merl import MerlFormatError
 
-    for error in (NotFound("no run with id 9"), StoreError("x"), DeviceConnectionError("x"), MerlFormatError("x.binary", "too short"),
-                  FileNotFoundError(2, "No such file or directory", "x"), PermissionError("x")):
+    for error in (NotFound("no run with id 9"), StoreError("x"), DeviceConnectionError("x"),
+                  MerlFormatError("x.binary", "too short"), FileNotFoundError(2, "No such file or directory", "x"),
+                  PermissionError("x")):
         assert exit_status(error) == EXIT_USAGE, error
     assert exit_status(KeyboardInterrupt()) == EXIT_INTERRUPTED
     for bug in (ValueError("x"), KeyError("x"), TypeError("x"), ZeroDivisionError()):
