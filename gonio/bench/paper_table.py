@@ -21,10 +21,10 @@ import subprocess
 import sys
 
 from ..reconstruction.paper import DEFAULT_PAPER_BLOCK
-from ..reconstruction.sampling import DEFAULT_BLOCK
+from ..reconstruction.sampling import DEFAULT_BLOCK, percent
 from ..reconstruction.trial import format_block, run_trial
 from . import common
-from .common import fmt, markdown_table, mean, median, percent
+from .common import fmt, markdown_table, mean, median
 
 NAME = "paper_table"
 METHODS = ("fast", "paper")

@@ -24,9 +24,10 @@ import json
 import subprocess
 import tempfile
 
+from ..reconstruction.sampling import percent
 from ..self_command import gonio_command
 from . import common
-from .common import fmt, markdown_table, percent
+from .common import fmt, markdown_table
 
 NAME = "sim_quality"
 TARGET_MATERIAL = "dark-red-paint"
