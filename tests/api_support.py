@@ -92,7 +92,7 @@ class ServeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-                raise AssertionError("gonio serve did not stop in time")
+                raise AssertionError("gonio serve did not stop in time") from None
         return self.proc.returncode
 
 

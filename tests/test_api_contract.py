@@ -14,11 +14,12 @@ import stat
 
 import httpx
 import pytest
-from api_support import TOKEN, client, thread_server
 
 from gonio.acquisition.planner import make_plan
 from gonio.api.app import create_app
 from gonio.api.auth import MUTATING, token_path
+
+from api_support import TOKEN, client, thread_server
 
 UNKNOWN = 987654
 
@@ -92,7 +93,7 @@ def test_every_mutating_endpoint_needs_the_token(server):
 
 
 def test_gets_are_open(server):
-    for method, path, _ in operations(server["schema"], {"GET"}):
+    for _method, path, _ in operations(server["schema"], {"GET"}):
         if "stream" in path or path == "/events":
             continue  # endless; covered in test_api_run
         response = httpx.get(server["url"] + fill(path, 1))

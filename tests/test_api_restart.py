@@ -15,9 +15,9 @@ import signal
 import threading
 import time
 
-from api_support import ServeProcess, client, cut_plan, read_sse, wait_for_run
-
 from gonio.acquisition.store import Store
+
+from api_support import ServeProcess, client, cut_plan, read_sse, wait_for_run
 
 ENTRIES = 3000
 
@@ -44,7 +44,8 @@ def test_kill_9_mid_run_then_resume(tmp_path):
             plan_id = cut_plan(http, base, ENTRIES)
             device = http.post("/devices", json={"simulator": {"material": "glossy-plastic", "speed": 0}}).json()
             orphan = device["pid"]
-            run_id = http.post("/runs", json={"plan_id": plan_id, "device_id": device["id"], "every": 1000}).json()["id"]
+            run = {"plan_id": plan_id, "device_id": device["id"], "every": 1000}
+            run_id = http.post("/runs", json=run).json()["id"]
             assert http.post(f"/runs/{run_id}/start").status_code == 200
             wait_for_run(http, run_id, lambda r: r["progress"]["done"] >= 300, interval=0.01)
         first.stop(signal.SIGKILL)

@@ -16,12 +16,13 @@ import time
 
 import numpy as np
 import pytest
-from api_support import TIMEOUT, client, read_sse, thread_server, wait_for_run
 from PIL import Image
 
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import read_merl
 from gonio.reconstruction.metrics import evaluate
+
+from api_support import TIMEOUT, client, read_sse, thread_server, wait_for_run
 
 MATERIAL = "glossy-plastic"
 POLLERS = 20
@@ -118,7 +119,8 @@ def test_a_run_through_the_api(server, tmp_path):
             poller.join(30)
         follower.join(30)
 
-    assert final["state"] == "completed" and final["progress"]["done"] == final["progress"]["planned"] == plan["entries"]
+    assert final["state"] == "completed"
+    assert final["progress"]["done"] == final["progress"]["planned"] == plan["entries"]
     assert final["progress"]["eta_s"] == 0 and final["metrics"]["render_psnr"] > 25
     assert final["estimate"]["error_estimate"]["log_rmse"] > 0
 

@@ -11,11 +11,12 @@ to act on it) and a port nobody listens on (runs fail at once).
 from __future__ import annotations
 
 import pytest
-from api_support import client, thread_server, wait_for_run
 
 from gonio.acquisition.planner import make_plan
 from gonio.acquisition.states import ALLOWED_ACTIONS, RunState
 from gonio.acquisition.store import Store
+
+from api_support import client, thread_server, wait_for_run
 
 ACTIONS = ("start", "pause", "resume", "abort")
 SIMULATOR = {"material": "glossy-plastic", "noise": True, "seed": 0}

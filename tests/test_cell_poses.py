@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from rig_support import flat
 
 from gonio.devices.base import Pose
 from gonio.devices.kinematics import pose_of_directions, poses_of_directions
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import geometric_valid_mask, io_from_half_diff
 from gonio.reconstruction.grid import cell_angles
+
+from rig_support import flat
 
 
 @pytest.fixture(scope="module")

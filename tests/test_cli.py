@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from cli_support import assert_one_line_error, run_gonio
 
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cli_support import assert_one_line_error, run_gonio, strict_json
 
 from gonio.acquisition.store import Store
 from gonio.reconstruction.merl import read_merl
 from gonio.sim.launch import simulator
+
+from cli_support import assert_one_line_error, run_gonio, strict_json
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,12 @@ import math
 from pathlib import Path
 
 import pytest
-from cli_support import assert_one_line_error, run_gonio, strict_json
 
 from gonio import cli
 from gonio.bench import common, generalisation, paper_blocks, paper_table
 from gonio.reconstruction.paper import DEFAULT_PAPER_BLOCK
+
+from cli_support import assert_one_line_error, run_gonio, strict_json
 
 N_VALID_DARK_RED = 1111432
 

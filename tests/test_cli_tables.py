@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from cli_support import assert_one_line_error, run_gonio, strict_json
 
 from gonio.reconstruction.merl import HEADER_BYTES, read_merl, write_merl
+
+from cli_support import assert_one_line_error, run_gonio, strict_json
 
 N_VALID_DARK_RED = 1111432
 

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from api_support import TOKEN, ServeProcess, client
 
 MATERIAL = "glossy-plastic"

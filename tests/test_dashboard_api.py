@@ -11,9 +11,10 @@ from __future__ import annotations
 import time
 
 import pytest
-from api_support import client, cut_plan, thread_server, wait_for_run
 
 from gonio.devices.rig_model import RigModel
+
+from api_support import client, cut_plan, thread_server, wait_for_run
 
 MATERIAL = "glossy-plastic"
 ENTRIES = 1500

@@ -22,7 +22,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from run_support import TIMEOUT, wait_for
 
 from gonio.acquisition import online as online_module
 from gonio.acquisition.engine import RunEngine
@@ -36,6 +35,8 @@ from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import write_merl
 from gonio.sim.launch import start_simulator, stop_simulator
+
+from run_support import TIMEOUT, wait_for
 
 MATERIAL = "glossy-plastic"
 #: name -> extra ``gonio sim`` arguments

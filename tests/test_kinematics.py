@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from rig_support import DEG, flat, pose_sample
 
 from gonio.devices.base import Pose
 from gonio.devices.kinematics import (
@@ -21,6 +20,8 @@ from gonio.devices.kinematics import (
 )
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import half_diff_of_pair, io_from_half_diff
+
+from rig_support import DEG, flat, pose_sample
 
 
 @pytest.fixture(scope="module")

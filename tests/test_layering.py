@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "gonio"
-LAYERS = ["errors", "files", "jsonable", "self_command", "reconstruction", "devices", "sim", "acquisition", "api", "bench", "cli"]
+LAYERS = ["errors", "files", "jsonable", "self_command",
+          "reconstruction", "devices", "sim", "acquisition", "api", "bench", "cli"]
 #: Leaf modules sit side by side at the bottom: none imports another gonio module.
 LEAVES = {"errors", "files", "jsonable", "self_command"}
 MAX_LINES = 500

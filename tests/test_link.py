@@ -20,12 +20,13 @@ import time
 import tracemalloc
 
 import pytest
-from link_support import CLOSE, HELLO, ID_OK, SILENT, make, rep, req
 
 from gonio.devices.base import DeviceConnectionError, DeviceError, DeviceTimeout, Pose
 from gonio.devices.link import CHUNK
 from gonio.devices.protocol import MAX_LINE
 from gonio.devices.serial_rig import SerialRig
+
+from link_support import CLOSE, HELLO, ID_OK, SILENT, make, rep, req
 
 # --------------------------------------------------------------------------- message ids
 

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from rig_support import pose_sample
 
 from gonio.devices.base import Pose
 from gonio.devices.motion import (
@@ -17,6 +16,8 @@ from gonio.devices.motion import (
     trapezoid_travelled,
 )
 from gonio.devices.rig_model import RigModel
+
+from rig_support import pose_sample
 
 
 @pytest.fixture(scope="module")

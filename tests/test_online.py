@@ -15,7 +15,6 @@ import time
 
 import numpy as np
 import pytest
-from run_support import TIMEOUT, running_run, wait_for
 
 from gonio.acquisition import online as online_module
 from gonio.acquisition.holdout import held_out
@@ -26,6 +25,8 @@ from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import load_material
 from gonio.reconstruction.merl import read_merl
 from gonio.reconstruction.reconstruct import reconstruct
+
+from run_support import TIMEOUT, running_run, wait_for
 
 
 @pytest.fixture(scope="module")

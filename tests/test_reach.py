@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rig_support import DEG, flat, pose_sample
 
 from gonio.devices import reach
 from gonio.devices.base import Pose
@@ -12,6 +11,8 @@ from gonio.devices.kinematics import arm_angle, directions_of_poses, poses_of_di
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
 from gonio.reconstruction.grid import GRID_SHAPE, cell_angles
+
+from rig_support import DEG, flat, pose_sample
 
 
 @pytest.fixture(scope="module")

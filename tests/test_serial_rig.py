@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import pytest
-from link_support import REJECTS, ScriptedLink, expected_protocol
 
 from gonio.devices import serial_rig as sr
 from gonio.devices.base import DeviceConnectionError, DeviceFault, DeviceRejected, DeviceTimeout, Pose, Status
@@ -19,6 +18,8 @@ from gonio.devices.link import SerialLink
 from gonio.devices.protocol import Flag, Reply
 from gonio.devices.rig_model import RigModel
 from gonio.devices.serial_rig import ProtocolVersionError, SerialRig
+
+from link_support import REJECTS, ScriptedLink, expected_protocol
 
 ID = ("ID", "OK IDLE 0041 gonio-sim 1 0.1.0 SIM-0001")
 INFO = {"model": "gonio-sim", "protocol": 1, "firmware": "0.1.0", "serial": "SIM-0001"}

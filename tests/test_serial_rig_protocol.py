@@ -12,11 +12,12 @@ from __future__ import annotations
 import time
 
 import pytest
-from link_support import HELLO, ID_OK, REJECTS, ScriptedPeer, make, rep, req
 
 from gonio.devices.base import DeviceError, DeviceFault, DeviceRejected, DeviceTimeout, Pose
 from gonio.devices.protocol import Flag
 from gonio.devices.serial_rig import ProtocolVersionError, SerialRig
+
+from link_support import HELLO, ID_OK, REJECTS, ScriptedPeer, make, rep, req
 
 # --------------------------------------------------------------------------- exact bytes
 

@@ -6,12 +6,13 @@ import math
 
 import numpy as np
 import pytest
-import store_support
-from store_support import N_ENTRIES, reading_args, reading_tuple, running_run
 
 from gonio.acquisition.states import RunState
 from gonio.acquisition.store import DeviceKind, DuplicateReading, InvalidInput, NotFound, StateError, Store
 from gonio.devices.protocol import Flag
+
+import store_support
+from store_support import N_ENTRIES, reading_args, reading_tuple, running_run
 
 plan, store = store_support.plan, store_support.store  # the fixtures
 

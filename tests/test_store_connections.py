@@ -10,10 +10,11 @@ import textwrap
 import threading
 
 import pytest
-import store_support
-from store_support import reading_args, running_run
 
 from gonio.acquisition.store import BUSY_TIMEOUT_S, DuplicateReading, Store, StoreError
+
+import store_support
+from store_support import reading_args, running_run
 
 plan, store = store_support.plan, store_support.store  # the fixtures
 

@@ -6,11 +6,12 @@ import csv
 
 import numpy as np
 import pytest
-import store_support
-from store_support import DATA, reading_args, running_run, v2_file
 
 from gonio.acquisition.store import NotFound, Store
 from gonio.acquisition.store.export import export_csv, export_npz
+
+import store_support
+from store_support import DATA, reading_args, running_run, v2_file
 
 plan, store = store_support.plan, store_support.store  # the fixtures
 

@@ -14,11 +14,12 @@ from __future__ import annotations
 import sqlite3
 
 import pytest
-import store_support
-from store_support import v2_file
 
 from gonio.acquisition.states import RunState
 from gonio.acquisition.store import SCHEMA_VERSION, DeviceKind, Store, StoreError
+
+import store_support
+from store_support import v2_file
 
 
 def schema_of(path):

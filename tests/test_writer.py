@@ -5,12 +5,13 @@ from __future__ import annotations
 import threading
 
 import pytest
-from run_support import running_run
 
 from gonio.acquisition.planner import make_plan
 from gonio.acquisition.store import InvalidInput, Store
 from gonio.acquisition.writer import ReadingWriter, reading_args
 from gonio.devices.base import Flag, Reading
+
+from run_support import running_run
 
 ENTRIES = 40
 

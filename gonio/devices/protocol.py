@@ -55,7 +55,7 @@ class Flag(enum.IntFlag):
         return [f.name for f in Flag if f and f in self]
 
 
-class Reason(str, enum.Enum):
+class Reason(enum.StrEnum):
     """Why a request was rejected (the word after ``RJ``)."""
 
     BADCK = "BADCK"          # checksum does not match
