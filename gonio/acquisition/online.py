@@ -36,15 +36,10 @@ held-out estimate at the final number of readings, written as MERL
 ``.binary`` path).
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
-solve cut to :data:`PREVIEW_SETTINGS` (12 iterations instead of 36: about
-a third of the time, within about 1 dB of render PSNR of the full solve on
-a 5 % glossy-plastic run), and while the run is still measuring it runs on
+solve cut to :data:`PREVIEW_SETTINGS` (fewer iterations), and while the run is still measuring it runs on
 one core and at a lower priority (:func:`~gonio.acquisition.background.background`),
-leaving the rest to the acquisition.  A warm start from the
-previous version was measured and left out: plans are ordered as a tour, so
-each new batch of readings lies mostly where the previous estimate was an
-extrapolation, and a short solve from it came out worse than the cold
-preview (held-out log RMS 0.10 against 0.025 at the same readings).
+leaving the rest to the acquisition (why previews are cold solves:
+docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an
 early version is scored on the part of the table measured so far; cells the
