@@ -1,6 +1,7 @@
 """Helpers of the store tests: a small valid plan, a store in a temporary folder, reading arguments.
 
-The fixtures ``plan`` and ``store`` are imported by the test modules that use them.
+The fixtures ``plan`` and ``store`` are imported by the test modules that use them; ``small_plan`` makes
+a plan of another length.
 """
 
 from __future__ import annotations
@@ -25,22 +26,27 @@ ARG_ORDER = ("entry", "cell", "pose_deg", "counts", "dark", "full_well", "exposu
              "reflectance")
 
 
-@pytest.fixture(scope="module")
-def plan():
-    """A small valid plan built directly (no full-grid estimate needed)."""
+def small_plan(n=N_ENTRIES):
+    """A small valid plan of ``n`` entries, built directly (no full-grid estimate needed)."""
     rig = RigModel.default()
     candidates = np.arange(500_000, 560_000, 37)
     poses, ok = rig.poses_for_cells(candidates)
-    cells, poses = candidates[ok][:N_ENTRIES], poses[ok][:N_ENTRIES]
+    cells, poses = candidates[ok][:n], poses[ok][:n]
     deg, kept = _checked_degrees(rig, cells, poses)
     assert kept.all()
     return Plan(rate=0.05, seed=0, block=(10, 10, 10), rig=rig.as_dict(), exposure_ms=10.0, readout_ms=50.0,
-                counts={"valid": 1_111_432, "sampled": N_ENTRIES, "planned": N_ENTRIES, "unreachable": 0},
+                counts={"valid": 1_111_432, "sampled": n, "planned": n, "unreachable": 0},
                 estimated_seconds=100.0, full_grid_seconds=1e5,
                 travel_saved={"random_order_seconds": 200.0, "planned_seconds": 90.0, "seconds": 110.0,
                               "fraction": 0.55},
-                entry_ids=np.arange(N_ENTRIES, dtype=np.int64) * 2 + 5,  # identities need not be 0..n-1
+                entry_ids=np.arange(n, dtype=np.int64) * 2 + 5,  # identities need not be 0..n-1
                 cells=cells.astype(np.int64), poses_deg=deg, created="2025-01-01T00:00:00+00:00")
+
+
+@pytest.fixture(scope="module")
+def plan():
+    """:func:`small_plan` of :data:`N_ENTRIES` entries."""
+    return small_plan()
 
 
 @pytest.fixture()

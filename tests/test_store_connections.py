@@ -1,4 +1,4 @@
-"""The store's connections: WAL and full sync on every connection, one connection per thread, other processes."""
+"""The store's connections: WAL and full sync on every connection, one per thread, readers in other processes."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ CHILD = textwrap.dedent("""
     import json, sys
     from gonio.acquisition.store import Store
     path, run_id, args = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
-    with Store(path) as s:
+    with Store(path, read_only=not args) as s:
         if args:
             print(s.add_reading(run_id, **args))
         else:
@@ -60,12 +60,14 @@ def test_a_reading_from_another_process_is_visible(tmp_path, plan):
     with Store(path) as s:
         run_id = running_run(s, plan)
         s.add_reading(run_id, **reading_args(plan, 0))
-        # The other process sees what this one committed ...
+        # A read-only store in another process sees what this writer committed ...
         seen = subprocess.run([sys.executable, "-c", CHILD, str(path), str(run_id), "{}"], capture_output=True,
                               text=True, timeout=60)
         assert seen.returncode == 0, seen.stderr
         assert json.loads(seen.stdout) == [int(plan.entry_ids[0])]
-        # ... and this open store sees what the other process wrote.
+    # ... and an open read-only store sees what a writer in another process wrote (one writer at a time).
+    with Store(path, read_only=True) as s:
+        assert s.reading_count(run_id) == 1
         args = reading_args(plan, 1)
         args["pose_deg"] = [float(a) for a in args["pose_deg"]]
         child = subprocess.run([sys.executable, "-c", CHILD, str(path), str(run_id), json.dumps(args)],

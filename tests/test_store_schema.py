@@ -108,15 +108,21 @@ def test_newer_schema_is_refused(tmp_path):
         Store(path)
 
 
-def test_version_1_file_is_migrated_with_its_runs_kept(tmp_path, plan):
-    path = tmp_path / "v1.db"
+def v1_file(path, plan):
+    """``path``, made a store as a version 1 gonio wrote it, with one run; the run's id."""
     with Store(path) as store:
         run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
-    conn = sqlite3.connect(path)  # make it the file a version 1 gonio wrote
+    conn = sqlite3.connect(path)
     conn.execute("DROP TABLE devices")
     conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
+    return run_id
+
+
+def test_version_1_file_is_migrated_with_its_runs_kept(tmp_path, plan):
+    path = tmp_path / "v1.db"
+    run_id = v1_file(path, plan)
     with Store(path) as store:
         assert store.schema_version() == 2
         assert store.get_run(run_id)["device"] == "socket://127.0.0.1:1"
@@ -141,3 +147,35 @@ def test_files_that_are_not_stores(tmp_path):
         Store(tmp_path / "missing" / "x.db")
     with pytest.raises(StoreError, match="folder"):
         Store(tmp_path)
+
+
+def test_a_read_only_store_opens_only_a_store_of_todays_schema_and_changes_nothing(tmp_path, plan):
+    missing = tmp_path / "missing.db"
+    with pytest.raises(StoreError, match=r"missing.db: no such file \(a read-only store opens an existing store\)$"):
+        Store(missing, read_only=True)
+    assert sorted(tmp_path.iterdir()) == []  # nothing created, not even a lock file
+    empty = tmp_path / "empty.db"
+    empty.touch()
+    with pytest.raises(StoreError, match=r"an empty file, not a gonio store \(a read-only store does not create one"):
+        Store(empty, read_only=True)
+    assert empty.read_bytes() == b""
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"this is not a database, it is text " * 100)
+    with pytest.raises(StoreError, match="not a gonio store"):
+        Store(junk, read_only=True)
+    old = tmp_path / "v1.db"
+    run_id = v1_file(old, plan)
+    before = old.read_bytes()
+    with pytest.raises(StoreError, match=r"schema version 1, older than 2; a read-only store does not migrate it: "
+                                         r"open it once as a writer \(Store\(path\)\) to migrate it"):
+        Store(old, read_only=True)
+    assert old.read_bytes() == before
+    Store(old).close()  # a writer migrates it; then it opens read-only
+    with Store(old, read_only=True) as reader:
+        assert reader.schema_version() == 2 and reader.get_run(run_id)["state"] == "created"
+    conn = sqlite3.connect(old)
+    conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    conn.commit()
+    conn.close()
+    with pytest.raises(StoreError, match=r"schema version 3.*version 2"):
+        Store(old, read_only=True)

@@ -20,9 +20,27 @@ entry is refused (:class:`DuplicateReading`), never stored twice::
 
 Threads: one :class:`Store` may be shared by the API server's threads and the
 run engine's; each thread gets its own SQLite connection (created on first
-use), and writers wait for each other up to :data:`BUSY_TIMEOUT_S`.  Other
-processes may open the same file at the same time (WAL: readers never block
-the writer).
+use), and writers wait for each other up to :data:`BUSY_TIMEOUT_S`.
+
+Processes: one writer process per store file.  ``Store(path)`` takes the
+file's writer lock (an exclusive ``flock`` on ``<path>-lock``, which names
+the holder: pid, host, command line, start time), so a second process that
+opens the same file as a writer -- another ``gonio acquire`` or ``gonio
+serve`` -- is refused at once with :class:`StoreLocked` and cannot change
+the first one's runs.  The kernel drops the lock when its process ends, even
+by SIGKILL, so a dead writer's lock file never blocks; the next writer's
+:meth:`Store.mark_interrupted` then finds the runs it left ``running``.
+Several writer stores of one file in one process share the lock (the last
+one closed releases it).  Any number of read-only stores, in any process,
+read the file while the writer writes (WAL: readers never block the
+writer); a read-only store takes no lock, needs an existing store of today's
+schema, and refuses every write with :class:`ReadOnlyStore`::
+
+    try:
+        store = Store("gonio.db")
+    except StoreLocked as error:     # "store gonio.db is in use by pid 1234 (gonio acquire ...) since 13:02:11; ..."
+        store = Store("gonio.db", read_only=True)
+        print(error.holder["pid"], store.get_run(run_id)["state"])
 
 Bad input (an unknown id, a NaN count, an entry not in the run's plan, a
 state not in the list) raises before anything is written.
@@ -30,14 +48,15 @@ state not in the list) raises before anything is written.
 The modules: :mod:`.store` (the :class:`Store` class), :mod:`.schema` (the
 tables, version :data:`SCHEMA_VERSION`, and opening or migrating a file),
 :mod:`.connections` (per-thread connections and transactions),
-:mod:`.checks` (argument checks), :mod:`.rows` (how rows read back),
-:mod:`.export` (CSV and ``.npz`` files) and :mod:`.errors`.
+:mod:`.lock` (the writer lock), :mod:`.checks` (argument checks),
+:mod:`.rows` (how rows read back), :mod:`.export` (CSV and ``.npz`` files)
+and :mod:`.errors`.
 """
 
 from __future__ import annotations
 
 from .connections import BUSY_TIMEOUT_S
-from .errors import DuplicateReading, InvalidInput, NotFound, StateError, StoreError
+from .errors import DuplicateReading, InvalidInput, NotFound, ReadOnlyStore, StateError, StoreError, StoreLocked
 from .schema import SCHEMA_VERSION, DeviceKind
 from .store import Store
 
@@ -47,8 +66,10 @@ __all__ = [
     "DuplicateReading",
     "InvalidInput",
     "NotFound",
+    "ReadOnlyStore",
     "SCHEMA_VERSION",
     "StateError",
     "Store",
     "StoreError",
+    "StoreLocked",
 ]

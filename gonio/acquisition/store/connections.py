@@ -1,7 +1,7 @@
 """The store's way to SQLite: one connection per thread, and transactions on it.
 
-Every connection is opened with ``journal_mode=WAL`` (readers never block
-the writer, other processes may open the same file) and
+Every connection is opened with ``journal_mode=WAL`` (readers, in this
+process or read-only in others, never block the writer) and
 ``synchronous=FULL`` (a committed transaction is on disk when ``COMMIT``
 returns), with foreign keys on, in autocommit mode, so that every
 transaction is explicit::
@@ -16,6 +16,11 @@ transaction is explicit::
 A thread gets its own connection on first use; connections of threads that
 ended are closed when another thread opens one.  Writers wait for each
 other up to :data:`BUSY_TIMEOUT_S`.
+
+``Connections(path, read_only=True)`` opens the file with SQLite's
+``mode=ro`` (it must exist; the journal mode is left as the file has it):
+it reads while a writer process writes, and SQLite itself refuses a write
+on it.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import sqlite3
 import threading
 import weakref
+from pathlib import Path
 
 from .errors import StoreError
 
@@ -35,24 +41,29 @@ BUSY_TIMEOUT_S = 30.0
 class Connections:
     """The SQLite connections of every thread to the store file ``path``; :class:`StoreError` once closed."""
 
-    def __init__(self, path):
+    def __init__(self, path, read_only=False):
         self.path = path
+        self.read_only = read_only
         self._local = threading.local()
         self._lock = threading.Lock()
         self._connections = []  # (weakref to the thread, connection)
         self._closed = False
 
     def _connect(self):
+        if self.read_only:  # SQLite's read-only open; the journal mode stays as the file has it
+            target, uri, journal = f"{Path(self.path).resolve().as_uri()}?mode=ro", True, "PRAGMA journal_mode"
+        else:
+            target, uri, journal = self.path, False, "PRAGMA journal_mode = WAL"
         try:
-            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+            conn = sqlite3.connect(target, timeout=BUSY_TIMEOUT_S, isolation_level=None, uri=uri,
                                    check_same_thread=False)  # only close() touches it from another thread
             conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            mode = conn.execute(journal).fetchone()[0]  # reads the header: a file that is not SQLite fails here
             conn.execute("PRAGMA synchronous = FULL")
             conn.execute("PRAGMA foreign_keys = ON")
         except sqlite3.DatabaseError as error:
             raise StoreError(f"store {self.path}: not a gonio store (SQLite: {error})") from None
-        if str(mode).lower() != "wal":
+        if not self.read_only and str(mode).lower() != "wal":
             conn.close()
             raise StoreError(f"store {self.path}: SQLite refused WAL mode (journal_mode {mode}); "
                              "is the file on a network share?")

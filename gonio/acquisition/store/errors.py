@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from ...errors import GonioError
 
-__all__ = ["DuplicateReading", "InvalidInput", "NotFound", "StateError", "StoreError"]
+__all__ = ["DuplicateReading", "InvalidInput", "NotFound", "ReadOnlyStore", "StateError", "StoreError", "StoreLocked"]
 
 
 class StoreError(GonioError):
@@ -47,3 +47,19 @@ class InvalidInput(StoreError, ValueError):
 
 class StateError(StoreError):
     """A run state change (or a reading) that the run's present state does not allow."""
+
+
+class StoreLocked(StoreError):
+    """Another process holds the store's writer lock: one writer process per store file.
+
+    ``path`` is the store file, ``holder`` what the holder wrote into the lock
+    file (``{"pid", "host", "argv", "started"}``), or None if it could not be read.
+    """
+
+    def __init__(self, message, path, holder):
+        self.path, self.holder = path, holder
+        super().__init__(message)
+
+
+class ReadOnlyStore(StoreError):
+    """A write asked of a store opened with ``read_only=True``; nothing was written."""

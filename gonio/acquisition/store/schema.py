@@ -1,10 +1,13 @@
 """What a store file holds: its tables (schema version :data:`SCHEMA_VERSION`), and how a file is opened.
 
-:func:`create_or_upgrade` is what :class:`~gonio.acquisition.store.Store`
-runs on a file when it opens it: a new (empty) file gets the schema, an
-older gonio's file is migrated (all steps in one transaction), and a file
-that is not a gonio store, or was written by a newer gonio, is refused with
-a :class:`~gonio.acquisition.store.StoreError`.
+:func:`create_or_upgrade` is what a writer
+:class:`~gonio.acquisition.store.Store` runs on a file when it opens it: a
+new (empty) file gets the schema, an older gonio's file is migrated (all
+steps in one transaction), and a file that is not a gonio store, or was
+written by a newer gonio, is refused with a
+:class:`~gonio.acquisition.store.StoreError`.  A read-only store runs
+:func:`check_current` instead, which changes nothing and also refuses an
+empty file and an older schema.
 
 Schema (version :data:`SCHEMA_VERSION`, in table ``meta``)::
 
@@ -42,7 +45,7 @@ import enum
 from ..states import RunState
 from .errors import StoreError
 
-__all__ = ["DeviceKind", "SCHEMA", "SCHEMA_VERSION", "create_or_upgrade", "schema_version"]
+__all__ = ["DeviceKind", "SCHEMA", "SCHEMA_VERSION", "check_current", "create_or_upgrade", "schema_version"]
 
 SCHEMA_VERSION = 2
 
@@ -132,19 +135,15 @@ CREATE INDEX calibrations_run ON calibrations(run_id, id);
 _VERSION_QUERY = "SELECT value FROM meta WHERE key = 'schema_version'"
 
 
-def create_or_upgrade(conn, path):
-    """Give the file behind ``conn`` today's schema: create it, migrate it, or raise :class:`StoreError`.
+def _file_version(conn, path):
+    """The schema version of the file behind ``conn``: None when it has no tables yet (a new file).
 
-    ``conn``: the connection inside a write transaction (``execute`` and
-    ``executescript_in_transaction``, as the store's transactions give), so
-    a migration is applied whole or not at all.  ``path`` names the file in
-    the messages.
+    Raises :class:`StoreError` for a file that is not a gonio store, or was
+    written by a newer gonio.
     """
     tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     if not tables:
-        conn.executescript_in_transaction(SCHEMA)
-        conn.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-        return
+        return None
     if "meta" not in tables:
         raise StoreError(f"store {path}: an SQLite file without gonio's meta table; not a gonio store")
     row = conn.execute(_VERSION_QUERY).fetchone()
@@ -158,10 +157,40 @@ def create_or_upgrade(conn, path):
                          f"{SCHEMA_VERSION} this gonio reads; upgrade gonio")
     if version < 1:
         raise StoreError(f"store {path}: schema version {version} is not one gonio wrote")
+    return version
+
+
+def create_or_upgrade(conn, path):
+    """Give the file behind ``conn`` today's schema: create it, migrate it, or raise :class:`StoreError`.
+
+    ``conn``: the connection inside a write transaction (``execute`` and
+    ``executescript_in_transaction``, as the store's transactions give), so
+    a migration is applied whole or not at all.  ``path`` names the file in
+    the messages.
+    """
+    version = _file_version(conn, path)
+    if version is None:
+        conn.executescript_in_transaction(SCHEMA)
+        conn.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        return
     while version < SCHEMA_VERSION:  # in the same transaction: all steps or none
         conn.executescript_in_transaction(_MIGRATIONS[version])
         version += 1
         conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+
+
+def check_current(conn, path):
+    """What a read-only store checks: the file behind ``conn`` is a gonio store of today's schema.
+
+    A read-only store neither creates nor migrates a file, so an empty file
+    and an older schema raise :class:`StoreError` too.
+    """
+    version = _file_version(conn, path)
+    if version is None:
+        raise StoreError(f"store {path}: an empty file, not a gonio store (a read-only store does not create one)")
+    if version < SCHEMA_VERSION:
+        raise StoreError(f"store {path} has schema version {version}, older than {SCHEMA_VERSION}; a read-only "
+                         "store does not migrate it: open it once as a writer (Store(path)) to migrate it")
 
 
 def schema_version(conn) -> int:

@@ -14,15 +14,17 @@ from __future__ import annotations
 
 import json
 import time as _time
+import weakref
 from pathlib import Path
 
 from ..plan import Plan, PlanError
 from ..states import READING_STATES, STOPPED_STATES, TRANSITIONS, EventKind, RunState
 from . import checks, rows
+from . import lock as writer_lock
 from .connections import Connections
-from .errors import DuplicateReading, InvalidInput, NotFound, StateError, StoreError
+from .errors import DuplicateReading, InvalidInput, NotFound, ReadOnlyStore, StateError, StoreError
 from .export import export_csv, export_npz
-from .schema import DeviceKind, create_or_upgrade, schema_version
+from .schema import DeviceKind, check_current, create_or_upgrade, schema_version
 
 __all__ = ["Store"]
 
@@ -36,31 +38,48 @@ _SELECT_EVENTS = f"SELECT {', '.join(rows.EVENT_COLUMNS)} FROM events"
 _INSERT_EVENT = "INSERT INTO events (run_id, time, kind, data) VALUES (?, ?, ?, ?)"
 
 
+def _close(connections, writer):
+    """Close ``connections``, then release ``writer`` (the writer lock, or None): once, at close or collection."""
+    connections.close()
+    if writer is not None:
+        writer_lock.release(writer)
+
+
 def _state_event(state, previous, reason):
     """The data of a state change event, as stored."""
     return json.dumps({"state": state, "previous": previous, "reason": reason})
 
 
 class Store:
-    """The sample store in the SQLite file ``path`` (created with the schema if new).
+    """The sample store in the SQLite file ``path``: a writer (created with the schema if new), or a reader.
 
+    A writer takes the file's writer lock (:mod:`.lock`): :class:`StoreLocked`
+    if another process holds it; stores of one file in one process share it.
+    ``read_only=True`` takes no lock and opens an existing store of today's
+    schema read-only: it reads while another process writes, and every
+    write method raises :class:`ReadOnlyStore` before it touches the file.
     Use as a context manager or call :meth:`close`.  Raises
     :class:`StoreError` if the file is not a gonio store, or was written with
     a newer schema than :data:`~gonio.acquisition.store.schema.SCHEMA_VERSION`.
     """
 
-    def __init__(self, path):
+    def __init__(self, path, read_only=False):
         self.path = Path(path)
-        self._connections = Connections(self.path)
+        self.read_only = bool(read_only)
         self._plan_entries = {}  # plan id -> {entry: cell}
         self._run_plans = {}  # run id -> plan id
         if self.path.is_dir():
             raise StoreError(f"store {self.path}: is a folder; give a file name")
         if not self.path.parent.is_dir():
             raise StoreError(f"store {self.path}: folder {self.path.parent} does not exist")
+        if self.read_only and not self.path.is_file():
+            raise StoreError(f"store {self.path}: no such file (a read-only store opens an existing store)")
+        self._writer = None if self.read_only else writer_lock.acquire(self.path)
+        self._connections = Connections(self.path, read_only=self.read_only)
+        self._finalizer = weakref.finalize(self, _close, self._connections, self._writer)
         try:
-            with self._write() as conn:
-                create_or_upgrade(conn, self.path)
+            with self._read() if self.read_only else self._write() as conn:
+                (check_current if self.read_only else create_or_upgrade)(conn, self.path)
         except BaseException:
             self.close()
             raise
@@ -72,7 +91,11 @@ class Store:
         return self._connections.get()
 
     def _write(self):
-        """A write transaction (``BEGIN IMMEDIATE``: takes the write lock at once, waiting up to the busy timeout)."""
+        """A write transaction (``BEGIN IMMEDIATE``), the one way to a write: :class:`ReadOnlyStore` if read-only."""
+        if self._writer is None:
+            raise ReadOnlyStore(f"store {self.path} is open read-only: it refuses every write, and wrote nothing; "
+                                "open it as a writer (Store(path), one process at a time) to change it")
+        self._writer.check(self.path)
         return self._connections.write()
 
     def _read(self):
@@ -88,8 +111,11 @@ class Store:
         return self._conn().execute("PRAGMA journal_mode").fetchone()[0]
 
     def close(self):
-        """Close every connection this store opened (any thread's); further calls raise StoreError."""
-        self._connections.close()
+        """Close every connection (any thread's), let go of the writer lock; further calls raise StoreError.
+
+        A store garbage collected, or left open at exit, is closed the same way.
+        """
+        self._finalizer()
 
     def __enter__(self):
         return self
@@ -262,9 +288,13 @@ class Store:
             conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE, _state_event(state, previous, reason)))
 
     def mark_interrupted(self) -> list[int]:
-        """At service start: every run left ``running`` (the service died) becomes ``interrupted``.
+        """At start-up: every run left ``running`` (the process running it died) becomes ``interrupted``.
 
-        Returns their ids.  Paused runs stay paused.
+        Returns their ids.  Paused runs stay paused.  Only a writer can (a
+        read-only store raises :class:`ReadOnlyStore`), and the writer lock
+        means no other process is writing the store, so a run found
+        ``running`` is one a dead process left; call it before this process
+        starts runs of its own.
         """
         now = _time.time()
         with self._write() as conn:
