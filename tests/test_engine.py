@@ -301,7 +301,7 @@ def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path, sims, base_p
         run_id = new_run(store, plan, sims["main"])
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(run_id)])
     try:
-        with Store(path) as watcher:
+        with Store(path, read_only=True) as watcher:  # the child is the writer
             wait_for(lambda: watcher.reading_count(run_id) >= 300 or child.poll() is not None)
         assert child.poll() is None, "the run ended before it could be killed"
         os.kill(child.pid, signal.SIGKILL)
