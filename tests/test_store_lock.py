@@ -155,6 +155,18 @@ def test_a_second_writer_is_refused_at_once_naming_the_holder_and_the_live_run_g
         assert [r["id"] for r in store.readings(run_id)] == ids
 
 
+def test_gonio_serve_on_a_store_in_use_stops_with_one_line_and_changes_nothing(holder, tmp_path):
+    proc, path, run_id = holder
+    served = subprocess.run([sys.executable, "-m", "gonio", "serve", "--db", str(path), "--port", "0"],
+                            capture_output=True, text=True, timeout=120)
+    assert served.returncode == 2 and served.stdout == ""
+    assert re.fullmatch(rf"gonio: error: store {re.escape(str(path))} is in use by pid {proc.pid} \(python -c "
+                        r".*\) since \d\d:\d\d:\d\d; one process writes a store at a time: .*\n", served.stderr)
+    assert not path.with_name(path.name + ".token").exists()  # refused before it made anything
+    with Store(path, read_only=True) as reader:
+        assert reader.get_run(run_id)["state"] == "running"
+
+
 def test_a_holder_that_closes_lets_the_next_writer_in(holder, plan):
     proc, path, run_id = holder
     store_reading(proc, plan, 0)

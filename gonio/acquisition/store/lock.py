@@ -12,7 +12,7 @@ behind never blocks: the next writer takes the lock over.
 
 Within one process the lock is shared: each writer store of the same file
 (however the path is spelled) holds one reference, and the lock is released
-when the last of them is closed, garbage collected, or at exit::
+when the last of them is closed or garbage collected, or the process ends::
 
     lock = acquire("gonio.db")     # StoreLocked if another process holds it
     lock.check("gonio.db")         # StoreError in a process forked from the holder

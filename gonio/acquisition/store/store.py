@@ -53,14 +53,12 @@ def _state_event(state, previous, reason):
 class Store:
     """The sample store in the SQLite file ``path``: a writer (created with the schema if new), or a reader.
 
-    A writer takes the file's writer lock (:mod:`.lock`): :class:`StoreLocked`
-    if another process holds it; stores of one file in one process share it.
-    ``read_only=True`` takes no lock and opens an existing store of today's
-    schema read-only: it reads while another process writes, and every
-    write method raises :class:`ReadOnlyStore` before it touches the file.
-    Use as a context manager or call :meth:`close`.  Raises
-    :class:`StoreError` if the file is not a gonio store, or was written with
-    a newer schema than :data:`~gonio.acquisition.store.schema.SCHEMA_VERSION`.
+    A writer takes the file's writer lock (:mod:`.lock`): :class:`StoreLocked` if another process
+    holds it; stores of one file in one process share it.  ``read_only=True`` takes no lock and
+    opens an existing store of today's schema read-only: it reads while another process writes,
+    and every write method raises :class:`ReadOnlyStore` before it touches the file.  Use as a
+    context manager or call :meth:`close`.  Raises :class:`StoreError` if the file is not a gonio
+    store, or was written with a newer schema than :data:`~gonio.acquisition.store.schema.SCHEMA_VERSION`.
     """
 
     def __init__(self, path, read_only=False):
@@ -77,6 +75,7 @@ class Store:
         self._writer = None if self.read_only else writer_lock.acquire(self.path)
         self._connections = Connections(self.path, read_only=self.read_only)
         self._finalizer = weakref.finalize(self, _close, self._connections, self._writer)
+        self._finalizer.atexit = False  # at exit the kernel drops the lock; daemon threads may still read
         try:
             with self._read() if self.read_only else self._write() as conn:
                 (check_current if self.read_only else create_or_upgrade)(conn, self.path)
@@ -113,7 +112,7 @@ class Store:
     def close(self):
         """Close every connection (any thread's), let go of the writer lock; further calls raise StoreError.
 
-        A store garbage collected, or left open at exit, is closed the same way.
+        A store garbage collected is closed the same way; one left open at exit lets go as its process ends.
         """
         self._finalizer()
 
