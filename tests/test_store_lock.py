@@ -17,12 +17,13 @@ import textwrap
 import time
 
 import pytest
-import store_support
-from store_support import reading_args, reading_tuple, running_run, small_plan
 
 from gonio.acquisition.store import ReadOnlyStore, Store, StoreLocked
 from gonio.acquisition.store.lock import lock_path, read_holder
 from gonio.sim.launch import start_simulator, stop_simulator
+
+import store_support
+from store_support import reading_args, reading_tuple, running_run, small_plan
 
 plan = store_support.plan  # the fixture
 
@@ -309,9 +310,10 @@ def test_a_second_gonio_acquire_on_the_same_store_is_refused_and_the_first_run_c
                 first.wait()
     finally:
         stop_simulator(sim)
-    assert second.returncode != 0
-    last = second.stderr.strip().splitlines()[-1]
-    assert f"store {db} is in use by pid {first.pid} (gonio acquire --device {url} --plan " in last, second.stderr
+    assert second.returncode == 2, second.stderr
+    assert second.stderr.count("\n") == 1 and "Traceback" not in second.stderr, second.stderr
+    assert second.stderr.startswith(f"gonio: error: store {db} is in use by pid {first.pid} "
+                                    f"(gonio acquire --device {url} --plan "), second.stderr
     assert first.returncode == 0, err
     record = json.loads(out)
     assert record["state"] == "completed" and record["readings"] == record["planned"] == planned
