@@ -19,12 +19,13 @@ import os
 import time
 
 import pytest
-from api_support import ServeProcess, client
 
 from gonio.acquisition.planner import make_plan
 
+from api_support import ServeProcess, client
+
 #: Failing runs measured after the warm-up (each takes some 50-100 ms through the API).
-RUNS = int(os.environ.get("GONIO_LIFETIME_RUNS", "60"))
+RUNS = int(os.environ.get("GONIO_LIFETIME_RUNS", "100"))
 WARM_UP = 8
 NOWHERE = "socket://127.0.0.1:1"  # nothing listens on port 1: the connect is refused
 #: How much a figure may grow over the runs: 10 %, and at least one thread or descriptor.

@@ -125,7 +125,8 @@ def test_states(store, plan):
     assert store.get_run(run_id)["started"] == started  # the first start is kept
     store.set_state(run_id, "completed")
     run = store.get_run(run_id)
-    assert run["state"] == "completed" and run["finished"] >= started and run["reason"] == "operator"
+    # the pause's reason went when the run ran again: a completed run has none
+    assert run["state"] == "completed" and run["finished"] >= started and run["reason"] is None
     with pytest.raises(StateError, match="final"):
         store.set_state(run_id, "running")
     with pytest.raises(StateError):

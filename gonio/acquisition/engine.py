@@ -65,6 +65,7 @@ does); an exception in a listener is logged and otherwise ignored.
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from ..devices.rig_model import RigModel
@@ -74,9 +75,12 @@ from .live_run import LiveRun, live_progress
 from .recorder import RunRecorder
 from .run_errors import DeviceBusy, InvalidTransition, RunNotFound
 from .run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES, RunLoop, RunSettings
-from .states import ALLOWED_ACTIONS, STOPPED_STATES, RunState
+from .run_options import RunOptionError, check_run_options
+from .states import ALLOWED_ACTIONS, STOPPED_STATES, EventKind, RunState
 
 __all__ = ["END_WAIT_S", "RunEngine", "plan_entries"]
+
+log = logging.getLogger(__name__)
 
 #: Seconds an action waits for a run's thread to take up again or to end.
 END_WAIT_S = 30.0
@@ -268,10 +272,19 @@ class RunEngine:
             raise
 
     def _settings(self, options):
-        """The run's options (its exposure already defaulted to the plan's) over the engine's defaults."""
-        return RunSettings(exposure_ms=float(options.get("exposure_ms", self.exposure_ms)),
-                           reference_every=int(options.get("reference_every", self.reference_every)),
-                           saturation_retries=int(options.get("saturation_retries", self.saturation_retries)),
+        """The run's options (its exposure already defaulted to the plan's) over the engine's defaults.
+
+        :class:`~gonio.acquisition.run_options.RunOptionError` names an option the engine cannot use.
+        """
+        check_run_options(options)
+
+        def option(name, default):
+            value = options.get(name)
+            return default if value is None else value
+
+        return RunSettings(exposure_ms=float(option("exposure_ms", self.exposure_ms)),
+                           reference_every=int(option("reference_every", self.reference_every)),
+                           saturation_retries=int(option("saturation_retries", self.saturation_retries)),
                            dark_check=self.dark_check)
 
     def _busy_in_store(self, run_id, key):
@@ -396,12 +409,37 @@ class RunEngine:
     # ------------------------------------------------------------------ the run's thread
 
     def _run_thread(self, live, entries, options):
-        """The run's thread: the run loop stores the end state, then the device is let go."""
-        settings = self._settings(options)
+        """The run's thread: the run loop stores the end state, then the device is let go.
+
+        What goes wrong before the loop (an option it cannot use, no thread
+        for the writer) fails the run with the reason: a run is never left
+        ``running`` with its device held by a thread that has ended.
+        """
         try:
+            settings = self._settings(options)
             RunLoop(self.store, self._recorder, self.device_factory, live, entries, settings).run()
+        except Exception as error:
+            self._fail_before_loop(live, error)
         finally:
             _release_device(live)
+            try:
+                self.store.release_thread()  # this thread's SQLite connection ends with it
+            except Exception:
+                log.exception("could not close the store connection of run %s's thread", live.run_id)
             with live.condition:
                 live.finished.set()
                 live.condition.notify_all()
+
+    def _fail_before_loop(self, live, error):
+        """Store ``failed``, with the reason, for a run whose loop did not run."""
+        if isinstance(error, RunOptionError):
+            reason = f"bad run options: {error}"
+        else:
+            log.error("run %s failed before it measured", live.run_id, exc_info=error)
+            reason = f"internal error: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+        self._recorder.event(live.run_id, EventKind.FAULT, {"error": type(error).__name__, "message": str(error),
+                                                          "internal": not isinstance(error, RunOptionError)})
+        try:
+            self._recorder.set_state(live.run_id, RunState.FAILED, live.state, reason=reason, live=live)
+        except Exception:
+            log.exception("could not record the end of run %s", live.run_id)

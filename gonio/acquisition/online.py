@@ -17,6 +17,15 @@ reconstruction every ``every`` new readings, and once more when the run
 completes.  Neither the engine nor an API request waits for it: they read
 the latest finished estimate.
 
+The worker ends with its run, whatever the end: after the final table of a
+completed run; at once when the run is failed, interrupted or aborted (and
+no thread of the attached engine still holds it); at :meth:`stop`.  On its
+way out it lets go of the engine's events and of its thread's store
+connection.  A failed or interrupted run that is resumed gets a worker
+again: :meth:`OnlineReconstruction.renew` keeps one that has not ended yet
+going (False once it has: then make a new one), as the service does on
+every start and resume.
+
 **Held-out error estimate** (no ground truth needed): a fixed random share
 (``holdout``, 5 %) of the cells, the same in every version whatever the
 order of the readings, is kept out of the intermediate reconstructions, and
@@ -80,17 +89,18 @@ MIN_READINGS = 100
 PREVIEW_SETTINGS = FastSettings(iterations=12)
 #: Seconds between looks at the store when nothing woke the worker.
 POLL_INTERVAL = 0.5
-#: A run in these states gets no more readings: the worker ends without a final table.
-_STATES_WITHOUT_MORE = (RunState.ABORTED,)
+#: A run in these states gets no more readings unless it is resumed: the worker ends without a final table.
+_STATES_WITHOUT_MORE = (RunState.ABORTED, RunState.FAILED, RunState.INTERRUPTED)
 
 
 class OnlineReconstruction:
     """Re-runs the reconstruction of a run as its readings arrive, in a worker thread.
 
-    The worker ends after the final table of a completed run, or when the
-    run is aborted; a paused, failed or interrupted run may go on, so it
-    keeps watching until :meth:`stop`.  ``update()`` and ``finish()`` can
-    also be called directly (without :meth:`start`).
+    The worker ends after the final table of a completed run, when the run
+    is failed, interrupted or aborted, or at :meth:`stop`; it keeps
+    watching a created, running or paused run.  A resumed run needs a
+    worker again: :meth:`renew` (or a new one).  ``update()`` and
+    ``finish()`` can also be called directly (without :meth:`start`).
 
     Parameters
     ----------
@@ -147,10 +157,12 @@ class OnlineReconstruction:
         self._reference_source = reference
         lazy = reference is None or callable(reference) or isinstance(reference, (str, Path))
         self._reference = None if lazy else np.asarray(reference)
-        self._valid = geometric_valid_mask()
+        self._valid_mask = None  # computed when first needed: a failed run without readings never needs it
         self._condition = threading.Condition()
         self._woken = False
         self._stop = False
+        self._renewed = False  # renew() was called since the worker last read the run's state
+        self._ended = False  # the worker has decided to end: renew() is too late
         self._thread = None
         self._lock = threading.Lock()
         self._table = None
@@ -174,9 +186,10 @@ class OnlineReconstruction:
         return self
 
     def detach(self):
-        if self._engine is not None:
-            self._engine.remove_listener(self._on_event)
-            self._engine = None
+        """No more of the engine's events (the worker does it when it ends)."""
+        engine, self._engine = self._engine, None
+        if engine is not None:
+            engine.remove_listener(self._on_event)
 
     def _on_event(self, event):
         if event.get("run_id") != self.run_id:
@@ -200,6 +213,20 @@ class OnlineReconstruction:
         self._thread.start()
         return self
 
+    def renew(self):
+        """Keep the worker going for a run that was resumed; False if it has ended (make a new one then).
+
+        Call it after the run is running again: a worker that read the
+        run's state as failed or interrupted before the resume then looks
+        again instead of ending.
+        """
+        with self._condition:
+            if self._thread is None or self._ended or self._stop or self.done.is_set():
+                return False
+            self._renewed = self._woken = True
+            self._condition.notify_all()
+            return True
+
     def stop(self, timeout=None):
         """Stop the worker (after the reconstruction in progress)."""
         with self._condition:
@@ -212,8 +239,8 @@ class OnlineReconstruction:
     def wait_final(self, timeout=None):
         """Wait for the final table (the run completed and was reconstructed).
 
-        None on timeout, or when the run was aborted (the worker then ends
-        without a final table).  Re-raises an error of the worker.
+        None on timeout, or when the run was failed, interrupted or aborted
+        (the worker then ends without a final table).  Re-raises an error of the worker.
         """
         self.done.wait(timeout)
         if self.error is not None:
@@ -257,13 +284,19 @@ class OnlineReconstruction:
 
     # ------------------------------------------------------------------ the worker
 
+    @property
+    def _valid(self):
+        if self._valid_mask is None:
+            self._valid_mask = geometric_valid_mask()
+        return self._valid_mask
+
     def _loop(self):
         try:
             while True:
                 with self._condition:
                     if not self._stop and not self._woken:
                         self._condition.wait(self.poll_interval)
-                    self._woken = False
+                    self._woken = self._renewed = False
                     if self._stop:
                         return
                 run = self.store.get_run(self.run_id)
@@ -272,7 +305,7 @@ class OnlineReconstruction:
                 if state == RunState.COMPLETED:
                     self.finish()
                     return
-                if state in _STATES_WITHOUT_MORE:
+                if state in _STATES_WITHOUT_MORE and self._may_end():
                     return
                 if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
                     self.update(one_core=self.one_core and state == RunState.RUNNING)
@@ -280,7 +313,33 @@ class OnlineReconstruction:
             log.exception("online reconstruction of run %s failed", self.run_id)
             self.error = error
         finally:
+            self._let_go()
             self.done.set()
+
+    def _may_end(self):
+        """The run got no more readings: end, unless it was renewed since (or its engine thread goes on)."""
+        engine = self._engine
+        if engine is not None and engine.is_active(self.run_id):
+            if engine.state(self.run_id) not in _STATES_WITHOUT_MORE:
+                return False  # resumed: a thread of the engine runs it again
+            engine.wait(self.run_id, timeout=self.poll_interval)  # its thread is letting go of the device
+            if engine.is_active(self.run_id):
+                return False  # resumed meanwhile (or slow to end): look again
+        with self._condition:
+            if self._renewed:
+                return False
+            self._ended = True
+            return True
+
+    def _let_go(self):
+        """The worker is ending: no more engine events, and its thread's store connection is closed."""
+        with self._condition:
+            self._ended = True
+        self.detach()
+        try:
+            self.store.release_thread()
+        except Exception:
+            log.exception("could not close the store connection of run %s's online reconstruction", self.run_id)
 
     def _load(self):
         arrays = self.store.reading_arrays(self.run_id)

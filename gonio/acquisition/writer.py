@@ -11,7 +11,7 @@ before, so whoever it tells hears only of stored readings::
     writer = ReadingWriter(store, run_id, committed=lambda entry, cell, reading_id, rho: ...)
     writer.put(reading_args(entry, cell, pose_deg, reading), rho)   # returns at once
     writer.drain()          # every reading put so far is committed (re-raises the writer's error)
-    writer.close()          # drains and ends the thread
+    writer.close()          # drains and ends the thread (and closes its store connection)
 
 A reading still queued when the process dies was never committed and is
 measured again on resume; one the store already holds (skipped by
@@ -21,11 +21,14 @@ stored: ``put`` and ``drain`` raise it, and the run fails.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
 
 __all__ = ["COMMIT_WAIT_S", "ReadingWriter", "WRITE_BATCH", "WRITE_QUEUE", "reading_args"]
+
+log = logging.getLogger(__name__)
 
 #: Readings measured but not yet committed, at most (the writer thread's queue).
 WRITE_QUEUE = 2048
@@ -106,7 +109,15 @@ class ReadingWriter:
                 for _ in batch:
                     self.queue.task_done()
             if batch[-1] is None:
+                self._release()
                 return
+
+    def _release(self):
+        """The thread ends: its SQLite connection is closed now, not when some other thread opens one."""
+        try:
+            self.store.release_thread()
+        except Exception:  # everything is committed by now: only the connection is left open
+            log.exception("could not close the store connection of run %s's writer", self.run_id)
 
     def _commit(self, readings):
         # None: stored already (by a writer of a process that died): nothing lost

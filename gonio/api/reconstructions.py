@@ -4,9 +4,14 @@ A run started or resumed through the service gets an
 :class:`~gonio.acquisition.online.OnlineReconstruction` that listens to the
 engine and reconstructs the table every :meth:`Reconstructions.every_of`
 readings; its final table goes to ``DB.d/run-ID.binary``
-(:meth:`Reconstructions.table_path`).  Each new reconstruction of a run (a
+(:meth:`Reconstructions.table_path`).  Its worker ends with the run (failed,
+interrupted, aborted, completed and reconstructed); starting or resuming the
+run again calls :meth:`Reconstructions.ensure`, which keeps a worker that has
+not ended yet going or starts a new one.  Each new reconstruction of a run (a
 resume after an error, a final table remade after a crash) bumps the run's
-generation, so the files made from an older one are told apart::
+generation, so the files made from an older one are told apart.  One that
+ended with nothing to show (no estimate, no error) is forgotten: the run's
+view then comes from its stored events::
 
     reconstructions = Reconstructions(store, engine, data_dir)
     online = reconstructions.ensure(store.get_run(run_id))
@@ -86,11 +91,18 @@ class Reconstructions:
         return self._generation.get(run_id, 0)
 
     def ensure(self, run):
-        """The run's online reconstruction, started if it has none (or its last one ended in an error)."""
+        """The run's online reconstruction, started if it has none going (call it after a start or resume).
+
+        One whose worker is still going is kept (:meth:`OnlineReconstruction.renew
+        <gonio.acquisition.online.OnlineReconstruction.renew>`), as is the
+        final one of a completed run; one that ended with the run (failed,
+        interrupted) or in an error is replaced.
+        """
         run_id = run["id"]
         with self._lock:
+            self._forget_ended()
             online = self._online.get(run_id)
-            if online is not None and online.error is None:
+            if online is not None and online.error is None and (online.final_table is not None or online.renew()):
                 return online
             if online is not None:
                 online.detach()
@@ -102,6 +114,12 @@ class Reconstructions:
             self._online[run_id] = online
             self._generation[run_id] = self._generation.get(run_id, 0) + 1
             return online
+
+    def _forget_ended(self):
+        """Drop the reconstructions that ended with nothing to show (called with ``_lock`` held)."""
+        for run_id, online in list(self._online.items()):
+            if online.done.is_set() and online.error is None and online.version == 0:
+                del self._online[run_id]
 
     def stop(self, timeout=5.0):
         """Stop every reconstruction (each waits at most ``timeout`` seconds)."""

@@ -11,10 +11,12 @@ transaction is explicit::
         conn.execute("INSERT ...")
     with connections.read() as conn:        # one consistent snapshot for several SELECTs
         ...
+    connections.release()                   # this thread's connection (a thread about to end)
     connections.close()                     # every thread's connection
 
-A thread gets its own connection on first use; connections of threads that
-ended are closed when another thread opens one.  Writers wait for each
+A thread gets its own connection on first use.  A thread that ends should
+:meth:`~Connections.release` its connection; one it left open is closed
+when another thread opens one.  Writers wait for each
 other up to :data:`BUSY_TIMEOUT_S`.
 """
 
@@ -80,6 +82,19 @@ class Connections:
                 self._connections = alive
             self._local.conn = conn
         return conn
+
+    def release(self):
+        """Close the calling thread's connection, if it has one (the next use opens a new one)."""
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            return
+        self._local.conn = None
+        with self._lock:
+            self._connections = [(ref, other) for ref, other in self._connections if other is not conn]
+        try:
+            conn.close()
+        except sqlite3.Error:  # pragma: no cover
+            pass
 
     def write(self) -> Transaction:
         """A write transaction (``BEGIN IMMEDIATE``: takes the write lock at once, waiting up to the busy timeout)."""

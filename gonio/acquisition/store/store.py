@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ..plan import Plan
 from ..plan_file import PlanError
+from ..run_options import RunOptionError, check_run_options
 from ..states import READING_STATES, STOPPED_STATES, TRANSITIONS, EventKind, RunState
 from . import checks, rows
 from .connections import Connections
@@ -91,6 +92,10 @@ class Store:
     def close(self):
         """Close every connection this store opened (any thread's); further calls raise StoreError."""
         self._connections.close()
+
+    def release_thread(self):
+        """Close the calling thread's connection (call it when a thread that used the store ends)."""
+        self._connections.release()
 
     def __enter__(self):
         return self
@@ -182,12 +187,17 @@ class Store:
         ``device`` is the port URL (``socket://host:port``, ``/dev/ttyUSB0``) or
         ``"sim:<material>"``; ``reference`` the path or built-in name of a
         ground-truth table to score against (optional); ``options`` a JSON
-        object of the engine's settings (exposure, ...).
+        object of the engine's settings (exposure, ...; those the engine reads
+        are checked: :mod:`gonio.acquisition.run_options`).
         """
         plan_id = checks.row_id(plan_id, "plan id")
         device = checks.text(device, "device")
         reference = checks.text(reference, "reference", optional=True)
         options_text = checks.json_text({} if options is None else options, "options", require_object=True)
+        try:
+            check_run_options(json.loads(options_text))
+        except RunOptionError as error:
+            raise InvalidInput(str(error)) from None
         with self._write() as conn:
             if conn.execute("SELECT 1 FROM plans WHERE id = ?", (plan_id,)).fetchone() is None:
                 raise NotFound(f"no plan with id {plan_id}")
@@ -237,7 +247,9 @@ class Store:
         :class:`StateError`.  ``started`` is set the first time a run becomes
         ``running``; ``finished`` when it becomes one of
         :data:`~gonio.acquisition.states.STOPPED_STATES` (completed, aborted
-        or failed; cleared when a failed run runs again).
+        or failed; cleared when a failed run runs again).  A change keeps the
+        reason stored before unless it gives one, except that a run becoming
+        ``running`` again drops the reason it failed or was interrupted for.
         Records an event ``{"state", "previous", "reason"}`` of kind ``"state"``.
         """
         run_id = checks.row_id(run_id, "run id")
@@ -255,11 +267,12 @@ class Store:
                 allowed = ", ".join(TRANSITIONS[previous]) or "none, it is final"
                 raise StateError(f"run {run_id} is {previous}; it cannot become {state} (allowed: {allowed})")
             running, stopped = state == RunState.RUNNING, state in STOPPED_STATES
+            clear = running and previous != RunState.RUNNING  # the failure's reason no longer holds
             conn.execute(
-                "UPDATE runs SET state = ?, reason = COALESCE(?, reason), "
+                "UPDATE runs SET state = ?, reason = CASE WHEN ? THEN ? ELSE COALESCE(?, reason) END, "
                 "started = CASE WHEN ? AND started IS NULL THEN ? ELSE started END, "
                 "finished = CASE WHEN ? THEN COALESCE(finished, ?) WHEN ? THEN NULL ELSE finished END WHERE id = ?",
-                (state, reason, running, now, stopped, now, running, run_id))
+                (state, clear, reason, reason, running, now, stopped, now, running, run_id))
             conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE, _state_event(state, previous, reason)))
 
     def mark_interrupted(self) -> list[int]:
