@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -29,7 +30,7 @@ from gonio.acquisition.online import OnlineReconstruction
 from gonio.acquisition.planner import make_plan
 from gonio.acquisition.run_errors import DeviceBusy, InvalidTransition
 from gonio.acquisition.states import ALLOWED_ACTIONS
-from gonio.acquisition.store import Store
+from gonio.acquisition.store import InvalidInput, Store
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.fast import FastSettings
 from gonio.reconstruction.materials import builtin_table
@@ -39,6 +40,7 @@ from gonio.sim.launch import start_simulator, stop_simulator
 from run_support import TIMEOUT, wait_for
 
 MATERIAL = "glossy-plastic"
+NOWHERE = "socket://127.0.0.1:1"  # nothing listens on port 1: a run fails at connecting
 #: name -> extra ``gonio sim`` arguments
 SIMULATORS = {
     "main": (),
@@ -282,10 +284,15 @@ def test_device_fault_fails_the_run_with_the_reason(store, sims, base_plan, rig)
     plan = cut(base_plan, 100)
     run_id = new_run(store, plan, sims["stalling"])
     engine = RunEngine(store, rig=rig)
+    online = OnlineReconstruction(store, run_id, every=10_000, poll_interval=0.05).attach(engine).start()
     engine.start(run_id)
     assert engine.wait(run_id, TIMEOUT) == "failed"
     run = store.get_run(run_id)
     assert "DeviceFault" in run["reason"] and "STALL" in run["reason"]
+    # the run's online reconstruction ends with it, and lets go of the engine's events
+    assert online.done.wait(TIMEOUT) and online.error is None and online.final_table is None
+    assert not online._thread.is_alive() and online._on_event not in engine._recorder._listeners
+    assert not online.renew(), "an ended worker cannot be kept going: a resumed run needs a new one"
     faults = [e["data"] for e in store.events(run_id) if e["kind"] == "fault"]
     assert len(faults) == 1 and faults[0]["error"] == "DeviceFault" and faults[0]["transcript"]
     # the readings taken before the stall are kept, once each
@@ -296,9 +303,35 @@ def test_device_fault_fails_the_run_with_the_reason(store, sims, base_plan, rig)
         engine.pause(run_id)
     assert engine.progress(run_id)["state"] == "failed"
     # the cause is gone (the stall was injected once; homing clears it): start goes on where it stopped
+    online = OnlineReconstruction(store, run_id, every=10_000, final_estimate=False).attach(engine)
     engine.start(run_id)
+    online.start()
     assert engine.wait(run_id, TIMEOUT) == "completed"
     check_readings(store, run_id, plan)
+    assert store.get_run(run_id)["reason"] is None, "the completed run kept the failure's reason"
+    assert online.wait_final(TIMEOUT) is not None and not online._thread.is_alive()
+
+
+@pytest.mark.parametrize("options", [{"reference_every": "often"}, {"saturation_retries": [8]}])
+def test_a_bad_run_option_fails_the_run_and_lets_go_of_the_device(store, base_plan, rig, options):
+    plan = cut(base_plan, 10)
+    (name, value), = options.items()
+    with pytest.raises(InvalidInput, match=re.escape(f"run option {name} {value!r} is not a number")):
+        new_run(store, plan, NOWHERE, options=options)  # refused when the run is created
+    # a run stored before the check (or edited by hand) fails when it starts, with the reason
+    run_id = new_run(store, plan, NOWHERE)
+    store._conn().execute("UPDATE runs SET options = ? WHERE id = ?", (json.dumps(options), run_id))
+    engine = RunEngine(store, rig=rig)
+    engine.start(run_id)
+    assert engine.wait(run_id, 10) == "failed" and not engine.is_active(run_id)
+    run = store.get_run(run_id)
+    assert run["reason"].startswith(f"bad run options: run option {name} {value!r} is not a number; accepted: "), run
+    faults = [e["data"] for e in store.events(run_id) if e["kind"] == "fault"]
+    assert faults == [{"error": "RunOptionError", "message": run["reason"][len("bad run options: "):],
+                       "internal": False}]
+    other = new_run(store, plan, NOWHERE)
+    engine.start(other)  # the device is free again (no DeviceBusy)
+    assert engine.wait(other, TIMEOUT) == "failed" and "DeviceConnectionError" in store.get_run(other)["reason"]
 
 
 CHILD = textwrap.dedent("""

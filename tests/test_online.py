@@ -180,3 +180,29 @@ def test_bad_settings_are_refused(store, plan, kwargs, message):
     run_id = running_run(store, plan)
     with pytest.raises(ValueError, match=message):
         OnlineReconstruction(store, run_id, **kwargs)
+
+
+@pytest.mark.parametrize("end", ["failed", "interrupted"])
+def test_a_failed_or_interrupted_run_ends_the_worker_and_its_connection(store, plan, truth, workers, end):
+    before = set(threading.enumerate())
+    run_id = running_run(store, plan)
+    online = OnlineReconstruction(store, run_id, every=10, poll_interval=0.01).start()
+    workers.append(online)
+    wait_for(lambda: len(store._connections._connections) == 2)  # this thread's and the worker's
+    assert online.renew(), "a worker still going can be kept going"
+    store.set_state(run_id, end, reason="the rig went away")
+    assert online.done.wait(TIMEOUT) and online.wait_final(0) is None and online.error is None
+    assert set(threading.enumerate()) == before
+    assert len(store._connections._connections) == 1, "the worker's SQLite connection was left open"
+    assert not online.renew(), "an ended worker is not kept going: the resumed run gets a new one"
+
+
+def test_a_paused_run_keeps_its_worker(store, plan, truth, workers):
+    run_id = running_run(store, plan)
+    store.set_state(run_id, "paused")
+    online = OnlineReconstruction(store, run_id, every=10, poll_interval=0.01).start()
+    workers.append(online)
+    time.sleep(0.3)  # some 30 looks at the run
+    assert not online.done.is_set() and online.renew()
+    online.stop(timeout=10)
+    assert online.done.is_set() and not online._thread.is_alive()

@@ -159,6 +159,24 @@ def test_unknown_ids_and_refused_requests(service, plan_file):
     assert bad_rate.value.status == 422
 
 
+def test_a_failed_run_leaves_no_thread_and_a_resumed_one_is_reconstructed_again(service, plan_file):
+    before = service_threads()
+    port = service.add_device(url="socket://127.0.0.1:1")  # nothing listens: every start fails at connecting
+    run = service.create_run(service.create_plan(file=plan_file)["id"], port["id"])
+    for generation, action in enumerate((service.start_run, service.resume_run, service.start_run), start=1):
+        action(run["id"])
+        assert service.reconstructions.generation(run["id"]) == generation  # a new one for each start
+        failed = wait_for(lambda: service.run_view(run["id"]), lambda r: r["state"] == RunState.FAILED)
+        assert failed["reason"].startswith("DeviceConnectionError: ") and failed["finished"] is not None
+        # the run's online reconstruction ended with it: no thread polls a failed run
+        wait_for(service_threads, lambda now: now <= before, timeout=10.0)
+        assert service.reconstructions.get(run["id"]) is None  # it had nothing to show
+        assert service.run_view(run["id"])["estimate"] is None
+    aborted = service.abort_run(run["id"])
+    assert aborted["state"] == RunState.ABORTED and aborted["estimate"] is None
+    assert service_threads() <= before
+
+
 def test_closing_ends_its_threads_and_a_reopened_service_goes_on(tmp_path, plan_file):
     db = tmp_path / "gonio.sqlite"
     before = service_threads()

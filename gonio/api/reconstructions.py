@@ -83,8 +83,14 @@ class Reconstructions:
         return max(MIN_EVERY, int(math.ceil(EVERY_SHARE * max(run["planned"], 1))))
 
     def get(self, run_id):
-        """The run's online reconstruction, or None if the service started none."""
-        return self._online.get(run_id)
+        """The run's online reconstruction, or None if the service started none (or it ended with nothing)."""
+        online = self._online.get(run_id)
+        if online is not None and _nothing_to_show(online):
+            with self._lock:
+                if self._online.get(run_id) is online:
+                    del self._online[run_id]
+            return None
+        return online
 
     def generation(self, run_id):
         """How many reconstructions the service has started for the run (0: none)."""
@@ -118,13 +124,18 @@ class Reconstructions:
     def _forget_ended(self):
         """Drop the reconstructions that ended with nothing to show (called with ``_lock`` held)."""
         for run_id, online in list(self._online.items()):
-            if online.done.is_set() and online.error is None and online.version == 0:
+            if _nothing_to_show(online):
                 del self._online[run_id]
 
     def stop(self, timeout=5.0):
         """Stop every reconstruction (each waits at most ``timeout`` seconds)."""
         for online in list(self._online.values()):
             online.stop(timeout=timeout)
+
+
+def _nothing_to_show(online):
+    """The reconstruction ended without an estimate or an error: the run's stored events say as much."""
+    return online.done.is_set() and online.error is None and online.version == 0
 
 
 __all__ = ["EVERY_SHARE", "MIN_EVERY", "Reconstructions"]
