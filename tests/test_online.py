@@ -206,3 +206,18 @@ def test_a_paused_run_keeps_its_worker(store, plan, truth, workers):
     assert not online.done.is_set() and online.renew()
     online.stop(timeout=10)
     assert online.done.is_set() and not online._thread.is_alive()
+
+
+def test_a_worker_started_before_a_resume_waits_for_the_engine(store, plan, truth, workers):
+    from gonio.acquisition.engine import RunEngine
+
+    run_id = running_run(store, plan)  # on a port nobody listens on: every start fails at connecting
+    store.set_state(run_id, "failed", reason="the rig went away")
+    engine = RunEngine(store)
+    online = OnlineReconstruction(store, run_id, every=10, poll_interval=0.01).attach(engine).start()
+    workers.append(online)
+    time.sleep(0.3)
+    assert not online.done.is_set(), "the worker ended before the engine started the run it was made for"
+    engine.start(run_id)  # `gonio acquire --run ID`: the worker first, then the resume
+    assert engine.wait(run_id, TIMEOUT) == "failed"
+    assert online.done.wait(TIMEOUT) and online.error is None

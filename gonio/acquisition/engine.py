@@ -181,6 +181,10 @@ class RunEngine:
         live = self._runs.get(run_id)
         return live is not None and not live.finished.is_set()
 
+    def has_run(self, run_id):
+        """Whether a thread of this engine runs the run or has run it (since this engine was made)."""
+        return run_id in self._runs
+
     def active_runs(self):
         return [run_id for run_id, live in list(self._runs.items()) if not live.finished.is_set()]
 

@@ -19,7 +19,9 @@ the latest finished estimate.
 
 The worker ends with its run, whatever the end: after the final table of a
 completed run; at once when the run is failed, interrupted or aborted (and
-no thread of the attached engine still holds it); at :meth:`stop`.  On its
+no thread of the attached engine still holds it; a failed or interrupted run
+the attached engine has not started yet is waited for: a worker may be
+started just before the run is resumed); at :meth:`stop`.  On its
 way out it lets go of the engine's events and of its thread's store
 connection.  A failed or interrupted run that is resumed gets a worker
 again: :meth:`OnlineReconstruction.renew` keeps one that has not ended yet
@@ -305,7 +307,7 @@ class OnlineReconstruction:
                 if state == RunState.COMPLETED:
                     self.finish()
                     return
-                if state in _STATES_WITHOUT_MORE and self._may_end():
+                if state in _STATES_WITHOUT_MORE and self._may_end(state):
                     return
                 if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
                     self.update(one_core=self.one_core and state == RunState.RUNNING)
@@ -316,9 +318,15 @@ class OnlineReconstruction:
             self._let_go()
             self.done.set()
 
-    def _may_end(self):
-        """The run got no more readings: end, unless it was renewed since (or its engine thread goes on)."""
+    def _may_end(self, state):
+        """The run gets no more readings: end, unless it was renewed since (or its engine thread goes on).
+
+        Attached to an engine that has not started a failed or interrupted
+        run yet, the worker waits for it: it was started before a resume.
+        """
         engine = self._engine
+        if engine is not None and state != RunState.ABORTED and not engine.has_run(self.run_id):
+            return False
         if engine is not None and engine.is_active(self.run_id):
             if engine.state(self.run_id) not in _STATES_WITHOUT_MORE:
                 return False  # resumed: a thread of the engine runs it again
