@@ -23,7 +23,10 @@ raises (:mod:`gonio.acquisition.run_errors`).
 
 Exposure: the run's ``options["exposure_ms"]``, else the plan's
 ``exposure_ms``, else the engine's ``exposure_ms``; the lamp reference is
-taken at the same exposure.
+taken at the same exposure.  The options the engine reads are checked
+(:mod:`gonio.acquisition.run_options`): one it cannot use fails the run
+with the reason.  A run's threads end with it and close their store
+connections as they go.
 
 States (:data:`gonio.acquisition.states.TRANSITIONS`; the store records
 every change as an event ``"state"``)::
