@@ -7,7 +7,7 @@ its connect.  After a few warm-up runs (the server's worker threads, SQLite's
 caches, the first imports) the figures are the baseline; :data:`RUNS` more
 failing runs must leave each within 10 % of it.
 
-``GONIO_LIFETIME_RUNS=200`` runs the issue's full count (about a minute) and
+``GONIO_LIFETIME_RUNS=200`` runs the issue's full count (some 20-35 s) and
 prints the figures::
 
     GONIO_LIFETIME_RUNS=200 python -m pytest -s tests/test_run_lifetime.py
