@@ -4,9 +4,14 @@ A run started or resumed through the service gets an
 :class:`~gonio.acquisition.online.OnlineReconstruction` that listens to the
 engine and reconstructs the table every :meth:`Reconstructions.every_of`
 readings; its final table goes to ``DB.d/run-ID.binary``
-(:meth:`Reconstructions.table_path`).  Each new reconstruction of a run (a
+(:meth:`Reconstructions.table_path`).  Its worker ends with the run (failed,
+interrupted, aborted, completed and reconstructed); starting or resuming the
+run again calls :meth:`Reconstructions.ensure`, which keeps a worker that has
+not ended yet going or starts a new one.  Each new reconstruction of a run (a
 resume after an error, a final table remade after a crash) bumps the run's
-generation, so the files made from an older one are told apart::
+generation, so the files made from an older one are told apart.  One that
+ended with nothing to show (no estimate, no error) is forgotten: the run's
+view then comes from its stored events::
 
     reconstructions = Reconstructions(store, engine, data_dir)
     online = reconstructions.ensure(store.get_run(run_id))
@@ -78,19 +83,32 @@ class Reconstructions:
         return max(MIN_EVERY, int(math.ceil(EVERY_SHARE * max(run["planned"], 1))))
 
     def get(self, run_id):
-        """The run's online reconstruction, or None if the service started none."""
-        return self._online.get(run_id)
+        """The run's online reconstruction, or None if the service started none (or it ended with nothing)."""
+        online = self._online.get(run_id)
+        if online is not None and _nothing_to_show(online):
+            with self._lock:
+                if self._online.get(run_id) is online:
+                    del self._online[run_id]
+            return None
+        return online
 
     def generation(self, run_id):
         """How many reconstructions the service has started for the run (0: none)."""
         return self._generation.get(run_id, 0)
 
     def ensure(self, run):
-        """The run's online reconstruction, started if it has none (or its last one ended in an error)."""
+        """The run's online reconstruction, started if it has none going (call it after a start or resume).
+
+        One whose worker is still going is kept (:meth:`OnlineReconstruction.renew
+        <gonio.acquisition.online.OnlineReconstruction.renew>`), as is the
+        final one of a completed run; one that ended with the run (failed,
+        interrupted) or in an error is replaced.
+        """
         run_id = run["id"]
         with self._lock:
+            self._forget_ended()
             online = self._online.get(run_id)
-            if online is not None and online.error is None:
+            if online is not None and online.error is None and (online.final_table is not None or online.renew()):
                 return online
             if online is not None:
                 online.detach()
@@ -103,10 +121,21 @@ class Reconstructions:
             self._generation[run_id] = self._generation.get(run_id, 0) + 1
             return online
 
+    def _forget_ended(self):
+        """Drop the reconstructions that ended with nothing to show (called with ``_lock`` held)."""
+        for run_id, online in list(self._online.items()):
+            if _nothing_to_show(online):
+                del self._online[run_id]
+
     def stop(self, timeout=5.0):
         """Stop every reconstruction (each waits at most ``timeout`` seconds)."""
         for online in list(self._online.values()):
             online.stop(timeout=timeout)
+
+
+def _nothing_to_show(online):
+    """The reconstruction ended without an estimate or an error: the run's stored events say as much."""
+    return online.done.is_set() and online.error is None and online.version == 0
 
 
 __all__ = ["EVERY_SHARE", "MIN_EVERY", "Reconstructions"]
