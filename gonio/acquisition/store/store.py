@@ -26,7 +26,8 @@ from . import lock as writer_lock
 from .connections import Connections
 from .errors import DuplicateReading, InvalidInput, NotFound, ReadOnlyStore, StateError, StoreError
 from .export import export_csv, export_npz
-from .schema import DeviceKind, check_current, create_or_upgrade, schema_version
+from .records import INSERT_EVENT, CalibrationRecords, DeviceRecords, EventRecords
+from .schema import check_current, create_or_upgrade, schema_version
 
 __all__ = ["Store"]
 
@@ -35,9 +36,6 @@ _INSERT_READING = (f"INSERT INTO readings ({', '.join(rows.READING_COLUMNS[1:])}
 _SELECT_READINGS = f"SELECT {', '.join(rows.READING_COLUMNS)} FROM readings"
 _SELECT_RUNS = (f"SELECT {', '.join('r.' + name for name in rows.RUN_COLUMNS)}, "
                 "(SELECT COUNT(*) FROM readings WHERE run_id = r.id) FROM runs r")
-_SELECT_DEVICES = f"SELECT {', '.join(rows.DEVICE_COLUMNS)} FROM devices"
-_SELECT_EVENTS = f"SELECT {', '.join(rows.EVENT_COLUMNS)} FROM events"
-_INSERT_EVENT = "INSERT INTO events (run_id, time, kind, data) VALUES (?, ?, ?, ?)"
 
 
 def _close(connections, writer):
@@ -52,7 +50,7 @@ def _state_event(state, previous, reason):
     return json.dumps({"state": state, "previous": previous, "reason": reason})
 
 
-class Store:
+class Store(DeviceRecords, CalibrationRecords, EventRecords):
     """The sample store in the SQLite file ``path``: a writer (created with the schema if new), or a reader.
 
     A writer takes the file's writer lock (:mod:`.lock`): :class:`StoreLocked` if another process
@@ -170,40 +168,6 @@ class Store:
             self._plan_entries[plan_id] = entries
         return entries
 
-    # -- devices --------------------------------------------------------------
-
-    def add_device(self, kind, spec) -> int:
-        """Register a device and return its id.
-
-        ``kind`` is a :class:`~gonio.acquisition.store.schema.DeviceKind`; ``spec`` a JSON object: for
-        ``"port"`` at least ``{"url": "socket://HOST:PORT" | "/dev/ttyUSB0" | ...}``,
-        for ``"simulator"`` at least ``{"material": NAME | PATH}`` (the
-        service adds its launch options).  Raises :class:`InvalidInput`.
-        """
-        if kind not in tuple(DeviceKind):
-            raise InvalidInput(f"device kind {kind!r} is not one of {', '.join(DeviceKind)}")
-        kind = DeviceKind(kind)
-        text = checks.json_text(spec, "device spec", require_object=True)
-        required = "url" if kind == DeviceKind.PORT else "material"
-        checks.text(spec.get(required), f"device spec {required!r}")
-        with self._write() as conn:
-            cursor = conn.execute("INSERT INTO devices (created, kind, spec) VALUES (?, ?, ?)",
-                                  (_time.time(), kind, text))
-            return cursor.lastrowid
-
-    def get_device(self, device_id) -> dict:
-        """Device ``device_id`` as ``{"id", "created", "kind", "spec"}``; :class:`NotFound` if there is none."""
-        device_id = checks.row_id(device_id, "device id")
-        row = self._conn().execute(_SELECT_DEVICES + " WHERE id = ?", (device_id,)).fetchone()
-        if row is None:
-            raise NotFound(f"no device with id {device_id}")
-        return rows.device_dict(row)
-
-    def list_devices(self) -> list[dict]:
-        """Every registered device (as :meth:`get_device`), by id."""
-        found = self._conn().execute(_SELECT_DEVICES + " ORDER BY id").fetchall()
-        return [rows.device_dict(row) for row in found]
-
     # -- runs -----------------------------------------------------------------
 
     def create_run(self, plan_id, device, reference=None, options=None) -> int:
@@ -230,7 +194,7 @@ class Store:
                 "INSERT INTO runs (plan_id, device, state, created, reference, options) VALUES (?, ?, ?, ?, ?, ?)",
                 (plan_id, device, RunState.CREATED, _time.time(), reference, options_text))
             run_id = cursor.lastrowid
-            conn.execute(_INSERT_EVENT, (run_id, _time.time(), EventKind.STATE,
+            conn.execute(INSERT_EVENT, (run_id, _time.time(), EventKind.STATE,
                                          _state_event(RunState.CREATED, None, None)))
         self._run_plans[run_id] = plan_id
         return run_id
@@ -298,7 +262,7 @@ class Store:
                 "started = CASE WHEN ? AND started IS NULL THEN ? ELSE started END, "
                 "finished = CASE WHEN ? THEN COALESCE(finished, ?) WHEN ? THEN NULL ELSE finished END WHERE id = ?",
                 (state, clear, reason, reason, running, now, stopped, now, running, run_id))
-            conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE, _state_event(state, previous, reason)))
+            conn.execute(INSERT_EVENT, (run_id, now, EventKind.STATE, _state_event(state, previous, reason)))
 
     def mark_interrupted(self) -> list[int]:
         """At start-up: every run left ``running`` (the process running it died) becomes ``interrupted``.
@@ -317,7 +281,7 @@ class Store:
             for run_id in ids:
                 conn.execute("UPDATE runs SET state = ?, reason = ? WHERE id = ?",
                              (RunState.INTERRUPTED, reason, run_id))
-                conn.execute(_INSERT_EVENT, (run_id, now, EventKind.STATE,
+                conn.execute(INSERT_EVENT, (run_id, now, EventKind.STATE,
                                              _state_event(RunState.INTERRUPTED, RunState.RUNNING, reason)))
         return ids
 
@@ -448,65 +412,3 @@ class Store:
     def export_npz(self, run_id, path):
         """Write run ``run_id``'s readings to a NumPy ``.npz`` file (atomically): :func:`.export.export_npz`."""
         export_npz(self, run_id, path)
-
-    # -- calibrations -----------------------------------------------------------
-
-    def add_calibration(self, run_id, exposure_ms, gain, ref, dark, time=None) -> int:
-        """Store a white-reference calibration of run ``run_id`` (``ref``: raw r, g, b counts); returns its id."""
-        run_id = self._check_run(run_id)
-        exposure_ms = checks.finite(exposure_ms, "exposure_ms", positive=True)
-        gain = checks.integer(gain, "gain", minimum=1)
-        ref = checks.vector(ref, "ref", 3)
-        dark = checks.finite(dark, "dark")
-        time = _time.time() if time is None else checks.finite(time, "time")
-        with self._write() as conn:
-            cursor = conn.execute(
-                "INSERT INTO calibrations (run_id, time, exposure_ms, gain, ref_r, ref_g, ref_b, dark) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (run_id, time, exposure_ms, gain, *ref, dark))
-            return cursor.lastrowid
-
-    def latest_calibration(self, run_id) -> dict | None:
-        """The last calibration of run ``run_id``, or None.
-
-        ``{"id", "run_id", "time", "exposure_ms", "gain", "ref": [r, g, b], "dark"}``.
-        """
-        run_id = self._check_run(run_id)
-        row = self._conn().execute(
-            f"SELECT {', '.join(rows.CALIBRATION_COLUMNS)} FROM calibrations WHERE run_id = ? ORDER BY id DESC LIMIT 1",
-            (run_id,)).fetchone()
-        if row is None:
-            return None
-        return rows.calibration_dict(row)
-
-    # -- events -----------------------------------------------------------------
-
-    def add_event(self, run_id, kind, data=None) -> int:
-        """Record an event (``kind``: short text such as ``"progress"``, ``data``: JSON value) of a run, or of
-        the service when ``run_id`` is None; returns its id."""
-        if run_id is not None:
-            run_id = self._check_run(run_id)
-        kind = checks.text(kind, "kind")
-        text = None if data is None else checks.json_text(data, "data")
-        with self._write() as conn:
-            cursor = conn.execute(_INSERT_EVENT, (run_id, _time.time(), kind, text))
-            return cursor.lastrowid
-
-    def last_event_id(self) -> int:
-        """The newest event's id (ids are one sequence over every run); 0 when there is none."""
-        row = self._conn().execute("SELECT MAX(id) FROM events").fetchone()
-        return int(row[0] or 0)
-
-    def events(self, run_id=None, after=0, limit=1000) -> list[dict]:
-        """Up to ``limit`` events with id > ``after``, by id: of run ``run_id``, or of everything when None.
-
-        Each is ``{"id", "run_id", "time", "kind", "data"}``.
-        """
-        after, limit = checks.page(after, limit)
-        if run_id is None:
-            found = self._conn().execute(_SELECT_EVENTS + " WHERE id > ? ORDER BY id LIMIT ?",
-                                         (after, limit)).fetchall()
-        else:
-            run_id = self._check_run(run_id)
-            found = self._conn().execute(_SELECT_EVENTS + " WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?",
-                                        (run_id, after, limit)).fetchall()
-        return [rows.event_dict(row) for row in found]
