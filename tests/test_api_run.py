@@ -121,7 +121,9 @@ def test_a_run_through_the_api(server, tmp_path):
 
     assert final["state"] == "completed"
     assert final["progress"]["done"] == final["progress"]["planned"] == plan["entries"]
-    assert final["progress"]["eta_s"] == 0 and final["metrics"]["render_psnr"] > 25
+    # 2 dB under the lowest final Metric 1 of this plan on simulator seeds 0, 1, 2 (38.18, 38.18, 38.10 dB;
+    # no bench has the case)
+    assert final["progress"]["eta_s"] == 0 and final["metrics"]["render_psnr"] > 36.1
     assert final["estimate"]["error_estimate"]["log_rmse"] > 0
 
     # 20 pollers while it acquired and reconstructed: every answer 200, readings done never decreasing
@@ -142,7 +144,7 @@ def test_a_run_through_the_api(server, tmp_path):
         path.write_bytes(response.content)
         metrics = evaluate(builtin_table(MATERIAL), read_merl(path))
         print(f"final table: render PSNR {metrics['render_psnr']:.2f} dB, log RMSE {metrics['log_rmse']:.4f}")
-        assert metrics["render_psnr"] > 25 and metrics["log_rmse"] < 1.0
+        assert metrics["render_psnr"] > 36.1 and metrics["log_rmse"] < 1.0
         assert metrics["render_psnr"] == pytest.approx(final["metrics"]["render_psnr"], abs=1e-6)
 
         # readings, paged by id, then the exports

@@ -41,7 +41,9 @@ def test_plan_acquire_and_refuse_to_redo_a_completed_run(device, tmp_path):
     assert record["seconds"] > 0 and record["readings_per_s"] > 0
     assert record["table"] == str(table)
     assert set(record["metrics"]) == {"render_psnr", "paper_psnr", "log_rmse"}
-    assert record["metrics"]["render_psnr"] > 10  # a few hundred readings: a rough table, but a table
+    # a few hundred readings of a smooth material: 2 dB under the lowest Metric 1 of this plan on simulator
+    # seeds 0, 1, 2 (33.29, 33.31, 33.31 dB; no bench has the case)
+    assert record["metrics"]["render_psnr"] > 31.2
 
     merl = read_merl(table)  # a valid MERL file: header and size checked by the reader
     assert merl.shape == (90, 90, 180, 3) and np.isfinite(merl).all()

@@ -245,7 +245,9 @@ def test_generalisation_smoke(tmp_path):
     saved = strict_json((tmp_path / "out" / "generalisation.json").read_text())
     (record,) = saved["trials"]
     assert record["material"] == names[0] and record["method"] == "fast" and record["rate"] == 0.05
-    assert record["render_psnr"] > 40
+    # 2 dB under this trial's own figure (the committed generalisation bench has no nielsen set; measured
+    # once, deterministic): bindercover 66.07 dB Metric 1, 61.78 dB Metric 2
+    assert record["render_psnr"] > 64.0 and record["paper_psnr"] > 59.7
     assert saved["summary"]["nielsen"]["materials"] == 1
     md = (tmp_path / "out" / "generalisation.md").read_text()
     assert "## Summary" in md and names[0] in md

@@ -63,7 +63,8 @@ def test_trial_fast_at_5_percent(merl_file, tmp_path):
                        "--json", "-o", out, "--png", png)
     assert result.returncode == 0, result.stderr
     record = strict_json(result.stdout)  # stdout is pure JSON, progress (if any) on stderr
-    assert record["render_psnr"] > 40
+    # 2 dB under benchmarks/results/paper_table.json: fast, dark-red-paint, 5 %, seed 0: 67.33 / 62.26 dB
+    assert record["render_psnr"] > 65.3 and record["paper_psnr"] > 60.2
     assert record["samples"] == round(0.05 * N_VALID_DARK_RED)
     assert record["method"] == "fast" and record["rate"] == 0.05 and record["seed"] == 0
     assert record["noise"] == 0.0
@@ -81,7 +82,9 @@ def test_trial_with_noise_reports_it_and_scores_against_the_clean_table(merl_fil
     record = strict_json(result.stdout)
     assert record["noise"] == 0.02 and record["seed"] == 3 and record["rate"] == 0.01
     assert record["samples"] == round(0.01 * N_VALID_DARK_RED)
-    assert 25 < record["render_psnr"] < math.inf
+    # 2 dB under this trial's own figure (no bench has it; measured once, deterministic for the seed):
+    # 55.24 dB Metric 1, 54.49 dB Metric 2
+    assert 53.2 < record["render_psnr"] < math.inf and record["paper_psnr"] > 52.4
 
 
 def test_trial_on_a_builtin_material_needs_no_file(tmp_path):

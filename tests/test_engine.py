@@ -389,7 +389,9 @@ def test_online_estimate_and_held_out_error_fall_with_readings(store, sims, base
     assert all(h["held_out"] > 0 and h["training"] + h["held_out"] <= h["readings"] for h in history)
     assert table.shape == (90, 90, 180, 3) and np.isfinite(table).all()
     assert online.current()["final"] and online.version == len(history) + 1
-    assert output.is_file() and online.metrics["render_psnr"] > 20
+    # 2 dB under the lowest final Metric 1 of this run: 37.94, 37.87, 37.92 dB on simulator seeds 0, 1, 2
+    # without the pauses, 37.85 dB with them (a pause recalibrates: other noise); no bench has the case
+    assert output.is_file() and online.metrics["render_psnr"] > 35.8
     kinds = [e["kind"] for e in store.events(run_id)]
     assert kinds.count("estimate") == len(history) and kinds.count("reconstruction") == 1
 
@@ -408,7 +410,9 @@ def test_demo_json_on_glossy_plastic(tmp_path):
     print(f"\ngonio demo: render PSNR {record['render_psnr']:.2f} dB, paper PSNR {record['paper_psnr']:.2f} dB, "
           f"log RMSE {record['log_rmse']:.4f}, {record['readings']} readings, {record['seconds']:.1f} s "
           f"({record['readings_per_s']:.0f} readings/s; wall {seconds:.1f} s)")
-    assert record["render_psnr"] > 30
+    # 2 dB under the lowest Metric 1 of the demo with --seed 0, 1, 2 (40.51, 40.29, 40.36 dB; seed 0, this
+    # case, is also benchmarks/results/service.json's final table, 40.51 dB)
+    assert record["render_psnr"] > 38.2
     assert record["readings"] == record["planned"] > 40_000
     for key in ("paper_psnr", "log_rmse", "seconds"):
         assert isinstance(record[key], float)

@@ -125,7 +125,10 @@ def test_fast_beats_paper_on_a_measured_material(merl_table):
     assert fast["render_psnr"] > paper["render_psnr"] + 3
     assert fast["paper_psnr"] > paper["paper_psnr"] + 3
     assert fast["log_rmse"] < paper["log_rmse"]
-    assert fast["render_psnr"] > 40
+    # Floors 2 dB under benchmarks/results/paper_table.json (dark-red-paint, 5 %, seed 0, the same draw):
+    # fast 67.33 dB Metric 1 and 62.26 dB Metric 2, paper 59.91 and 57.63 dB (deterministic: no noise).
+    assert fast["render_psnr"] > 65.3 and fast["paper_psnr"] > 60.2
+    assert paper["render_psnr"] > 57.9 and paper["paper_psnr"] > 55.6
 
 
 def test_fast_log_offset_is_not_dug_out_by_a_few_zeros():
