@@ -206,7 +206,7 @@ def test_resume_after_kill_9_of_gonio_acquire_measures_exactly_the_unmeasured_en
         command = gonio("acquire", "--device", url, "--db", path, "--run", run_id, "--every", 100_000)
         child = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
-            with Store(path) as watcher:
+            with Store(path, read_only=True) as watcher:  # the child is the store's one writer
                 wait_for(lambda: watcher.reading_count(run_id) >= STOP_AT or child.poll() is not None)
             assert child.poll() is None, "the run ended before it could be killed: " + child.stderr.read().decode()
             os.kill(child.pid, signal.SIGKILL)
