@@ -38,7 +38,7 @@ entry numbers must be unique integers >= 0 but need not be contiguous or
 ascending.  :func:`gonio.acquisition.planner.make_plan` numbers them
 ``0..n-1`` in measurement order.  A person may edit a plan -- delete
 entries, reorder them, add entries with new numbers (a cell may appear
-twice, to re-measure it) -- and it still loads; never renumber the entries
+up to :data:`MAX_REPEATS` times, to re-measure it) -- and it still loads; never renumber the entries
 of a plan a run has started, or the run's readings no longer match.
 ``counts``, ``estimated_seconds`` and ``travel_saved`` describe the plan as
 ``make_plan`` made it; :meth:`~gonio.acquisition.plan.Plan.estimate`
@@ -66,9 +66,10 @@ import numpy as np
 from ..devices.rig_file import RigConfigError
 from ..devices.rig_model import RigModel
 from ..errors import GonioError
-from ..reconstruction.grid import N_CELLS
+from ..reconstruction.grid import GRID_SHAPE, N_CELLS
 
-__all__ = ["COUNT_KEYS", "FORMAT", "PlanError", "TRAVEL_KEYS", "VERSION", "parse_json", "plan_fields"]
+__all__ = ["COUNT_KEYS", "FORMAT", "MAX_EXPOSURE_MS", "MAX_REPEATS", "PlanError", "TRAVEL_KEYS", "VERSION",
+           "parse_json", "plan_fields"]
 
 FORMAT = "gonio-plan"
 VERSION = 1
@@ -81,6 +82,13 @@ COUNT_KEYS = ("valid", "sampled", "planned", "unreachable")
 TRAVEL_KEYS = ("random_order_seconds", "planned_seconds", "seconds", "fraction")
 _ENTRY_KEYS = ("entry", "cell", "pose_deg")
 _MAX_ENTRY = 2 ** 63 - 1  # SQLite INTEGER
+#: The longest exposure (and readout) of a reading, in ms: a minute.
+MAX_EXPOSURE_MS = 60_000.0
+#: How often one cell may appear in a plan: re-measuring a cell a few times is a choice, a
+#: cell listed hundreds of times is an edit gone wrong (and hours of rig time on one value).
+MAX_REPEATS = 16
+#: The largest magnitude of a number in a plan (beyond it a float is not exact to the second).
+_MAX_NUMBER = 1e15
 
 
 class PlanError(GonioError, ValueError):
@@ -101,15 +109,26 @@ def parse_json(text, source="<plan>"):
     """The fields of a plan from the file's text (keyword arguments of :class:`~gonio.acquisition.plan.Plan`).
 
     :class:`PlanError` if the text is not JSON (``NaN`` and ``Infinity`` are
-    not) or not a valid plan (:func:`plan_fields`).
+    not, nor an object with a field twice) or not a valid plan (:func:`plan_fields`).
     """
     def refuse(constant):
         raise ValueError(f"{constant} is not JSON")
+
+    def unique(pairs):
+        data = dict(pairs)
+        if len(data) != len(pairs):
+            seen = set()
+            twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+            raise ValueError(f"field {twice!r} appears twice in one object")
+        return data
     try:
-        data = json.loads(text, parse_constant=refuse)
+        data = json.loads(text, parse_constant=refuse, object_pairs_hook=unique)
     except json.JSONDecodeError as error:
         raise PlanError(source, None, f"not valid JSON (line {error.lineno} column {error.colno}: "
                                       f"{error.msg}); a truncated or hand-broken file?") from None
+    except RecursionError:
+        raise PlanError(source, None, "nested too deeply to be a plan (a plan's fields are at most four "
+                                      "levels deep)") from None
     except ValueError as error:
         raise PlanError(source, None, f"not valid JSON ({error})") from None
     return plan_fields(data, source=source)
@@ -127,7 +146,12 @@ def plan_fields(data, source="<dict>"):
     (``planned + unreachable == sampled <= valid``); an entry that is not
     ``{"entry", "cell", "pose_deg"}`` with an integer ``entry`` >= 0 unique
     in the plan, an integer ``cell`` in ``0..1457999`` and four
-    finite angles; a pose the rig refuses or that measures another cell.
+    angles in -360..360; a pose the rig refuses or that measures another
+    cell; no entries at all, or a cell more than :data:`MAX_REPEATS` times.
+    Every number is bounded before it is used (``exposure_ms`` and
+    ``readout_ms`` at most :data:`MAX_EXPOSURE_MS`, ``block`` at most the
+    grid's size, integers of hundreds of digits refused by their length),
+    and a file nested deeper than JSON's parser goes is refused, not a crash.
     """
     v = _Validator(source)
     if not isinstance(data, dict):
@@ -139,7 +163,7 @@ def plan_fields(data, source="<dict>"):
                                           "not a gonio plan")
     if "version" not in data:
         raise PlanError(source, "version", f"missing; expected the integer {VERSION}")
-    version = v.integer(data["version"], "version", f"the integer {VERSION}")
+    version = v.integer(data["version"], "version", f"the integer {VERSION}", minimum=0, maximum=2 ** 31)
     if version != VERSION:
         newer = " (written by a newer gonio)" if version > VERSION else ""
         raise PlanError(source, "version", f"version {version}{newer} is not supported; this gonio reads "
@@ -154,11 +178,12 @@ def plan_fields(data, source="<dict>"):
     rate = v.number(data["rate"], "rate", "a fraction in (0, 1]")
     if not 0 < rate <= 1:
         raise PlanError(source, "rate", f"expected a fraction in (0, 1], got {rate!r}")
-    seed = v.integer(data["seed"], "seed", "an integer >= 0", minimum=0)
+    seed = v.integer(data["seed"], "seed", f"an integer in 0..{_MAX_ENTRY}", minimum=0, maximum=_MAX_ENTRY)
     block = data["block"]
     if not isinstance(block, list) or len(block) != 3:
         raise PlanError(source, "block", f"expected a list of three integers >= 1, got {block!r}")
-    block = tuple(v.integer(b, f"block[{i}]", "an integer >= 1", minimum=1) for i, b in enumerate(block))
+    block = tuple(v.integer(b, f"block[{i}]", f"an integer in 1..{n} (the grid's size on that axis)",
+                            minimum=1, maximum=n) for i, (b, n) in enumerate(zip(block, GRID_SHAPE)))
     if not isinstance(data["rig"], dict):
         raise PlanError(source, "rig", f"expected a rig table (RigModel.as_dict()), got "
                                        f"{type(data['rig']).__name__}")
@@ -169,20 +194,24 @@ def plan_fields(data, source="<dict>"):
         where = f"key '{error.key}'" if error.key else "file"
         message = str(error).removeprefix(f"rig geometry {error.source}: {where}: ")
         raise PlanError(source, key, message) from None
-    exposure = v.number(data["exposure_ms"], "exposure_ms", "a number of milliseconds > 0")
+    accepted = f"a number of milliseconds > 0 and at most {MAX_EXPOSURE_MS:g}"
+    exposure = v.number(data["exposure_ms"], "exposure_ms", accepted, maximum=MAX_EXPOSURE_MS)
     if exposure <= 0:
-        raise PlanError(source, "exposure_ms", f"expected a number of milliseconds > 0, got {exposure!r}")
-    readout = v.number(data["readout_ms"], "readout_ms", "a number of milliseconds >= 0", minimum=0)
+        raise PlanError(source, "exposure_ms", f"expected {accepted}, got {exposure!r}")
+    readout = v.number(data["readout_ms"], "readout_ms", f"a number of milliseconds in 0..{MAX_EXPOSURE_MS:g}",
+                       minimum=0, maximum=MAX_EXPOSURE_MS)
     home = data["home_pose_deg"]
     if not isinstance(home, list) or len(home) != 4:
         raise PlanError(source, "home_pose_deg", f"expected four angles in degrees [LA, LE, SA, SE], got {home!r}")
-    home = tuple(v.number(a, f"home_pose_deg[{i}]", "a number of degrees") for i, a in enumerate(home))
+    home = tuple(v.number(a, f"home_pose_deg[{i}]", "a number of degrees in -360..360", minimum=-360, maximum=360)
+                 for i, a in enumerate(home))
     ordering = v.string(data["ordering"], "ordering", "text naming the ordering")
     note = data.get("note")
     if note is not None:
         note = v.string(note, "note", "text")
     counts = v.table(data["counts"], "counts", COUNT_KEYS)
-    counts = {k: v.integer(counts[k], f"counts.{k}", "an integer >= 0", minimum=0) for k in COUNT_KEYS}
+    counts = {k: v.integer(counts[k], f"counts.{k}", f"an integer in 0..{N_CELLS}", minimum=0, maximum=N_CELLS)
+              for k in COUNT_KEYS}
     if counts["planned"] + counts["unreachable"] != counts["sampled"] or counts["sampled"] > counts["valid"]:
         raise PlanError(source, "counts", f"expected planned + unreachable == sampled <= valid, got {counts}")
     estimated = v.number(data["estimated_seconds"], "estimated_seconds", "a number of seconds >= 0", minimum=0)
@@ -207,6 +236,8 @@ class _Validator:
         self.source = source
 
     def fail(self, name, accepted, value):
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10 ** 30:
+            raise PlanError(self.source, name, f"expected {accepted}, got an integer of {len(str(abs(value)))} digits")
         shown = repr(value)
         if len(shown) > 60:
             shown = shown[:57] + "..."
@@ -219,11 +250,14 @@ class _Validator:
             self.fail(name, accepted, value)
         return value
 
-    def number(self, value, name, accepted, minimum=None):
+    def number(self, value, name, accepted, minimum=None, maximum=_MAX_NUMBER):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(name, accepted, value)
+        if isinstance(value, int) and abs(value) > _MAX_NUMBER:  # 10**400 would not even be a float
+            raise PlanError(self.source, name, f"expected {accepted}, got an integer of {len(str(abs(value)))} digits")
         value = float(value)
-        if not math.isfinite(value) or (minimum is not None and value < minimum):
+        if (not math.isfinite(value) or (minimum is not None and value < minimum)
+                or (maximum is not None and value > maximum) or abs(value) > _MAX_NUMBER):
             self.fail(name, accepted, value)
         return value
 
@@ -247,10 +281,13 @@ class _Validator:
         if not isinstance(value, list):
             self.fail("entries", "a list of {\"entry\", \"cell\", \"pose_deg\"} objects", value)
         n = len(value)
+        if n == 0:
+            raise PlanError(self.source, "entries", "the plan has no entries, so nothing to measure; accepted: "
+                                                    "a list of at least one entry (make one with gonio plan)")
         entry_ids = np.empty(n, dtype=np.int64)
         cells = np.empty(n, dtype=np.int64)
         poses = np.empty((n, 4), dtype=float)
-        seen = {}
+        seen, repeats = {}, {}
         for i, item in enumerate(value):
             where = f"entries[{i}]"
             if not isinstance(item, dict) or item.keys() != set(_ENTRY_KEYS):
@@ -272,11 +309,17 @@ class _Validator:
             entry_ids[i] = number
             cells[i] = self.integer(item["cell"], f"{where}.cell", f"an integer cell index in 0..{N_CELLS - 1}",
                                     minimum=0, maximum=N_CELLS - 1)
+            repeats[cells[i]] = repeats.get(cells[i], 0) + 1
+            if repeats[cells[i]] > MAX_REPEATS:
+                raise PlanError(self.source, f"{where}.cell",
+                                f"cell {cells[i]} appears more than {MAX_REPEATS} times in the plan; accepted: a "
+                                f"cell at most {MAX_REPEATS} times (re-measuring it), not a run spent on one value")
             pose = item["pose_deg"]
             if not isinstance(pose, list) or len(pose) != 4:
                 self.fail(f"{where}.pose_deg", "a list of four angles in degrees [LA, LE, SA, SE]", pose)
             for a, angle in enumerate(pose):
-                poses[i, a] = self.number(angle, f"{where}.pose_deg[{a}]", "a finite number of degrees")
+                poses[i, a] = self.number(angle, f"{where}.pose_deg[{a}]", "a number of degrees in -360..360",
+                                          minimum=-360, maximum=360)
         return entry_ids, cells, poses
 
 

@@ -44,8 +44,9 @@ import numpy as np
 
 from ..devices.rig_file import RigConfigError
 from ..devices.rig_model import RigModel
+from ..errors import GonioError
 from ..reconstruction.geometry import geometric_valid_mask
-from ..reconstruction.sampling import DEFAULT_BLOCK, sample_cells
+from ..reconstruction.sampling import DEFAULT_BLOCK, check_block, sample_cells
 from .estimate import (
     DEFAULT_EXPOSURE_MS,
     READOUT_MS,
@@ -55,9 +56,17 @@ from .estimate import (
     seconds_per_reading,
 )
 from .plan import Plan
+from .plan_file import MAX_EXPOSURE_MS
 from .tour import order_cells, random_order_seconds
 
-__all__ = ["make_plan"]
+__all__ = ["MAX_SEED", "PlanningError", "make_plan"]
+
+#: The largest seed a plan takes (it is stored as an SQLite integer).
+MAX_SEED = 2 ** 63 - 1
+
+
+class PlanningError(GonioError, ValueError):
+    """A plan cannot be made as asked (a bad rate, seed, block or exposure, or no reachable cell)."""
 
 #: Decimals of the angles written to a plan file: 1e-9 degrees, as many as
 #: the wire protocol's 12 significant digits carry for angles of 100 degrees
@@ -162,7 +171,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
     exposure_ms, readout_ms : float
         Time per reading for the estimate (exposure > 0, readout >= 0).
 
-    Raises ValueError for a bad rate, seed, block or exposure, or when no
+    Raises PlanningError (a ValueError) for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
     plan on an idle 2-core machine, plus about 2 s once per process (the
     valid mask, and the full-grid estimate per rig, are cached).
@@ -170,24 +179,25 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
     rig = RigModel.default() if rig is None else rig
     rate = float(rate)
     if not (math.isfinite(rate) and 0 < rate <= 1):
-        raise ValueError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed {seed!r} is not an integer >= 0")
-    block = tuple(int(b) for b in block)
-    if len(block) != 3 or min(block) < 1:
-        raise ValueError(f"block {block} is not three integers >= 1")
+        raise PlanningError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise PlanningError(f"seed {seed!r} is not an integer in 0..{MAX_SEED}")
+    try:
+        block = check_block(block)
+    except ValueError as error:
+        raise PlanningError(str(error)) from None
     exposure_ms, readout_ms = float(exposure_ms), float(readout_ms)
-    if not (math.isfinite(exposure_ms) and exposure_ms > 0):
-        raise ValueError(f"exposure {exposure_ms!r} ms is not a number > 0")
-    if not (math.isfinite(readout_ms) and readout_ms >= 0):
-        raise ValueError(f"readout {readout_ms!r} ms is not a number >= 0")
+    if not (math.isfinite(exposure_ms) and 0 < exposure_ms <= MAX_EXPOSURE_MS):
+        raise PlanningError(f"exposure {exposure_ms!r} ms is not a number > 0 and at most {MAX_EXPOSURE_MS:g}")
+    if not (math.isfinite(readout_ms) and 0 <= readout_ms <= MAX_EXPOSURE_MS):
+        raise PlanningError(f"readout {readout_ms!r} ms is not a number in 0..{MAX_EXPOSURE_MS:g}")
     home = home_radians(rig.home_pose_deg)
     valid = geometric_valid_mask()
     sampled = sample_cells(valid, rate, seed=int(seed), block=block)
     first, reachable = rig.poses_for_cells(sampled)
     cells = sampled[reachable]
     if cells.size == 0:
-        raise ValueError(f"rate {rate:g} samples {sampled.size} cells and the rig {rig.name!r} reaches none of "
+        raise PlanningError(f"rate {rate:g} samples {sampled.size} cells and the rig {rig.name!r} reaches none of "
                          "them; give a higher rate")
     order, poses = order_cells(cells, rig, first_poses=first[reachable])
     cells = cells[order]

@@ -55,6 +55,13 @@ DEFAULT_RIG_FILE = "default_rig.toml"
 
 _TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "home", "axes")
 _AXIS_KEYS = ("min", "max", "speed", "accel")
+#: Bounds of the values a rig file may give: a larger or smaller value is a typo (or an attack), and
+#: the planner's memory and the simulator's sleeps grow with them.
+MAX_SETTLE_S = 60.0
+MAX_PHI_H_CANDIDATES = 3600  # azimuth_step >= 0.1 degree: the planner holds (cells x candidates) arrays
+SPEED_RANGE = (0.01, 100_000.0)  # degrees per second
+ACCEL_RANGE = (0.01, 10_000_000.0)  # degrees per second squared
+MAX_FILE_BYTES = 2 ** 20
 _HOME_ACCEPTED = f"four angles in degrees [{', '.join(AXES)}], each within its axis' limits"
 
 
@@ -99,7 +106,11 @@ class Axis:
 def _finite(source, value, dotted, accepted):
     """``value`` as a finite float, or RigConfigError naming ``dotted`` and ``accepted``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise RigConfigError(source, dotted, f"expected {accepted}, got {type(value).__name__} {value!r}")
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise RigConfigError(source, dotted, f"expected {accepted}, got {type(value).__name__} {shown}")
+    if isinstance(value, int) and abs(value) > 1e15:  # 10**400 is not even a float
+        raise RigConfigError(source, dotted, f"expected {accepted}, got an integer of {len(str(abs(value)))} digits")
     value = float(value)
     if not math.isfinite(value):
         raise RigConfigError(source, dotted, f"expected {accepted}, got {value!r}")
@@ -139,14 +150,14 @@ def _axis_from_dict(source, name, table):
             raise RigConfigError(source, f"{dotted}.{key}", f"expected {accepted}, got {value:g}")
     if lo >= hi:
         raise RigConfigError(source, f"{dotted}.min", f"must be below {dotted}.max (got min {lo:g}, max {hi:g})")
-    speed = _number(source, table, "speed", f"{dotted}.speed", "a positive number (degrees per second)")
-    if speed <= 0:
-        raise RigConfigError(source, f"{dotted}.speed",
-                             f"expected a positive number (degrees per second), got {speed:g}")
-    accel = _number(source, table, "accel", f"{dotted}.accel", "a positive number (degrees per second squared)")
-    if accel <= 0:
-        raise RigConfigError(source, f"{dotted}.accel",
-                             f"expected a positive number (degrees per second squared), got {accel:g}")
+    accepted = "a positive number of degrees per second, {:g}..{:g}".format(*SPEED_RANGE)
+    speed = _number(source, table, "speed", f"{dotted}.speed", accepted)
+    if not SPEED_RANGE[0] <= speed <= SPEED_RANGE[1]:
+        raise RigConfigError(source, f"{dotted}.speed", f"expected {accepted}, got {speed:g}")
+    accepted = "a positive number of degrees per second squared, {:g}..{:g}".format(*ACCEL_RANGE)
+    accel = _number(source, table, "accel", f"{dotted}.accel", accepted)
+    if not ACCEL_RANGE[0] <= accel <= ACCEL_RANGE[1]:
+        raise RigConfigError(source, f"{dotted}.accel", f"expected {accepted}, got {accel:g}")
     return Axis(name, math.radians(lo), math.radians(hi), math.radians(speed), math.radians(accel))
 
 
@@ -177,8 +188,10 @@ def rig_fields(data, source="<dict>", home_required=False):
     Raises :class:`RigConfigError` naming ``source`` and the key for a
     missing or unknown key, a value of the wrong type, a limit outside the
     accepted span, ``min >= max``, a speed or acceleration that is not
-    positive, a negative settle time, ``min_arm_angle`` outside 0..180, an
-    ``azimuth_step`` that does not divide 180, or a ``home`` that is not
+    within :data:`SPEED_RANGE` / :data:`ACCEL_RANGE`, a settle time outside
+    0..:data:`MAX_SETTLE_S`, ``min_arm_angle`` outside 0..180, an
+    ``azimuth_step`` that does not divide 180 or gives more than
+    :data:`MAX_PHI_H_CANDIDATES` phi_h candidates, or a ``home`` that is not
     four angles within the axes' limits (missing: an error with
     ``home_required``, else the reference rig's home pose, unchecked).
     """
@@ -186,9 +199,10 @@ def rig_fields(data, source="<dict>", home_required=False):
     name = data.get("name", "rig")
     if not isinstance(name, str):
         raise RigConfigError(source, "name", f"expected a string, got {type(name).__name__} {name!r}")
-    settle = _number(source, data, "settle_time", "settle_time", "a number of seconds >= 0")
-    if settle < 0:
-        raise RigConfigError(source, "settle_time", f"expected a number of seconds >= 0, got {settle:g}")
+    accepted = f"a number of seconds in 0..{MAX_SETTLE_S:g}"
+    settle = _number(source, data, "settle_time", "settle_time", accepted)
+    if not 0 <= settle <= MAX_SETTLE_S:
+        raise RigConfigError(source, "settle_time", f"expected {accepted}, got {settle:g}")
     accepted = "a number of degrees >= 0 and below 180"
     arm = _number(source, data, "min_arm_angle", "min_arm_angle", accepted)
     if not 0 <= arm < 180:
@@ -197,6 +211,12 @@ def rig_fields(data, source="<dict>", home_required=False):
     step = _number(source, data, "azimuth_step", "azimuth_step", accepted)
     if not (0 < step <= 180 and abs(180 / step - round(180 / step)) < 1e-9):
         raise RigConfigError(source, "azimuth_step", f"expected {accepted}, got {step:g}")
+    candidates = round(360 / step)
+    if candidates > MAX_PHI_H_CANDIDATES:
+        raise RigConfigError(source, "azimuth_step",
+                             f"azimuth_step {step:g} gives {candidates:,} phi_h candidates per cell, more than the "
+                             f"planner's arrays can hold; at most {MAX_PHI_H_CANDIDATES:,} (azimuth_step >= "
+                             f"{360 / MAX_PHI_H_CANDIDATES:g})")
     if "axes" not in data:
         raise RigConfigError(source, "axes", f"missing; expected tables axes.{', axes.'.join(AXES)}")
     axes_table = _table(source, data["axes"], "axes", AXES)
@@ -215,14 +235,17 @@ def rig_fields_of_text(text, source):
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
-        raise RigConfigError(source, None, f"not valid TOML ({error})") from error
+        raise RigConfigError(source, None, f"not valid TOML ({error})") from None
+    except RecursionError:
+        raise RigConfigError(source, None, "nested too deeply to be a rig file (its tables are two levels "
+                                           "deep)") from None
     return rig_fields(data, source, home_required=True)
 
 
 def read_rig_file(path):
     """:func:`rig_fields` of the rig file at ``path``; RigConfigError if it cannot be read or is not a rig."""
     path = Path(path)
-    text = read_text(path, lambda message: RigConfigError(path, None, message))
+    text = read_text(path, lambda message: RigConfigError(path, None, message), max_bytes=MAX_FILE_BYTES)
     return rig_fields_of_text(text, str(path))
 
 

@@ -18,14 +18,38 @@ DEFAULT_BLOCK = (10, 10, 10)
 
 
 def parse_block(text):
-    """``"10x10x20"`` -> ``(10, 10, 20)``; the error names what is accepted."""
+    """``"10x10x20"`` -> ``(10, 10, 20)``; the error names what is accepted.
+
+    Each side is at most the grid's size on its axis (90 x 90 x 180): a
+    larger block is the whole axis, and a side of 2**70 would not fit the
+    arrays it indexes.
+    """
+    parts = str(text).lower().split("x")
     try:
-        block = tuple(int(part) for part in str(text).lower().split("x"))
+        block = tuple(int(part) for part in parts if len(part) <= 40)
     except ValueError:
         block = ()
-    if len(block) != 3 or min(block) < 1:
-        raise ValueError(f"block {text!r} is not three positive integers like 10x10x10")
+    if len(block) != 3 or len(parts) != 3 or min(block) < 1:
+        raise ValueError(f"block {_shown(text)} is not three positive integers like 10x10x10")
+    return check_block(block)
+
+
+def check_block(block):
+    """``block`` as a tuple of three ints in ``1..GRID_SHAPE``; a ValueError naming what is accepted otherwise."""
+    given = block
+    try:
+        block = tuple(int(b) for b in block)
+    except (TypeError, ValueError, OverflowError):
+        block = ()
+    if len(block) != 3 or any(not 1 <= b <= n for b, n in zip(block, GRID_SHAPE)):
+        raise ValueError(f"block {_shown(given)} is not three integers of at most the grid's "
+                         f"{'x'.join(map(str, GRID_SHAPE))} (each >= 1), e.g. 10x10x10")
     return block
+
+
+def _shown(value):
+    text = "x".join(map(str, value)) if isinstance(value, (tuple, list)) and value else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def percent(rate) -> str:
@@ -60,9 +84,7 @@ def sample_cells(valid, rate, seed=0, block=DEFAULT_BLOCK):
         raise ValueError(f"valid mask has shape {valid.shape}, expected {GRID_SHAPE}")
     if not 0 < rate <= 1:
         raise ValueError(f"rate {rate} is outside (0, 1]")
-    block = tuple(int(b) for b in block)
-    if len(block) != 3 or min(block) < 1:
-        raise ValueError(f"block {block} is not three positive integers")
+    block = check_block(block)
     rng = np.random.default_rng(seed)
     candidates = np.flatnonzero(valid.ravel())
     total = int(round(rate * candidates.size))
