@@ -28,7 +28,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from ..devices.rig_model import RigModel
-from ..reconstruction.materials import BUILTIN, UnknownMaterial, material_table
+from ..errors import one_line
+from ..reconstruction.materials import BUILTIN, UnknownMaterial, check_material, material_table
 from ..reconstruction.metrics import metric_lines
 from ..reconstruction.pictures import comparison_png
 from ..reconstruction.sampling import percent
@@ -146,11 +147,12 @@ class _Background:
 
 
 def _check_material(material):
-    if material.endswith(".binary"):
-        if not Path(material).is_file():
-            raise SessionError(f"{material}: no such file")
-    elif material not in BUILTIN:
+    """The table of a material file, read and checked whole before anything starts; None for a built-in."""
+    if material in BUILTIN and not Path(material).exists():
+        return None
+    if not material.endswith(".binary"):
         raise UnknownMaterial(material)
+    return check_material(material)
 
 
 def _prepare_out(out):
@@ -192,22 +194,27 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
-    db = _prepare_out(out)
     material = str(material)
+    truth = _check_material(material)
+    db = _prepare_out(out)
     name = material_name(material)
     table_path, png_path, report_path = out / f"{name}.binary", out / "comparison.png", out / "report.md"
 
     # The simulator builds its table while we plan; the truth is built in the background of the run.
     work = _Background()
-    _check_material(material)
     work.start("sim", lambda: start_simulator(material, "--speed", "0"))
     rig = RigModel.default()
     plan_options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
-    plan = make_plan(rate, seed, rig=rig, **plan_options)
+    try:
+        plan = make_plan(rate, seed, rig=rig, **plan_options)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            stop_simulator(work.join("sim")[0])  # started alongside the plan: take it down with the plan
+        raise
     try:
         proc, url = work.join("sim")
     except SimulatorStartError as error:
-        raise SessionError(f"the simulator did not start: {error}") from None
+        raise SessionError(one_line(f"the simulator did not start: {error}")) from None
     try:
         store = Store(db)
         plan_id = store.add_plan(plan.to_dict())
@@ -219,7 +226,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         online = OnlineReconstruction(store, run_id, every=every, output=table_path,
                                       reference=lambda: work.join("truth"), final_estimate=False)
         online.attach(engine).start()
-        work.start("truth", lambda: material_table(material), low_priority=True)
+        work.start("truth", lambda: material_table(material) if truth is None else truth, low_priority=True)
         t_acquire = time.perf_counter()
         state = follow_run(engine, online, run_id, on_progress)
         acquisition_seconds = time.perf_counter() - t_acquire

@@ -35,8 +35,10 @@ import time
 from dataclasses import dataclass
 
 from ..errors import GonioError
+from ..reconstruction.materials import check_material
 from .engine import RunEngine
 from .online import OnlineReconstruction
+from .plan_file import MAX_EXPOSURE_MS
 from .store import NotFound
 
 #: Readings between two online reconstructions, unless the caller says otherwise.
@@ -121,7 +123,10 @@ class AcquireSession:
     every : int
         Reconstruct online every ``every`` readings.
     reference : str, optional
-        Ground truth to score the final table against (a built-in material or a table file).
+        Ground truth to score the final table against (a built-in material or a table file),
+        checked whole before anything is stored or measured (the run's own reference too, when
+        going on with a run): a bad one is a :class:`~gonio.reconstruction.merl.MerlFormatError`
+        or :class:`~gonio.reconstruction.materials.UnknownMaterial` now, not after the run.
     output : path, optional
         Where to write the final table (MERL ``.binary``).
     """
@@ -130,6 +135,13 @@ class AcquireSession:
                  reference=None, output=None):
         if (plan is None) == (run_id is None):
             raise SessionError("give either a plan (a new run) or a run id (go on with one)")
+        if exposure_ms is not None and not (isinstance(exposure_ms, (int, float)) and not isinstance(exposure_ms, bool)
+                                            and 0 < exposure_ms <= MAX_EXPOSURE_MS):
+            raise SessionError(f"exposure {exposure_ms!r} ms is not a number > 0 and at most {MAX_EXPOSURE_MS:g}")
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise SessionError(f"every {every!r} is not a number of readings >= 1")
+        if reference is not None:
+            check_material(reference, "reference")  # now, not after the whole run
         self.store = store
         self.device_url = device_url
         self.every = every
@@ -142,9 +154,11 @@ class AcquireSession:
             run_id = store.create_run(plan_id, device_url, reference=reference, options=options)
         else:
             try:
-                store.get_run(run_id)
+                run = store.get_run(run_id)
             except NotFound as error:
                 raise NotFound(f"{store.path}: {error}") from None
+            if reference is None and run.get("reference"):
+                check_material(run["reference"], f"run {run_id}'s reference")
         self.run_id = run_id
 
     def run(self, on_progress=None) -> AcquireResult:

@@ -17,6 +17,7 @@ horizon:
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -126,9 +127,41 @@ def load_material(name_or_path):
 class UnknownMaterial(GonioError, ValueError):
     """A material that is neither a built-in name nor a MERL ``.binary`` file."""
 
-    def __init__(self, name):
-        super().__init__(f"unknown material {name!r}: give a built-in ({', '.join(BUILTIN)}) "
+    def __init__(self, name, what="material"):
+        shown = repr(str(name)) if len(str(name)) <= 80 else repr(str(name)[:77] + "...")
+        super().__init__(f"unknown {what} {shown}: give a built-in ({', '.join(BUILTIN)}) "
                          "or a MERL file NAME.binary")
+
+
+def check_material(name, what="material"):
+    """The table of ``name`` if it is a usable material: a built-in, or a valid MERL table (read, checked whole).
+
+    For a check *before* a long run, so that a bad reference or material
+    fails in a second, not after the run: the table is read
+    (:func:`~gonio.reconstruction.merl.read_merl` checks its size, header,
+    values and that it has a measured cell) and dropped.  A path that is
+    not a regular file (a folder, a FIFO, a device, a symlink loop, a
+    ``~user`` that does not exist) is refused before anything is opened.
+    Raises :class:`UnknownMaterial` for a name that is neither a built-in
+    nor a file, :class:`~gonio.reconstruction.merl.MerlFormatError` for a
+    file that is not a usable table; returns the table.
+    """
+    from ..files import check_path
+    from .merl import MerlFormatError, read_merl
+
+    name = str(name)
+    if is_builtin(name):
+        return builtin_table(name)
+    if not name.endswith(".binary") and not os.path.lexists(name):
+        raise UnknownMaterial(name, what)
+
+    def refuse(problem):
+        return MerlFormatError(f"{what} {name}", problem)
+    path, _ = check_path(name, refuse)
+    try:
+        return read_merl(path)
+    except MerlFormatError as error:
+        raise MerlFormatError(f"{what} {name}", error.problem) from None
 
 
 def material_table(name):

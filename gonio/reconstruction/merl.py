@@ -150,8 +150,8 @@ def read_merl(path) -> np.ndarray:
     MerlFormatError
         If the path is missing, is a directory or not a regular file; if the
         file is shorter than the header, or than or longer than 34,992,012
-        bytes; if the header dimensions are not 90 90 180; or if any value
-        is NaN or infinite.
+        bytes; if the header dimensions are not 90 90 180; if any value
+        is NaN or infinite; or if no value is >= 0 (no cell measured).
     OSError
         If the file exists but cannot be read (permissions, I/O error).
     """
@@ -206,6 +206,10 @@ def read_merl(path) -> np.ndarray:
             path,
             f"{int(bad.sum())} NaN or infinite values; {_first_bad_cell(bad)}",
         )
+
+    if not (values >= 0).any():
+        raise MerlFormatError(path, "no measured value: every value is negative (MERL's mark of an unmeasured "
+                                    "cell), so there is nothing to render, sample or compare")
 
     # File order is (channel, theta_h, theta_d, phi_d); gonio's is channel last.
     table = np.empty(TABLE_SHAPE, dtype=np.float64)

@@ -30,6 +30,10 @@ from .sampling import DEFAULT_BLOCK, sample_cells
 __all__ = ["run_trial", "check_rate", "sample_reference", "format_block"]
 
 
+#: The largest relative noise of a reading a trial simulates.
+MAX_NOISE = 1.0
+
+
 def check_rate(rate) -> float:
     """``rate`` as a float in (0, 1]; a :class:`ValueError` naming the accepted range otherwise."""
     try:
@@ -72,8 +76,17 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
     rate = check_rate(rate)
     if not np.isfinite(noise) or noise < 0:
         raise ValueError(f"noise {noise} must be a finite relative standard deviation >= 0")
+    if not np.isfinite(noise) or noise > MAX_NOISE:
+        raise ValueError(f"noise {noise} is above {MAX_NOISE:g}: a relative standard deviation over 1 gives "
+                         "mostly negative readings")
     valid = valid_mask(reference)
+    if not valid.any():
+        raise ValueError("the reference has no measured cell (every value is negative, MERL's mark of an "
+                         "unmeasured cell): nothing to sample")
     cells = sample_cells(valid, rate, seed=seed, block=block)
+    if cells.size == 0:
+        raise ValueError(f"rate {rate:g} samples no cell of the reference's {int(valid.sum()):,} valid cells; "
+                         "give a higher rate")
     values = reference.reshape(-1, TABLE_SHAPE[-1])[cells].astype(np.float64)
     if noise > 0:
         rng = np.random.default_rng(seed)
