@@ -17,11 +17,22 @@ builtins still catches what it expects::
         print(f"gonio: error: {error}")
 
 An exception that is *not* a :class:`GonioError` is a bug, and is reported as one.
+A message is one line: :func:`one_line` folds one built from multi-line text
+(a child process's stderr, a wrapped exception).
 """
 
 from __future__ import annotations
 
-__all__ = ["GonioError"]
+__all__ = ["MAX_MESSAGE", "GonioError", "one_line"]
+
+#: The longest error message line; a longer one (a wrapped exception's text) is cut there.
+MAX_MESSAGE = 2000
+
+
+def one_line(text, limit=MAX_MESSAGE) -> str:
+    """``text`` on one line: its lines stripped and joined with `` | ``, cut to ``limit`` characters."""
+    joined = " | ".join(line.strip() for line in str(text).splitlines() if line.strip())
+    return joined if len(joined) <= limit else joined[:limit - 3] + "..."
 
 
 class GonioError(Exception):

@@ -28,7 +28,7 @@ import shlex
 import sys
 
 from .. import __version__
-from ..errors import GonioError
+from ..errors import GonioError, one_line
 from .acquire import add_acquire, add_demo
 from .bench import add_bench
 from .options import PROG, Parser, UsageError
@@ -36,7 +36,7 @@ from .rig import add_plan, add_rig, add_sim
 from .serve import add_serve
 from .tables import add_eval, add_render, add_trial
 
-__all__ = ["ERROR_STATUS", "PROG", "UsageError", "build_parser", "main"]
+__all__ = ["ERROR_STATUS", "PROG", "UsageError", "build_parser", "main", "one_line"]
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -74,16 +74,16 @@ def exit_status(error) -> int | None:
 
 
 def _message(error, args) -> str:
-    """The one line that reports ``error`` on stderr."""
+    """The one line that reports ``error`` on stderr (never more than one, whatever the error's text)."""
     if isinstance(error, KeyboardInterrupt):
         hint = ""
         if getattr(args, "bench", None):
             hint = f"; the results so far are in {args.out}, run the same command with --resume to go on"
-        return f"{PROG}: interrupted{hint}"
+        return one_line(f"{PROG}: interrupted{hint}")
     if isinstance(error, OSError):
         where = f"{error.filename}: " if error.filename else ""
-        return f"{PROG}: error: {where}{error.strerror or error}"
-    return f"{PROG}: error: {error}"
+        return one_line(f"{PROG}: error: {where}{error.strerror or error}")
+    return one_line(f"{PROG}: error: {error}")
 
 
 def main(argv=None) -> int:

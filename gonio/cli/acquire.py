@@ -72,7 +72,7 @@ def add_acquire(sub):
     p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
     p.add_argument("--run", type=options.positive_int, metavar="ID",
                    help="go on with this run of the store (paused, failed or interrupted) instead of a new one")
-    p.add_argument("--exposure", type=options.positive_float, default=None, metavar="MS",
+    p.add_argument("--exposure", type=options.exposure, default=None, metavar="MS",
                    help="exposure of a reading and of the lamp reference in ms (default: the plan's, "
                         f"{DEFAULT_EXPOSURE_MS:g} unless the plan names another)")
     p.add_argument("--every", type=options.positive_int, default=5000, metavar="K",
@@ -141,7 +141,7 @@ def add_demo(sub):
     p.add_argument("--rate", type=options.rate, default=0.05,
                    help="share of the valid cells to measure (default 0.05)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the plan's draw (default 0)")
-    p.add_argument("--exposure", type=options.positive_float, default=None, metavar="MS",
+    p.add_argument("--exposure", type=options.exposure, default=None, metavar="MS",
                    help=f"exposure of a reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
     p.add_argument("--every", type=options.positive_int, default=None, metavar="K",
                    help="reconstruct online every K readings (default: four times per run)")

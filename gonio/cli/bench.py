@@ -55,7 +55,7 @@ def add_bench_paper_table(benches):
                     "a minute or more per trial.")
     p.add_argument("--rates", type=options.rate, nargs="+", default=list(common.PROTOCOL_RATES), metavar="RATE",
                    help="sampling rates (default " + " ".join(f"{r:g}" for r in common.PROTOCOL_RATES) + ")")
-    p.add_argument("--seeds", type=options.positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    p.add_argument("--seeds", type=options.seeds, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
     p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
                    help="materials (default the seed's six)")
     p.add_argument("--remeasure-speed", action="store_true",
@@ -120,7 +120,7 @@ def add_bench_paper_blocks(benches):
     p.add_argument("--blocks", type=options.block, nargs="+", default=list(paper_blocks.DEFAULT_BLOCKS),
                    metavar="AxBxC", help="block shapes (default "
                    + " ".join("x".join(map(str, b)) for b in paper_blocks.DEFAULT_BLOCKS) + ")")
-    p.add_argument("--seeds", type=options.positive_int, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
+    p.add_argument("--seeds", type=options.seeds, default=1, metavar="N", help="seeds 0..N-1 (default 1)")
     _common_bench_options(p)
     p.set_defaults(func=cmd_bench_paper_blocks)
 
@@ -232,7 +232,9 @@ def add_bench_service(benches):
 
 def cmd_bench_service(args):
     from ..bench import service
+    from ..reconstruction.materials import check_material
 
+    check_material(args.material)  # before a server and a simulator start for it
     data = service.run(material=args.material, rate=args.rate, pollers=args.pollers, interval=args.interval,
                        out=args.out, command=args.command)
     keys = ("readings_per_s", "poll_p50_ms", "poll_p99_ms", "poll_p99_reconstructing_ms", "poll_p99_final_ms",

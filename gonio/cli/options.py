@@ -68,35 +68,66 @@ def block(text):
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
-def non_negative_int(text):
+#: The largest integer an option takes (an SQLite integer; a seed, a run id, a count).
+MAX_INT = 2 ** 63 - 1
+#: The most seeds a benchmark runs (each is a full reconstruction per material and rate).
+MAX_SEEDS = 1000
+
+
+def _integer(text, minimum, maximum):
     try:
-        value = int(text)
+        value = int(text) if len(str(text)) <= 40 else None
     except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 0")
+        value = None
+    if value is None or not minimum <= value <= maximum:
+        accepted = f">= {minimum} (and below 2**63)" if maximum == MAX_INT else f"in {minimum}..{maximum}"
+        raise argparse.ArgumentTypeError(f"{_shown(text)} is not an integer {accepted}")
     return value
 
 
+def _shown(text):
+    text = repr(text)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def non_negative_int(text):
+    return _integer(text, 0, MAX_INT)
+
+
 def positive_int(text):
+    return _integer(text, 1, MAX_INT)
+
+
+def seeds(text):
+    """A number of seeds, 1..MAX_SEEDS."""
+    return _integer(text, 1, MAX_SEEDS)
+
+
+def exposure(text):
+    """An exposure in ms: > 0 and at most :data:`~gonio.acquisition.plan_file.MAX_EXPOSURE_MS`."""
+    from ..acquisition.plan_file import MAX_EXPOSURE_MS
+
     try:
-        value = int(text)
+        value = float(text)
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 1")
+        value = 0.0
+    if not (math.isfinite(value) and 0 < value <= MAX_EXPOSURE_MS):
+        raise argparse.ArgumentTypeError(f"exposure {_shown(text)} is not a number of ms > 0 and at most "
+                                         f"{MAX_EXPOSURE_MS:g}")
     return value
 
 
 def noise(text):
-    """A relative standard deviation >= 0."""
+    """A relative standard deviation in 0..1."""
+    from ..reconstruction.trial import MAX_NOISE
+
     try:
         value = float(text)
     except ValueError:
         value = -1.0
-    if not (math.isfinite(value) and value >= 0):
+    if not (math.isfinite(value) and 0 <= value <= MAX_NOISE):
         raise argparse.ArgumentTypeError(
-            f"noise {text!r} is not a relative standard deviation >= 0 (e.g. 0.01 for 1 %)")
+            f"noise {_shown(text)} is not a relative standard deviation in 0..{MAX_NOISE:g} (e.g. 0.01 for 1 %)")
     return value
 
 

@@ -169,7 +169,7 @@ def add_plan(sub):
                    help="block shape of the per-block draw (default 10x10x10)")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the draw (default 0)")
-    p.add_argument("--exposure", type=options.positive_float, default=DEFAULT_EXPOSURE_MS, metavar="MS",
+    p.add_argument("--exposure", type=options.exposure, default=DEFAULT_EXPOSURE_MS, metavar="MS",
                    help=f"exposure of each reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
     p.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write")
     p.add_argument("--json", action="store_true",

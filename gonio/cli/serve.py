@@ -38,4 +38,10 @@ def cmd_serve(args):
         raise UsageError(f"{db}: is a folder; give the store's file name")
     if not db.parent.is_dir():
         raise UsageError(f"{db}: folder {db.parent} does not exist")
-    serve(db, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
+    try:
+        serve(db, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
+    except OSError as error:
+        if error.filename is not None:
+            raise
+        # a host that does not resolve, a port in use: name where it tried to listen
+        raise UsageError(f"cannot listen on {args.host}:{args.port}: {error.strerror or error}") from None
