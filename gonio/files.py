@@ -68,10 +68,14 @@ def check_path(path, error):
     ``~user`` that does not exist is refused from its ``stat`` alone, so a
     check never blocks and never has side effects.
     """
+    text = os.fspath(path)
     try:
-        path = Path(os.path.expanduser(os.fspath(path)))
-    except (KeyError, RuntimeError, TypeError, ValueError):  # ~nosuchuser (KeyError on 3.11, RuntimeError later)
-        raise error("no such user's home folder (a path starting with ~NAME)") from None
+        expanded = os.path.expanduser(text)
+    except (KeyError, RuntimeError, TypeError, ValueError):
+        expanded = text
+    if str(text).startswith("~") and expanded == text:  # ~nosuchuser: left as it is
+        raise error("no such user's home folder (a path starting with ~NAME)")
+    path = Path(expanded)
     try:
         st = os.stat(path)
     except OSError as exc:
