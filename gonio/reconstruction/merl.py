@@ -165,8 +165,13 @@ def read_merl(path) -> np.ndarray:
     if not stat.S_ISREG(st.st_mode):
         raise MerlFormatError(path, "not a regular file (a MERL table is a plain file)")
 
-    with open(path, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
+    # Non-blocking, and checked again once open: a file swapped for a FIFO after the stat cannot hang the read.
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise MerlFormatError(path, "not a regular file (a MERL table is a plain file)")
+        size = st.st_size
         if size < HEADER_BYTES:
             raise MerlFormatError(
                 path,
