@@ -168,7 +168,17 @@ def special_paths(root):
     return paths
 
 
-def build_corpus(root, big_tables=True):
+def _files(work, folder, edits, name, base, edited):
+    """The bad files of ``folder`` and those the lines of ``edits`` make from ``base`` (written into ``work``)."""
+    paths = sorted(str(p) for p in (DATA / folder).iterdir())
+    for i, (key, raw) in enumerate(_edits(DATA / edits)):
+        path = work / name.format(f"{i:03d}-{_safe(key)}")
+        path.write_text(edited(base, key, raw), encoding="utf-8")
+        paths.append(str(path))
+    return paths
+
+
+def build_corpus(root):
     """Every case of the corpus, its files written under ``root``; a list of :class:`Case`."""
     root = Path(root)
     specials = special_paths(root / "special")
@@ -180,35 +190,24 @@ def build_corpus(root, big_tables=True):
     fixed["notsqlite"] = str(DATA / "cases.txt")
     fixed["emptyfile"] = str(DATA / "tables" / "empty.binary")
 
-    plans = sorted(str(p) for p in (DATA / "plans").iterdir())
-    base = json.loads((DATA / "base_plan.json").read_text(encoding="utf-8"))
-    for i, (key, raw) in enumerate(_edits(DATA / "plan_edits.txt")):
-        path = work / f"plan-{i:03d}-{_safe(key)}.json"
-        path.write_text(_edited_plan(base, key, raw), encoding="utf-8")
-        plans.append(str(path))
-
-    rigs = sorted(str(p) for p in (DATA / "rigs").iterdir())
-    base_rig = tomllib.loads((DATA / "base_rig.toml").read_text(encoding="utf-8"))
-    for i, (key, raw) in enumerate(_edits(DATA / "rig_edits.txt")):
-        path = work / f"rig-{i:03d}-{_safe(key)}.toml"
-        path.write_text(_edited_rig(base_rig, key, raw), encoding="utf-8")
-        rigs.append(str(path))
+    plans = _files(work, "plans", "plan_edits.txt", "plan-{}.json",
+                   json.loads((DATA / "base_plan.json").read_text(encoding="utf-8")), _edited_plan)
+    rigs = _files(work, "rigs", "rig_edits.txt", "rig-{}.toml",
+                  tomllib.loads((DATA / "base_rig.toml").read_text(encoding="utf-8")), _edited_rig)
     huge_rig = work / "rig-huge.toml"
     huge_rig.write_text((DATA / "base_rig.toml").read_text() + ("# padding\n" * 300_000))
     rigs.append(str(huge_rig))
 
     tables = sorted(str(p) for p in (DATA / "tables").iterdir())
-    generated = {}
-    if big_tables:
-        generated = {"neg_table": work / "all-negative.binary", "nan_table": work / "nan.binary",
-                     "truncated_table": work / "truncated.binary", "long_table": work / "too-long.binary",
-                     "zero_header_table": work / "zero-header.binary"}
-        _merl(generated["neg_table"], -1.0)
-        _merl(generated["nan_table"], float("nan"))
-        _merl(generated["truncated_table"], 0.5, size=MERL_BYTES // 2)
-        _merl(generated["long_table"], 0.5, size=MERL_BYTES + 8)
-        _merl(generated["zero_header_table"], 0.5, header=(0, 0, 0))
-        tables += [str(p) for p in generated.values()]
+    generated = {"neg_table": work / "all-negative.binary", "nan_table": work / "nan.binary",
+                 "truncated_table": work / "truncated.binary", "long_table": work / "too-long.binary",
+                 "zero_header_table": work / "zero-header.binary"}
+    _merl(generated["neg_table"], -1.0)
+    _merl(generated["nan_table"], float("nan"))
+    _merl(generated["truncated_table"], 0.5, size=MERL_BYTES // 2)
+    _merl(generated["long_table"], 0.5, size=MERL_BYTES + 8)
+    _merl(generated["zero_header_table"], 0.5, header=(0, 0, 0))
+    tables += [str(p) for p in generated.values()]
     fixed.update({k: str(v) for k, v in generated.items()})
     link = work / "link-to-bad-plan.json"
     if not link.is_symlink():
