@@ -150,8 +150,8 @@ def read_merl(path) -> np.ndarray:
     MerlFormatError
         If the path is missing, is a directory or not a regular file; if the
         file is shorter than the header, or than or longer than 34,992,012
-        bytes; if the header dimensions are not 90 90 180; or if any value
-        is NaN or infinite.
+        bytes; if the header dimensions are not 90 90 180; if any value
+        is NaN or infinite; or if no value is >= 0 (no cell measured).
     OSError
         If the file exists but cannot be read (permissions, I/O error).
     """
@@ -165,8 +165,13 @@ def read_merl(path) -> np.ndarray:
     if not stat.S_ISREG(st.st_mode):
         raise MerlFormatError(path, "not a regular file (a MERL table is a plain file)")
 
-    with open(path, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
+    # Non-blocking, and checked again once open: a file swapped for a FIFO after the stat cannot hang the read.
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise MerlFormatError(path, "not a regular file (a MERL table is a plain file)")
+        size = st.st_size
         if size < HEADER_BYTES:
             raise MerlFormatError(
                 path,
@@ -206,6 +211,10 @@ def read_merl(path) -> np.ndarray:
             path,
             f"{int(bad.sum())} NaN or infinite values; {_first_bad_cell(bad)}",
         )
+
+    if not (values >= 0).any():
+        raise MerlFormatError(path, "no measured value: every value is negative (MERL's mark of an unmeasured "
+                                    "cell), so there is nothing to render, sample or compare")
 
     # File order is (channel, theta_h, theta_d, phi_d); gonio's is channel last.
     table = np.empty(TABLE_SHAPE, dtype=np.float64)
