@@ -1,4 +1,4 @@
-"""``gonio bench service``: readings per second end to end through the REST API, and how fast progress polls stay.
+"""``gonio bench service``: readings per second end to end through the REST API, unloaded and under load.
 
 A real ``gonio serve`` process (uvicorn on a free loopback port, a fresh
 store in a temporary folder) and a simulator process (``gonio sim --speed
@@ -7,23 +7,36 @@ serial link, the engine, the store and the service) are started.  Through
 the HTTP API the bench registers the simulator's port as a device, plans a
 run at ``rate`` (5 %: about 44,000 readings), creates it with the material
 as its reference and starts it; the service reconstructs online (every
-fifth of the plan) while it measures.  Meanwhile ``pollers`` concurrent pollers (tasks of one
-asyncio thread) poll ``GET /runs/{id}`` in a loop, ``interval`` seconds
-apart each, timing every answer.
+fifth of the plan) while it measures.
 
-Figures: ``readings_per_s`` -- readings stored / acquisition wall time
-(from the answer to ``POST /runs/{id}/start`` to the first poll that sees
-the run completed); ``poll_p50_ms`` / ``poll_p99_ms`` -- latency of the
-polls during the acquisition (online reconstructions included); the p99 of
-the polls made while an online reconstruction was running and while the
-final table was being made are reported beside it.  Targets:
-:data:`TARGET_READINGS_PER_S` and :data:`TARGET_POLL_P99_MS`.  Polls come from this
-process and the machine is shared by the three processes, so the figures
-depend on the load (the load average is recorded).
+It does that twice, one after the other, each with a fresh service and
+simulator: **unloaded** (one poller) and **loaded** (``pollers`` pollers
+polling ``GET /runs/{id}`` every ``interval`` seconds each, and ``streams``
+server-sent-event streams, half following ``/runs/{id}/events/stream`` and
+half ``/events``).  The pollers and streams are tasks of one asyncio loop in
+a thread of the bench process; a poll is one keep-alive ``GET`` written and
+parsed by hand (an HTTP client library would cost the bench more CPU than
+the service's answer, on the same machine).
+
+Figures of each phase: ``readings_per_s`` -- readings stored / acquisition
+wall time (from the answer to ``POST /runs/{id}/start`` to the first poll
+that sees the run completed); ``poll_p50_ms`` / ``poll_p99_ms`` /
+``poll_max_ms`` -- latency of the polls during the acquisition (online
+reconstructions included), with the p99 while an online reconstruction ran
+and while the final table was made beside them; ``stream_lag_p50_ms`` /
+``stream_lag_max_ms`` -- from a stored event's time to its arrival on a
+stream (every stream must get every event of the run).  Targets: the loaded
+run stores at least :data:`TARGET_READINGS_PER_S` readings/s and at least
+:data:`TARGET_RATE_RATIO` of the unloaded run's rate, its poll p99 is at most
+:data:`TARGET_POLL_P99_MS`, and no poll or stream fails.  The machine is
+shared by the three processes, so the figures depend on the load (the load
+average is recorded).
 """
 
 from __future__ import annotations
 
+import asyncio
+import json
 import os
 import secrets
 import shutil
@@ -32,6 +45,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from ..reconstruction.sampling import percent
 from ..self_command import gonio_command
@@ -41,12 +55,19 @@ from .common import fmt, markdown_table
 NAME = "service"
 DEFAULT_MATERIAL = "glossy-plastic"
 DEFAULT_RATE = 0.05
-DEFAULT_POLLERS = 4
-DEFAULT_INTERVAL = 0.02
+DEFAULT_POLLERS = 50
+DEFAULT_STREAMS = 50
+DEFAULT_INTERVAL = 0.1
+#: Pollers of the unloaded run (its latency figures come from them).
+UNLOADED_POLLERS = 1
 TARGET_READINGS_PER_S = 300.0
 TARGET_POLL_P99_MS = 50.0
+#: The loaded run's acquisition rate over the unloaded run's, at least.
+TARGET_RATE_RATIO = 0.9
 START_TIMEOUT = 90.0
 RUN_TIMEOUT = 1800.0
+#: Seconds the streams get, after the final table, to deliver its event.
+STREAM_GRACE_S = 10.0
 
 
 def percentile(values, q):
@@ -58,57 +79,147 @@ def percentile(values, q):
     return values[rank]
 
 
-class _Pollers(threading.Thread):
-    """``count`` pollers as tasks of one asyncio loop in a thread of their own.
+async def _read_response(reader):
+    """Status of one HTTP/1.1 answer with a ``Content-Length`` (its body is read and dropped)."""
+    parts = (await reader.readline()).split()
+    if len(parts) < 2 or not parts[0].startswith(b"HTTP/"):
+        raise ValueError("not an HTTP answer")
+    length = 0
+    while True:
+        line = await reader.readline()
+        if line in (b"\r\n", b"\n", b""):
+            break
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    await reader.readexactly(length)
+    return int(parts[1])
 
-    One thread, not one per poller: threads of this process would wait for
+
+class _Load(threading.Thread):
+    """``pollers`` pollers and ``streams`` event streams as tasks of one asyncio loop in a thread of their own.
+
+    One thread, not one per client: threads of this process would wait for
     each other's GIL after every answer, which adds milliseconds to the
     latency measured that the service has nothing to do with.
     """
 
-    def __init__(self, url, run_id, count, interval):
+    def __init__(self, url, run_id, pollers, interval, streams):
         super().__init__(daemon=True)
-        self.url, self.run_id, self.count, self.interval = url, run_id, count, interval
+        self.url, self.run_id, self.pollers, self.interval = url, run_id, pollers, interval
         self.samples = []  # (monotonic start, seconds, status)
+        paths = (f"/runs/{run_id}/events/stream", "/events")
+        self.streams = [{"path": paths[i % 2], "status": None, "errors": 0, "ids": set(), "lags": [],
+                         "progress": 0, "final": False} for i in range(streams)]
         self._stopping = None
         self._loop = None
+        self._tasks = []
+        self._waiting = pollers + streams
         self.ready = threading.Event()
+        self.failure = None
 
     def run(self):
-        import asyncio
+        try:
+            asyncio.run(self._main())
+        except BaseException as error:  # reported by the bench
+            self.failure = error
+            self.ready.set()
 
-        asyncio.run(self._main())
+    def _one_ready(self):
+        self._waiting -= 1
+        if self._waiting <= 0:
+            self.ready.set()
+
+    async def _poll(self):
+        parts = urlsplit(self.url)
+        request = f"GET /runs/{self.run_id} HTTP/1.1\r\nHost: {parts.netloc}\r\n\r\n".encode()
+        reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+        self._one_ready()
+        try:
+            while not self._stopping.is_set():
+                t0 = time.monotonic()
+                status = None
+                try:
+                    if writer is None:
+                        reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+                    writer.write(request)
+                    status = await _read_response(reader)
+                except (OSError, ValueError, asyncio.IncompleteReadError):
+                    if writer is not None:
+                        writer.close()
+                    reader = writer = None
+                self.samples.append((t0, time.monotonic() - t0, status))
+                if self.interval:
+                    try:
+                        await asyncio.wait_for(self._stopping.wait(), self.interval)
+                    except TimeoutError:
+                        pass
+        finally:
+            if writer is not None:
+                writer.close()
+
+    def _dispatch(self, stats, event):
+        if event.get("event") == "progress":
+            stats["progress"] += 1
+            return
+        if "id" not in event or "data" not in event:
+            return
+        data = json.loads(event["data"])
+        stats["lags"].append(time.time() - data["time"])
+        stats["ids"].add(data["id"])
+        if data.get("kind") == "reconstruction" and data.get("run_id") == self.run_id:
+            stats["final"] = True
+
+    async def _stream(self, http, stats):
+        import httpx
+
+        first = True
+        try:
+            async with http.stream("GET", stats["path"]) as response:
+                stats["status"] = response.status_code
+                event = {}
+                async for line in response.aiter_lines():
+                    if first:
+                        first = False
+                        self._one_ready()
+                    if not line:
+                        if event:
+                            self._dispatch(stats, event)
+                        event = {}
+                    elif not line.startswith(":"):
+                        field, _, value = line.partition(":")
+                        event[field] = value[1:] if value.startswith(" ") else value
+        except httpx.HTTPError:
+            stats["errors"] += 1
+        finally:
+            if first:
+                self._one_ready()
 
     async def _main(self):
-        import asyncio
-
         import httpx
 
         self._loop = asyncio.get_running_loop()
         self._stopping = asyncio.Event()
-        limits = httpx.Limits(max_connections=self.count, max_keepalive_connections=self.count)
-        async with httpx.AsyncClient(base_url=self.url, timeout=30.0, limits=limits) as http:
-            async def poll():
-                while not self._stopping.is_set():
-                    t0 = time.monotonic()
-                    try:
-                        status = (await http.get(f"/runs/{self.run_id}")).status_code
-                    except httpx.HTTPError:
-                        status = None
-                    self.samples.append((t0, time.monotonic() - t0, status))
-                    if self.interval:
-                        try:
-                            await asyncio.wait_for(self._stopping.wait(), self.interval)
-                        except TimeoutError:
-                            pass
-
-            tasks = [asyncio.create_task(poll()) for _ in range(self.count)]
+        if not self.pollers and not self.streams:
             self.ready.set()
-            await asyncio.gather(*tasks)
+        limits = httpx.Limits(max_connections=max(1, len(self.streams)))
+        timeout = httpx.Timeout(30.0, read=120.0)
+        async with httpx.AsyncClient(base_url=self.url, timeout=timeout, limits=limits) as http:
+            self._tasks = [asyncio.create_task(self._poll()) for _ in range(self.pollers)]
+            self._tasks += [asyncio.create_task(self._stream(http, stats)) for stats in self.streams]
+            results = await asyncio.gather(*self._tasks, return_exceptions=True)
+        for result in results:
+            if isinstance(result, Exception):
+                raise result
+
+    def _stop_all(self):
+        self._stopping.set()
+        for task in self._tasks[self.pollers:]:
+            task.cancel()
 
     def stop(self):
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._stopping.set)
+            self._loop.call_soon_threadsafe(self._stop_all)
         self.join(30)
 
 
@@ -138,16 +249,52 @@ def _checked(response, what):
     return response.json()
 
 
+def _cpu_seconds(pid):
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``); None elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _share(before, after, seconds):
+    """CPU used between two readings of :func:`_cpu_seconds`, as a share of one core."""
+    return None if before is None or after is None or seconds <= 0 else (after - before) / seconds
+
+
+def _load_average():
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _ms(values, q):
+    value = percentile(values, q)
+    return None if value is None else 1000 * value
+
+
+def _stream_figures(load, events):
+    """The streams' figures: failures, events missed, lag of stored events, progress events per stream."""
+    expected = {e["id"] for e in events}
+    lags = [lag for s in load.streams for lag in s["lags"]]
+    failed = sum(1 for s in load.streams if s["errors"] or s["status"] != 200)
+    missed = sum(len(expected - s["ids"]) for s in load.streams)
+    return {"streams_failed": failed, "stream_events": sum(len(s["ids"]) for s in load.streams),
+            "stream_events_missed": missed, "stream_progress_events": sum(s["progress"] for s in load.streams),
+            "stream_lag_p50_ms": _ms(lags, 0.50), "stream_lag_max_ms": _ms(lags, 1.0)}
+
+
 def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLERS, interval=DEFAULT_INTERVAL,
-            seed=0) -> dict:
-    """Run the bench once; the figures (see the module docstring)."""
+            streams=DEFAULT_STREAMS, seed=0) -> dict:
+    """One run under ``pollers`` pollers and ``streams`` event streams; its figures (module docstring)."""
     import httpx
 
     from ..sim.launch import start_simulator, stop_simulator
 
     folder = Path(tempfile.mkdtemp(prefix="gonio-bench-service-"))
     token = secrets.token_urlsafe(24)
-    sim = server = None
+    sim = server = load = None
+    load_average = _load_average()
     try:
         holder = {}
         sim_thread = threading.Thread(target=lambda: holder.update(sim=start_simulator(material, "--speed", "0")),
@@ -166,10 +313,13 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
             run = _checked(http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"],
                                                     "reference": material}), "POST /runs")
             run_id = run["id"]
-            polling = _Pollers(url, run_id, pollers, interval)
-            polling.start()
-            polling.ready.wait(30)
-            time.sleep(0.5)  # pollers connected
+            load = _Load(url, run_id, pollers, interval, streams)
+            load.start()
+            load.ready.wait(60)
+            if load.failure is not None:
+                raise common.BenchError(f"the pollers and streams could not connect: {load.failure!r}")
+            time.sleep(0.5)  # every client connected and idle
+            cpu_start = _cpu_seconds(server.pid), _cpu_seconds(sim.pid), _cpu_seconds(os.getpid())
             _checked(http.post(f"/runs/{run_id}/start"), "POST /runs/{id}/start")
             t_start = time.monotonic()
             t_acquired = None
@@ -178,6 +328,7 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
                 view = _checked(http.get(f"/runs/{run_id}"), "GET /runs/{id}")
                 if t_acquired is None and view["state"] != "running":
                     t_acquired = time.monotonic()
+                    cpu_end = _cpu_seconds(server.pid), _cpu_seconds(sim.pid), _cpu_seconds(os.getpid())
                     if view["state"] != "completed":
                         raise common.BenchError(f"the run ended {view['state']}: {view['reason']}")
                 if t_acquired is not None and (view["estimate"] or {}).get("final"):
@@ -186,40 +337,44 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
             else:
                 raise common.BenchError(f"the run did not finish within {RUN_TIMEOUT:g} s")
             t_final = time.monotonic()
-            polling.stop()
+            grace = t_final + STREAM_GRACE_S
+            while time.monotonic() < grace and not all(s["final"] for s in load.streams):
+                time.sleep(0.05)
+            load.stop()
             events = _checked(http.get(f"/runs/{run_id}/events", params={"limit": 10000}), "GET events")["events"]
         # online reconstruction intervals, on this clock: an estimate event's time is when it ended
         offset = time.time() - time.monotonic()
         busy = [(e["data"]["time"] - offset - e["data"]["seconds"], e["data"]["time"] - offset)
                 for e in events if e["kind"] == "estimate" and e["data"].get("seconds") is not None]
-        samples = list(polling.samples)
+        samples = list(load.samples)
         acquiring = [s[1] for s in samples if t_start <= s[0] <= t_acquired]
         reconstructing = [s[1] for s in samples if t_start <= s[0] <= t_acquired
                           and any(a <= s[0] <= b for a, b in busy)]
         finishing = [s[1] for s in samples if t_acquired < s[0] <= t_final]
-        failures = sum(1 for s in samples if s[2] != 200)
         readings = view["progress"]["done"]
         seconds = t_acquired - t_start
-
-        def ms(values, q):
-            value = percentile(values, q)
-            return None if value is None else 1000 * value
-
         return {
-            "material": material, "rate": rate, "seed": seed, "pollers": pollers, "interval_s": interval,
+            "pollers": pollers, "streams": streams, "load_average_at_start": load_average,
             "readings": readings, "planned": plan["entries"], "acquisition_seconds": seconds,
             "readings_per_s": readings / seconds if seconds > 0 else None,
             "plan_seconds": plan_seconds, "final_seconds": t_final - t_acquired,
-            "polls": len(samples), "polls_acquiring": len(acquiring), "poll_failures": failures,
-            "poll_p50_ms": ms(acquiring, 0.50), "poll_p99_ms": ms(acquiring, 0.99),
-            "poll_max_ms": ms(acquiring, 1.0),
-            "polls_reconstructing": len(reconstructing), "poll_p99_reconstructing_ms": ms(reconstructing, 0.99),
-            "polls_final": len(finishing), "poll_p99_final_ms": ms(finishing, 0.99),
+            # shares of one core during the acquisition: the service, the simulator, this bench (its clients)
+            **{f"cpu_{who}": _share(a, b, seconds)
+               for who, a, b in zip(("service", "simulator", "bench"), cpu_start, cpu_end, strict=True)},
+            "polls": len(samples), "polls_acquiring": len(acquiring),
+            "poll_failures": sum(1 for s in samples if s[2] != 200),
+            "poll_p50_ms": _ms(acquiring, 0.50), "poll_p99_ms": _ms(acquiring, 0.99),
+            "poll_max_ms": _ms(acquiring, 1.0),
+            "polls_reconstructing": len(reconstructing), "poll_p99_reconstructing_ms": _ms(reconstructing, 0.99),
+            "polls_final": len(finishing), "poll_p99_final_ms": _ms(finishing, 0.99),
+            **_stream_figures(load, events),
             "online_reconstructions": len(busy),
             "online_reconstruction_seconds": sum(b - a for a, b in busy),
             "metrics": view.get("metrics"), "error_estimate": (view.get("estimate") or {}).get("error_estimate"),
         }
     finally:
+        if load is not None and load.is_alive():
+            load.stop()
         if server is not None and server.poll() is None:
             server.terminate()
             try:
@@ -231,20 +386,39 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def verdicts(unloaded, loaded) -> dict:
+    """The targets' verdicts from the two runs' figures."""
+    ratio = None
+    if unloaded["readings_per_s"] and loaded["readings_per_s"] is not None:
+        ratio = loaded["readings_per_s"] / unloaded["readings_per_s"]
+    p99 = loaded["poll_p99_ms"]
+    result = {
+        "rate_ratio": ratio,
+        "readings_passed": all(r["readings_per_s"] is not None and r["readings_per_s"] >= TARGET_READINGS_PER_S
+                               for r in (unloaded, loaded)),
+        "poll_passed": p99 is not None and p99 <= TARGET_POLL_P99_MS and loaded["poll_failures"] == 0,
+        "ratio_passed": ratio is not None and ratio >= TARGET_RATE_RATIO,
+        "streams_passed": loaded["streams_failed"] == 0 and loaded["stream_events_missed"] == 0,
+    }
+    result["target_f_passed"] = result["poll_passed"] and result["ratio_passed"]
+    result["target_passed"] = all(result[k] for k in ("readings_passed", "poll_passed", "ratio_passed",
+                                                      "streams_passed"))
+    return result
+
+
 def run(*, material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLERS, interval=DEFAULT_INTERVAL,
-        out=common.DEFAULT_OUT, command="gonio bench service") -> dict:
-    """Measure and write ``service.json`` / ``service.md``; returns the data."""
-    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    header = common.machine_header(command, material=material, rate=rate, pollers=pollers, poll_interval_s=interval,
-                                   load_average_at_start=load)
-    result = measure(material=material, rate=rate, pollers=pollers, interval=interval)
-    header["load_average_at_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    per_s, p99 = result["readings_per_s"], result["poll_p99_ms"]
-    result["readings_passed"] = per_s is not None and per_s >= TARGET_READINGS_PER_S
-    result["poll_passed"] = p99 is not None and p99 < TARGET_POLL_P99_MS and result["poll_failures"] == 0
-    result["target_passed"] = result["readings_passed"] and result["poll_passed"]
-    data = {"bench": NAME, "runs": [header], "targets": {"readings_per_s": TARGET_READINGS_PER_S,
-                                                         "poll_p99_ms": TARGET_POLL_P99_MS}, **result}
+        streams=DEFAULT_STREAMS, out=common.DEFAULT_OUT, command="gonio bench service") -> dict:
+    """Measure the unloaded run, then the loaded one, and write ``service.json`` / ``service.md``; the data."""
+    header = common.machine_header(command, material=material, rate=rate, pollers=pollers, streams=streams,
+                                   poll_interval_s=interval, load_average_at_start=_load_average())
+    unloaded = measure(material=material, rate=rate, pollers=UNLOADED_POLLERS, interval=interval, streams=0)
+    loaded = measure(material=material, rate=rate, pollers=pollers, interval=interval, streams=streams)
+    header["load_average_at_end"] = _load_average()
+    data = {"bench": NAME, "runs": [header],
+            "targets": {"readings_per_s": TARGET_READINGS_PER_S, "poll_p99_ms": TARGET_POLL_P99_MS,
+                        "rate_ratio": TARGET_RATE_RATIO},
+            "material": material, "rate": rate, "seed": 0, "interval_s": interval,
+            "unloaded": unloaded, "loaded": loaded, **verdicts(unloaded, loaded)}
     common.ResultFiles(out, NAME).write(data, render_markdown(data))
     return data
 
@@ -253,41 +427,60 @@ def render_markdown(data) -> str:
     def verdict(passed):
         return "**PASS**" if passed else "**FAIL**"
 
-    metrics = data.get("metrics") or {}
+    u, lo = data["unloaded"], data["loaded"]
+    metrics = lo.get("metrics") or {}
+
+    def row(label, key, spec=".1f", target="", passed=None):
+        return (label, fmt(u[key], spec), fmt(lo[key], spec), target, "" if passed is None else verdict(passed))
+
     rows = [
-        ("readings stored / s (end to end)", fmt(data["readings_per_s"], ".0f"),
-         f">= {TARGET_READINGS_PER_S:.0f}", verdict(data["readings_passed"])),
-        ("poll p50 during acquisition (ms)", fmt(data["poll_p50_ms"], ".1f"), "", ""),
-        ("poll p99 during acquisition (ms)", fmt(data["poll_p99_ms"], ".1f"), f"< {TARGET_POLL_P99_MS:.0f}",
-         verdict(data["poll_passed"])),
-        ("poll p99 while an online reconstruction ran (ms)", fmt(data["poll_p99_reconstructing_ms"], ".1f"), "", ""),
-        ("poll p99 while the final table was made (ms)", fmt(data["poll_p99_final_ms"], ".1f"), "", ""),
-        ("slowest poll during acquisition (ms)", fmt(data["poll_max_ms"], ".1f"), "", ""),
+        row("readings stored / s (end to end)", "readings_per_s", ".0f", f">= {TARGET_READINGS_PER_S:.0f}",
+            data["readings_passed"]),
+        ("loaded / unloaded readings per second", "", fmt(data["rate_ratio"], ".1%").replace("%", " %"),
+         f">= {TARGET_RATE_RATIO:.0%}".replace("%", " %"), verdict(data["ratio_passed"])),
+        row("poll p50 during acquisition (ms)", "poll_p50_ms"),
+        row("poll p99 during acquisition (ms)", "poll_p99_ms", target=f"<= {TARGET_POLL_P99_MS:.0f}",
+            passed=data["poll_passed"]),
+        row("slowest poll during acquisition (ms)", "poll_max_ms"),
+        row("poll p99 while an online reconstruction ran (ms)", "poll_p99_reconstructing_ms"),
+        row("poll p99 while the final table was made (ms)", "poll_p99_final_ms"),
+        ("polls during acquisition (failed)", f"{u['polls_acquiring']:,} ({u['poll_failures']})",
+         f"{lo['polls_acquiring']:,} ({lo['poll_failures']})", "0 failed", ""),
+        row("CPU of the service during acquisition (cores)", "cpu_service", ".2f"),
+        row("CPU of the simulator during acquisition (cores)", "cpu_simulator", ".2f"),
+        row("CPU of the bench's clients during acquisition (cores)", "cpu_bench", ".2f"),
+        row("stored event to stream, p50 (ms)", "stream_lag_p50_ms"),
+        row("stored event to stream, slowest (ms)", "stream_lag_max_ms"),
+        ("stream events missed, streams failed", "", f"{lo['stream_events_missed']}, {lo['streams_failed']}",
+         "0, 0", verdict(data["streams_passed"])),
     ]
     return "\n".join([
         "# The REST service under load",
         "",
         common.header_markdown(data["runs"][-1], data["runs"]),
         "",
-        f"A `gonio serve` process and a `gonio sim --material {data['material']} --speed 0` process on a socket; "
-        f"through the HTTP API a {percent(data['rate'])} plan ({data['planned']:,} entries, planned in "
-        f"{data['plan_seconds']:.1f} s), the simulator's port as the device, a run with the material as its "
-        f"reference, started; the service reconstructs online while it measures "
-        f"({data['online_reconstructions']} online reconstructions, {data['online_reconstruction_seconds']:.1f} s "
-        f"in all). {data['pollers']} concurrent pollers in the bench process poll `GET /runs/{{id}}` in a loop, "
-        f"{data['interval_s'] * 1000:g} ms apart each: {data['polls_acquiring']:,} polls during the acquisition "
-        f"({data['polls_reconstructing']:,} of them while an online reconstruction ran), "
-        f"{data['poll_failures']} failed.",
+        f"Twice, one after the other, each with a fresh `gonio serve` process and `gonio sim --material "
+        f"{data['material']} --speed 0` process on a socket: through the HTTP API a {percent(data['rate'])} plan "
+        f"({lo['planned']:,} entries), the simulator's port as the device, a run with the material as its "
+        f"reference, started; the service reconstructs online while it measures ({lo['online_reconstructions']} "
+        f"online reconstructions, {lo['online_reconstruction_seconds']:.1f} s in all, in the loaded run). "
+        f"**Unloaded**: {u['pollers']} poller polling `GET /runs/{{id}}` every {data['interval_s'] * 1000:g} ms "
+        f"(load average {u['load_average_at_start']} at its start). **Loaded**: {lo['pollers']} pollers, "
+        f"{data['interval_s'] * 1000:g} ms apart each, and {lo['streams']} server-sent-event streams (half "
+        f"`/runs/{{id}}/events/stream`, half `/events`; {lo['stream_events']:,} stored events and "
+        f"{lo['stream_progress_events']:,} progress events received) in the bench process (load average "
+        f"{lo['load_average_at_start']} at its start).",
         "",
-        f"Acquisition: {data['readings']:,} readings in {data['acquisition_seconds']:.1f} s; final table "
-        f"{data['final_seconds']:.1f} s later. Final table against the truth: render PSNR "
-        f"{fmt(metrics.get('render_psnr'))} dB, paper PSNR {fmt(metrics.get('paper_psnr'))} dB, log RMSE "
-        f"{fmt(metrics.get('log_rmse'), '.4f')}.",
+        f"Loaded acquisition: {lo['readings']:,} readings in {lo['acquisition_seconds']:.1f} s (unloaded "
+        f"{u['acquisition_seconds']:.1f} s); final table {lo['final_seconds']:.1f} s later. Final table against "
+        f"the truth: render PSNR {fmt(metrics.get('render_psnr'))} dB, paper PSNR "
+        f"{fmt(metrics.get('paper_psnr'))} dB, log RMSE {fmt(metrics.get('log_rmse'), '.4f')}.",
         "",
-        markdown_table(["figure", "value", "target", ""], rows),
+        markdown_table(["figure", "unloaded", "loaded", "target", ""], rows),
         "",
-        f"All targets: {verdict(data['target_passed'])}",
+        f"Target (f), poll p99 <= {TARGET_POLL_P99_MS:.0f} ms and >= {TARGET_RATE_RATIO:.0%} of the unloaded "
+        f"rate under load: {verdict(data['target_f_passed'])}. All targets: {verdict(data['target_passed'])}",
     ])
 
 
-__all__ = ["measure", "percentile", "render_markdown", "run"]
+__all__ = ["measure", "percentile", "render_markdown", "run", "verdicts"]
