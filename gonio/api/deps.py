@@ -30,8 +30,8 @@ After = Annotated[int, Query(ge=0, description="only items with an id greater th
 Limit = Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"items per page, 1..{MAX_PAGE}")]
 
 
-def service_of(request: Request) -> Service:
-    """The app's :class:`~gonio.api.service.Service`."""
+async def service_of(request: Request) -> Service:
+    """The app's :class:`~gonio.api.service.Service` (async: FastAPI runs a sync dependency in a worker thread)."""
     return request.app.state.service
 
 
