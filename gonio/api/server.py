@@ -1,18 +1,23 @@
 """Run the service under uvicorn: ``gonio serve``.
 
-:class:`Server` is uvicorn's server with two changes for a service that
+:class:`Server` is uvicorn's server with three changes for a service that
 holds long-lived event streams and a rig: the moment it is asked to stop
 (SIGINT, SIGTERM or ``should_exit``), it tells the service, so the streams
-end at once instead of holding the shutdown open; and after a signal it
+end at once instead of holding the shutdown open; after a signal it
 returns normally instead of re-raising the signal, so ``gonio serve`` exits
 0 once its runs are left interrupted (resumable) and its simulators are
-stopped.  The listening socket is bound before the server starts, so
-``--port 0`` serves on a free port and the line printed names the real one.
+stopped; and the progress poll ``GET /runs/{id}`` is answered from memory
+in front of FastAPI (:class:`ProgressPolls`), so that fifty dashboards
+polling it cost the run threads little of the GIL they share.  The
+listening socket is bound before the server starts, so ``--port 0`` serves
+on a free port and the line printed names the real one.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import re
 import signal
 import socket
 import sys
@@ -25,11 +30,54 @@ from .app import create_app
 #: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
 LISTENING = "gonio serve: listening on "
 
+#: The progress poll :class:`ProgressPolls` answers.
+_RUN_PATH = re.compile(r"/runs/([1-9][0-9]{0,17})")
+
+#: The interpreter's thread switch interval while serving (``sys.setswitchinterval``; Python's default 5 ms).
+SWITCH_INTERVAL_S = 0.0005
+
+
+class ProgressPolls:
+    """ASGI wrapper answering the progress poll ``GET /runs/{id}`` from the service's memory, before FastAPI.
+
+    A dashboard or a script polls that one endpoint many times a second; its
+    answer (:meth:`Service.cached_run_view <gonio.api.service.Service.cached_run_view>`)
+    is already in memory, and the framework's routing, dependencies and response
+    validation cost several times what making it does, in the thread and under the
+    GIL that the run threads need.  The answer is the same JSON FastAPI sends;
+    any other request, a query string, or a run whose view is not in memory yet goes
+    on to the app.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    @property
+    def state(self):
+        return self.app.state
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "GET" and not scope.get("query_string"):
+            match = _RUN_PATH.fullmatch(scope["path"])
+            service = getattr(self.app.state, "service", None)
+            if match is not None and service is not None and service.store is not None:
+                view = service.cached_run_view(int(match[1]))
+                if view is not None:
+                    body = json.dumps(view, allow_nan=False, separators=(",", ":")).encode()
+                    await send({"type": "http.response.start", "status": 200,
+                                "headers": [(b"content-length", str(len(body)).encode()),
+                                            (b"content-type", b"application/json")]})
+                    await send({"type": "http.response.body", "body": body})
+                    return
+        await self.app(scope, receive, send)
+
 
 class Server(uvicorn.Server):
     """uvicorn's server that ends the service's event streams as soon as it is asked to stop."""
 
     def __init__(self, config, announce=None):
+        if getattr(getattr(config.app, "state", None), "service", None) is not None:
+            config.app = ProgressPolls(config.app)
         super().__init__(config)
         self.announce = announce
 
@@ -108,6 +156,10 @@ def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning",
     def announce():
         print(f"{LISTENING}{url} (API documentation at {url}/docs)", file=out, flush=True)
 
+    # The run thread's serial exchanges give up the GIL on every reply they wait for, and get it back only when
+    # the thread holding it (the event loop answering polls, a reconstruction) is asked to let go: after the
+    # switch interval.  At Python's 5 ms that wait, once per exchange, throttled the acquisition under load.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     config = uvicorn.Config(app, log_level=log_level, access_log=access_log, lifespan="on",
                             timeout_graceful_shutdown=10, timeout_keep_alive=30)
     server = Server(config, announce=announce)
