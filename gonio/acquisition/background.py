@@ -1,7 +1,10 @@
-"""Background work that leaves the CPU to the acquisition: one core and a lower priority for a thread.
+"""Background work that leaves the CPU to the acquisition: one core and a lower priority for a thread or a process.
 
 The online reconstruction runs its intermediate solves this way while a
-run is measuring, so the rig's exchanges are never starved::
+run is measuring, so the rig's exchanges are never starved: in a worker
+process lowered by :func:`background_process` (so it never holds the
+service's GIL either), or, where that process cannot run, in its own
+thread::
 
     from gonio.acquisition.background import background
 
@@ -15,7 +18,7 @@ import contextlib
 import os
 import threading
 
-__all__ = ["BACKGROUND_NICE", "background"]
+__all__ = ["BACKGROUND_NICE", "background", "background_process"]
 
 #: How much the background work's thread is niced.
 BACKGROUND_NICE = 10
@@ -57,3 +60,17 @@ def background():
                 os.sched_setaffinity(0, saved_cpus)
             except OSError:
                 pass
+
+
+def background_process():
+    """Lower the whole calling process for good: one CPU and ``nice`` + 10 (a worker process's initializer)."""
+    try:
+        cpus = os.sched_getaffinity(0)
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, {max(cpus)})
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(BACKGROUND_NICE)
+    except (AttributeError, OSError):
+        pass

@@ -37,9 +37,10 @@ held-out estimate at the final number of readings, written as MERL
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
 solve cut to :data:`PREVIEW_SETTINGS` (fewer iterations), and while the run is still measuring it runs on
-one core and at a lower priority (:func:`~gonio.acquisition.background.background`),
-leaving the rest to the acquisition (why previews are cold solves:
-docs/reconstruction.md).
+one core and at a lower priority in a worker process
+(:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and
+the whole GIL to the acquisition and the service (why previews are cold
+solves: docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an
 early version is scored on the part of the table measured so far; cells the
@@ -49,7 +50,6 @@ nothing about how well they are filled in.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import threading
 import time
@@ -58,11 +58,10 @@ from pathlib import Path
 import numpy as np
 
 from ..jsonable import jsonable
-from ..reconstruction.fast import FastSettings, reconstruct_fast_log
 from ..reconstruction.geometry import geometric_valid_mask
-from ..reconstruction.reconstruct import log_table, reconstruct, table_from_log
-from .background import background
+from ..reconstruction.reconstruct import reconstruct, table_from_log
 from .holdout import held_out, held_out_error, unique_readings
+from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
 from .states import EventKind, RunState
 
 __all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "MIN_READINGS", "OnlineReconstruction", "POLL_INTERVAL",
@@ -76,8 +75,6 @@ DEFAULT_EVERY = 5000
 DEFAULT_HOLDOUT = 0.05
 #: No estimate before this many readings.
 MIN_READINGS = 100
-#: The intermediate (preview) solve: the cold fast solve, cut short.
-PREVIEW_SETTINGS = FastSettings(iterations=12)
 #: Seconds between looks at the store when nothing woke the worker.
 POLL_INTERVAL = 0.5
 #: A run in these states gets no more readings: the worker ends without a final table.
@@ -114,7 +111,7 @@ class OnlineReconstruction:
         (0: measured cells keep their readings).
     one_core : bool
         Run intermediate reconstructions in the background while the run
-        measures: on one core, at a lower priority (``nice`` + 10).
+        measures: in a worker process on one core, at a lower priority (``nice`` + 10).
     final_estimate : bool
         Make a last held-out estimate at the final number of readings
         before the final table (a preview reconstruction's time more).
@@ -290,9 +287,7 @@ class OnlineReconstruction:
 
     def _solve(self, cells, values):
         """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
-        measured, logs, eps = log_table(cells, values)
-        estimate = reconstruct_fast_log(measured, logs, settings=PREVIEW_SETTINGS)
-        return estimate, eps
+        return solve_preview(cells, values, PREVIEW_SETTINGS)
 
     def _reference_table(self):
         if self._reference is not None:
@@ -322,7 +317,9 @@ class OnlineReconstruction:
         if out.all() or not out.any():
             out = np.zeros_like(out)
         train_cells, train_values = cells[~out], values[~out]
-        with (background() if one_core else contextlib.nullcontext()):
+        if one_core:
+            estimate, eps = solve_in_background(train_cells, train_values, PREVIEW_SETTINGS)
+        else:
             estimate, eps = self._solve(train_cells, train_values)
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
         table = table_from_log(estimate, eps, self._valid, cells, values)
