@@ -446,7 +446,8 @@ def render_markdown(data) -> str:
         row("poll p99 while the final table was made (ms)", "poll_p99_final_ms"),
         ("polls during acquisition (failed)", f"{u['polls_acquiring']:,} ({u['poll_failures']})",
          f"{lo['polls_acquiring']:,} ({lo['poll_failures']})", "0 failed", ""),
-        row("CPU of the service during acquisition (cores)", "cpu_service", ".2f"),
+        row("CPU of the service process during acquisition (cores; its preview worker not counted)", "cpu_service",
+            ".2f"),
         row("CPU of the simulator during acquisition (cores)", "cpu_simulator", ".2f"),
         row("CPU of the bench's clients during acquisition (cores)", "cpu_bench", ".2f"),
         row("stored event to stream, p50 (ms)", "stream_lag_p50_ms"),
@@ -478,7 +479,7 @@ def render_markdown(data) -> str:
         "",
         markdown_table(["figure", "unloaded", "loaded", "target", ""], rows),
         "",
-        f"Target (f), poll p99 <= {TARGET_POLL_P99_MS:.0f} ms and >= {TARGET_RATE_RATIO:.0%} of the unloaded "
+        f"Target (f), poll p99 <= {TARGET_POLL_P99_MS:.0f} ms and >= {TARGET_RATE_RATIO * 100:.0f} % of the unloaded "
         f"rate under load: {verdict(data['target_f_passed'])}. All targets: {verdict(data['target_passed'])}",
     ])
 
