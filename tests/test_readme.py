@@ -48,7 +48,7 @@ SOURCES = {
     "generalisation": ("generalisation",),
     "rig-report": ("gonio rig", "gonio rig --json", "gonio plan --rate 0.05"),
     "rig-bench": ("rig",),
-    "service-bench": ("service",),
+    "service-bench": ("service", "service_before"),
     "sim-quality": ("sim_quality", "gonio rig", "gonio rig --json"),
 }
 
