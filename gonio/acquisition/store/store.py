@@ -66,6 +66,10 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
         self.read_only = bool(read_only)
         self._plan_entries = {}  # plan id -> {entry: cell}
         self._run_plans = {}  # run id -> plan id
+        try:
+            self.path.resolve()
+        except (OSError, RuntimeError) as error:  # a symlink loop: RuntimeError in Python 3.11
+            raise StoreError(f"store {self.path}: cannot be opened ({error})") from None
         if self.path.is_dir():
             raise StoreError(f"store {self.path}: is a folder; give a file name")
         if not self.path.parent.is_dir():
