@@ -67,7 +67,7 @@ def add_acquire(sub):
                                    "progress bar. Ctrl-C pauses the run; --run ID goes on with it later, at "
                                    "its first unmeasured entry.")
     p.add_argument("--device", required=True, metavar="URL",
-                   help="the rig's port: socket://HOST:PORT, /dev/ttyUSB0, a pty path")
+                   help="the rig's port: socket://HOST:PORT, rfc2217://HOST:PORT, /dev/ttyUSB0, a pty path")
     p.add_argument("--plan", type=Path, metavar="PLAN.json", help="the plan to measure (gonio plan)")
     p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
     p.add_argument("--run", type=options.positive_int, metavar="ID",
@@ -90,7 +90,9 @@ def cmd_acquire(args):
     from ..acquisition.plan import Plan
     from ..acquisition.session import AcquireSession
     from ..acquisition.store import Store
+    from ..devices.urls import check_device_url
 
+    check_device_url(args.device, allow_test_schemes=True)  # before the store is touched: a typo costs nothing
     check_output(args.output)
     if (args.plan is None) == (args.run is None):
         raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")

@@ -61,6 +61,7 @@ import serial
 from .base import DeviceConnectionError, DeviceTimeout
 from .protocol import MAX_ID, MAX_LINE, REPLY_START, ProtocolError, Request, decode_reply
 from .transcript import Transcript
+from .urls import DeviceUrlError, check_device_url
 
 BAUDRATE = 115200
 #: Largest chunk read at once.
@@ -133,8 +134,12 @@ class SerialLink(Link):
     Parameters
     ----------
     url : str
-        Anything :func:`serial.serial_for_url` opens: ``/dev/ttyUSB0``, a pty
-        path, ``socket://HOST:PORT``, ``loop://``, ``spy://...``.
+        A rig's port as :func:`gonio.devices.urls.check_device_url` accepts it
+        (test schemes allowed): ``/dev/ttyUSB0``, a pty path,
+        ``socket://HOST:PORT``, ``rfc2217://HOST:PORT``, ``loop://``,
+        ``spy://...``; anything else is a
+        :class:`~gonio.devices.urls.DeviceUrlError`.  A path is checked to
+        be a terminal device each time the port is opened.
     reply_timeout : float
         Seconds to wait for a reply before sending the request again
         (plus the ``wait`` of :meth:`exchange`).
@@ -164,7 +169,7 @@ class SerialLink(Link):
         if confirm not in ("auto", "always", "never"):
             raise ValueError(f"confirm {confirm!r} must be 'auto', 'always' or 'never'")
         super().__init__()
-        self.url = url
+        self.url = check_device_url(url, allow_test_schemes=True, check_path=False)
         self.reply_timeout = float(reply_timeout)
         self.retries = int(retries)
         self.reconnect_attempts = int(reconnect_attempts)
@@ -215,6 +220,10 @@ class SerialLink(Link):
         self.transcript.close()
 
     def _open_port(self):
+        try:
+            check_device_url(self.url, allow_test_schemes=True)  # a path: a terminal device, stat only
+        except DeviceUrlError as error:
+            raise serial.SerialException(error.problem) from None
         port = serial.serial_for_url(self.url, baudrate=BAUDRATE, timeout=SLICE, do_not_open=True)
         port.open()
         self.port = port

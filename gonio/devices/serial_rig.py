@@ -121,8 +121,9 @@ class SerialRig(Device):
     Parameters
     ----------
     url : str, optional
-        Anything :func:`serial.serial_for_url` opens: ``/dev/ttyUSB0``, a pty
-        path, ``socket://HOST:PORT``, ``loop://``, ``spy://...``; the rig
+        A rig's port (:func:`gonio.devices.urls.check_device_url`, test
+        schemes allowed): ``/dev/ttyUSB0``, a pty path, ``socket://HOST:PORT``,
+        ``rfc2217://HOST:PORT``, ``loop://``, ``spy://...``; the rig
         talks over a :class:`~gonio.devices.link.SerialLink` built from it
         with the link options below.
     rig : RigModel, optional
