@@ -143,7 +143,7 @@ def test_malformed_bodies_are_4xx_with_a_message_never_500(server):
             ("/devices", {"url": "socket://127.0.0.1:1", "simulator": {"material": "glossy-plastic"}}, "exactly one"),
             ("/devices", {"url": "nosuch://x"}, "url"),
             ("/devices", {"simulator": {"material": "unobtainium"}}, "unobtainium"),
-            ("/devices", {"simulator": {"material": "/nonexistent/table.binary"}}, "does not exist"),
+            ("/devices", {"simulator": {"material": "/nonexistent/table.binary"}}, "reads no table files"),
             ("/devices", {"simulator": {"material": "glossy-plastic", "speed": -1}}, "speed"),
             ("/runs", {"plan_id": "one", "device_id": 1}, "plan_id"),
             ("/runs", {"plan_id": 1, "device_id": 1, "reference": "unobtainium"}, "reference"),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from contextlib import asynccontextmanager
 
 import anyio
@@ -23,12 +24,15 @@ from ..acquisition import run_errors
 from ..acquisition import store as _store
 from ..acquisition.plan_file import PlanError
 from ..devices.rig_file import RigConfigError
+from ..devices.urls import DeviceUrlError
+from ..errors import GonioError
 from ..reconstruction.merl import MerlFormatError
 from .auth import BearerTokenMiddleware, resolve_token
 from .dashboard import install as install_dashboard
 from .errors import ServiceError
 from .events import StreamHub
 from .routes import router
+from .schemas import MATERIALS_ENV
 from .service import Service
 
 log = logging.getLogger(__name__)
@@ -45,7 +49,10 @@ ERROR_STATUS = (
     (PlanError, 422),
     (RigConfigError, 422),
     (MerlFormatError, 422),
+    (DeviceUrlError, 422),
     (_store.StoreError, 503),  # a closed store: the service is shutting down
+    (GonioError, 422),  # any other refusal of the library's is about the request's input
+    (ValueError, 422),  # a library check that raised the builtin: the input, not the service
 )
 
 DESCRIPTION = """\
@@ -56,7 +63,13 @@ compressive sensing reconstructs from them.
 **Auth**: every POST (and any PUT, PATCH, DELETE) needs `Authorization: Bearer TOKEN`;
 the token is `$GONIO_TOKEN`, else the file `DB.token` next to the store (created, mode
 0600, and printed by `gonio serve` the first time). GETs are open: watching a run needs
-no secret. Missing token: 401; wrong token: 403.
+no secret (the store's path and the simulators' pids are shown only with the token).
+Missing token: 401; wrong token: 403.
+
+**Materials** (a simulator's, a run's reference): a built-in name, or `NAME.binary`, a
+MERL table in the folder `gonio serve --materials DIR` (or `$GONIO_MATERIALS_DIR`) names;
+without one, only the built-in materials.  **Device URLs**: `socket://HOST:PORT`,
+`rfc2217://HOST:PORT` or the path of a serial terminal device; nothing else.
 
 **Errors** are JSON `{"detail": "..."}`: 404 for an unknown id (named), 409 for an
 action the run's state does not allow (the state and the allowed actions are named) or a
@@ -89,13 +102,16 @@ def _error_response(status, detail, **extra):
     return JSONResponse({"detail": detail, **extra}, status_code=status, headers=headers)
 
 
-def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_args=(), rig=None) -> FastAPI:
+def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_args=(), rig=None,
+               materials_dir=None) -> FastAPI:
     """The gonio service's ASGI app over the store at ``db_path``.
 
     ``token``: the bearer token of mutating requests (default
     :func:`gonio.api.auth.resolve_token`: ``$GONIO_TOKEN`` or ``DB.token``).
     ``heartbeat_s``: seconds between heartbeats of an idle event stream.
     ``every``, ``simulator_args``, ``rig``: see :class:`gonio.api.service.Service`.
+    ``materials_dir``: the folder whose MERL tables requests may name
+    (default ``$GONIO_MATERIALS_DIR``; unset: built-in materials only).
     The store is opened (and runs left running marked interrupted) when the
     app starts, and everything is stopped when it shuts down.
     """
@@ -119,6 +135,9 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
     app.state.heartbeat_s = float(heartbeat_s)
     app.state.token_source = token_source
     app.state.token_generated = generated
+    if materials_dir is None:
+        materials_dir = os.environ.get(MATERIALS_ENV) or None
+    app.state.materials_dir = None if materials_dir is None else os.path.realpath(os.fspath(materials_dir))
     app.add_middleware(BearerTokenMiddleware, token=token)
     app.include_router(router)
     install_dashboard(app)

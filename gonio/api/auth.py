@@ -12,7 +12,9 @@ time -- so a restarted service keeps the token its users already have.
 
 The check is an ASGI middleware rather than a route dependency so that it
 runs before FastAPI reads the body: an unauthenticated client learns
-nothing from body validation errors.  Missing or malformed credentials:
+nothing from body validation errors.  On a GET it only notes whether the
+right token came (:func:`is_authorized`): a GET answers everyone, but the
+store's path and the simulators' pids only to a token holder.  Missing or malformed credentials:
 401 with ``WWW-Authenticate: Bearer``; a wrong token: 403.  The comparison
 is :func:`secrets.compare_digest` (no timing leak of the token's prefix).
 """
@@ -24,6 +26,7 @@ import os
 import secrets
 from pathlib import Path
 
+from fastapi import Request
 from fastapi.security import HTTPBearer
 
 #: Environment variable holding the token.
@@ -70,6 +73,15 @@ def resolve_token(db_path, token=None) -> tuple[str, str, bool]:
     return new, str(path), True
 
 
+#: Key of the request state where the middleware notes whether the request carried the token.
+AUTHORIZED = "gonio_authorized"
+
+
+def is_authorized(request: Request) -> bool:
+    """Whether ``request`` carried this service's token (noted by :class:`BearerTokenMiddleware`)."""
+    return bool(request.scope.get("state", {}).get(AUTHORIZED, False))
+
+
 class BearerTokenMiddleware:
     """Refuse mutating requests without the right ``Authorization: Bearer`` header (module docstring)."""
 
@@ -80,7 +92,7 @@ class BearerTokenMiddleware:
         self._token = token.encode("utf-8")
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or scope["method"] not in MUTATING:
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         header = None
@@ -89,7 +101,8 @@ class BearerTokenMiddleware:
                 header = value
                 break
         problem = self._problem(header)
-        if problem is None:
+        if scope["method"] not in MUTATING or problem is None:
+            scope.setdefault("state", {})[AUTHORIZED] = problem is None
             await self.app(scope, receive, send)
             return
         status, detail, challenge = problem
@@ -113,4 +126,5 @@ class BearerTokenMiddleware:
         return None
 
 
-__all__ = ["BearerTokenMiddleware", "MUTATING", "TOKEN_ENV", "bearer_scheme", "resolve_token", "token_path"]
+__all__ = ["AUTHORIZED", "BearerTokenMiddleware", "MUTATING", "TOKEN_ENV", "bearer_scheme", "is_authorized",
+           "resolve_token", "token_path"]

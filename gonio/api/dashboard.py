@@ -43,7 +43,7 @@ from fastapi.staticfiles import StaticFiles
 from ..acquisition.states import EventKind
 from ..jsonable import jsonable
 from ..reconstruction.grid import GRID_SHAPE
-from .deps import RunId, ServiceDep
+from .deps import RunId, ServiceDep, errors
 
 log = logging.getLogger(__name__)
 #: The dashboard's files, shipped in the package (pyproject.toml's package-data).
@@ -214,12 +214,14 @@ def list_materials():
 
 
 @router.get("/runs/{run_id}/history", tags=["runs"],
+            responses=errors(404, 422),
             summary="the held-out error estimate of every online estimate version, and the final table's record")
 def get_history(run_id: RunId, service: ServiceDep):
     return history(service, run_id)
 
 
 @router.get("/runs/{run_id}/coverage", tags=["runs"],
+            responses=errors(404, 422),
             summary="90 x 90 counts by (theta_h, theta_d) of measured, planned, valid and unreachable cells "
                     "(valid and unreachable null while \"reach\" is \"pending\": ask again in a few seconds)")
 def get_coverage(run_id: RunId, coverage: Annotated[Coverage, Depends(coverage_of)]):

@@ -8,7 +8,11 @@ stays fast while the event loop's workers are busy.
 
 Mutating routes carry the bearer scheme for OpenAPI; the token itself is
 checked by :class:`gonio.api.auth.BearerTokenMiddleware` before the body is
-read.
+read.  Every operation declares the error statuses it can answer
+(:func:`gonio.api.deps.errors`), so the OpenAPI schema says what a client
+gets back.  A material or reference naming a table is resolved inside the
+service's materials folder (:func:`gonio.api.schemas.resolve_material`)
+before anything else happens.
 """
 
 from __future__ import annotations
@@ -22,7 +26,19 @@ from starlette.background import BackgroundTask
 
 from .. import __version__
 from .dashboard import page, prefers_html
-from .deps import MUTATING, After, DeviceId, Limit, PlanId, RunId, ServiceDep
+from .deps import (
+    MUTATING,
+    MUTATING_ERRORS,
+    After,
+    Authorized,
+    DeviceId,
+    Limit,
+    MaterialsDir,
+    PlanId,
+    RunId,
+    ServiceDep,
+    errors,
+)
 from .errors import ServiceError
 from .events import event_stream, parse_cursor
 from .schemas import (
@@ -35,6 +51,7 @@ from .schemas import (
     ReadingsPage,
     RunCreate,
     RunOut,
+    resolve_material,
 )
 
 router = APIRouter()
@@ -44,33 +61,46 @@ router = APIRouter()
 
 
 @router.get("/", tags=["service"], summary="what this service is and where its documentation is "
-                                          "(a browser asking for HTML gets the dashboard)")
-def index(request: Request):
+                                          "(a browser asking for HTML gets the dashboard; the store's path "
+                                          "only with the token)")
+def index(request: Request, authorized: Authorized):
     if prefers_html(request):
         return page()
-    return {"service": "gonio", "version": __version__, "docs": "/docs", "openapi": "/openapi.json",
-            "auth": "POST, PUT, PATCH and DELETE need 'Authorization: Bearer TOKEN'; GETs are open",
-            "store": str(request.app.state.service.db_path)}
+    about = {"service": "gonio", "version": __version__, "docs": "/docs", "openapi": "/openapi.json",
+             "auth": "POST, PUT, PATCH and DELETE need 'Authorization: Bearer TOKEN'; GETs are open"}
+    if authorized:
+        about["store"] = str(request.app.state.service.db_path)
+    return about
 
 
 # --------------------------------------------------------------------------- devices
 
 
-@router.get("/devices", tags=["devices"], response_model=list[DeviceOut])
-def list_devices(service: ServiceDep):
-    return service.list_devices()
+def _shown(device, authorized):
+    """A device's view as a client may see it: a simulator's pid only to a token holder (else null)."""
+    return device if authorized else {**device, "pid": None}
+
+
+@router.get("/devices", tags=["devices"], response_model=list[DeviceOut],
+            summary="the registered devices (simulators' pids only with the token)")
+def list_devices(service: ServiceDep, authorized: Authorized):
+    return [_shown(device, authorized) for device in service.list_devices()]
 
 
 @router.post("/devices", tags=["devices"], status_code=201, response_model=DeviceOut, dependencies=MUTATING,
-             summary="register a rig by its port URL, or launch a simulator the service owns")
-def add_device(body: DeviceCreate, service: ServiceDep):
-    simulator = body.simulator.model_dump() if body.simulator is not None else None
+             responses=errors(*MUTATING_ERRORS, 409),
+            summary="register a rig by its port URL, or launch a simulator the service owns")
+def add_device(body: DeviceCreate, service: ServiceDep, materials_dir: MaterialsDir):
+    simulator = None
+    if body.simulator is not None:
+        simulator = body.simulator.model_dump()
+        simulator["material"] = resolve_material(simulator["material"], materials_dir)
     return service.add_device(url=body.url, simulator=simulator)
 
 
-@router.get("/devices/{device_id}", tags=["devices"], response_model=DeviceOut)
-def get_device(device_id: DeviceId, service: ServiceDep):
-    return service.get_device(device_id)
+@router.get("/devices/{device_id}", tags=["devices"], response_model=DeviceOut, responses=errors(404, 422))
+def get_device(device_id: DeviceId, service: ServiceDep, authorized: Authorized):
+    return _shown(service.get_device(device_id), authorized)
 
 
 # --------------------------------------------------------------------------- plans
@@ -82,15 +112,17 @@ def list_plans(service: ServiceDep):
 
 
 @router.post("/plans", tags=["plans"], status_code=201, response_model=PlanSummary, dependencies=MUTATING,
-             summary="plan a sparse run (as gonio plan) or store a plan file")
+             responses=errors(*MUTATING_ERRORS), summary="plan a sparse run (as gonio plan) or store a plan file")
 def create_plan(body: PlanCreate, service: ServiceDep):
     if body.file is not None:
         return service.create_plan(file=body.file)
-    return service.create_plan(rate=body.rate, block=body.block, seed=body.seed, rig=body.rig,
+    rig = body.rig.as_rig_dict() if body.rig is not None else None
+    return service.create_plan(rate=body.rate, block=body.block, seed=body.seed, rig=rig,
                                exposure_ms=body.exposure_ms, note=body.note)
 
 
-@router.get("/plans/{plan_id}", tags=["plans"], summary="a plan's summary; ?entries=true adds its entries")
+@router.get("/plans/{plan_id}", tags=["plans"], responses=errors(404, 422),
+            summary="a plan's summary; ?entries=true adds its entries")
 def get_plan(plan_id: PlanId, service: ServiceDep,
              entries: Annotated[bool, Query(description="include the entries (large: ~50,000 at 5 %)")] = False):
     summary = dict(service.get_plan(plan_id))
@@ -99,12 +131,13 @@ def get_plan(plan_id: PlanId, service: ServiceDep,
     return summary
 
 
-@router.get("/plans/{plan_id}/entries", tags=["plans"], summary="a plan's entries in measurement order")
+@router.get("/plans/{plan_id}/entries", tags=["plans"], responses=errors(404, 422),
+            summary="a plan's entries in measurement order")
 def get_plan_entries(plan_id: PlanId, service: ServiceDep):
     return service.plan_entries(plan_id)
 
 
-@router.get("/plans/{plan_id}/file", tags=["plans"],
+@router.get("/plans/{plan_id}/file", tags=["plans"], responses=errors(404, 422),
             summary="the plan file as stored (format gonio-plan): edit it and POST it back as {\"file\": ...}")
 def get_plan_file(plan_id: PlanId, service: ServiceDep):
     return service.store.get_plan(plan_id)
@@ -119,13 +152,15 @@ def list_runs(service: ServiceDep):
 
 
 @router.post("/runs", tags=["runs"], status_code=201, response_model=RunOut, dependencies=MUTATING,
-             summary="a new run of a plan on a device (state created; POST /runs/{id}/start starts it)")
-def create_run(body: RunCreate, service: ServiceDep):
-    return service.create_run(body.plan_id, body.device_id, reference=body.reference,
+             responses=errors(*MUTATING_ERRORS, 404),
+            summary="a new run of a plan on a device (state created; POST /runs/{id}/start starts it)")
+def create_run(body: RunCreate, service: ServiceDep, materials_dir: MaterialsDir):
+    reference = None if body.reference is None else resolve_material(body.reference, materials_dir, "reference")
+    return service.create_run(body.plan_id, body.device_id, reference=reference,
                               exposure_ms=body.exposure_ms, every=body.every)
 
 
-@router.get("/runs/{run_id}", tags=["runs"], response_model=RunOut,
+@router.get("/runs/{run_id}", tags=["runs"], response_model=RunOut, responses=errors(404, 422),
             summary="a run with its progress, rate, ETA, held-out error estimate and reference metrics")
 async def get_run(run_id: RunId, service: ServiceDep):
     view = service.cached_run_view(run_id)
@@ -135,25 +170,29 @@ async def get_run(run_id: RunId, service: ServiceDep):
 
 
 @router.post("/runs/{run_id}/start", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
-             summary="start a created run, or go on with a paused, failed or interrupted one")
+             responses=errors(*MUTATING_ERRORS, 404, 409),
+            summary="start a created run, or go on with a paused, failed or interrupted one")
 def start_run(run_id: RunId, service: ServiceDep):
     return service.start_run(run_id)
 
 
 @router.post("/runs/{run_id}/pause", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
-             summary="pause once the current entry is stored")
+             responses=errors(*MUTATING_ERRORS, 404, 409),
+            summary="pause once the current entry is stored")
 def pause_run(run_id: RunId, service: ServiceDep):
     return service.pause_run(run_id)
 
 
 @router.post("/runs/{run_id}/resume", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
-             summary="go on at the first unmeasured entry")
+             responses=errors(*MUTATING_ERRORS, 404, 409),
+            summary="go on at the first unmeasured entry")
 def resume_run(run_id: RunId, service: ServiceDep):
     return service.resume_run(run_id)
 
 
 @router.post("/runs/{run_id}/abort", tags=["runs"], response_model=RunOut, dependencies=MUTATING,
-             summary="stop for good (optional body {\"reason\": ...})")
+             responses=errors(*MUTATING_ERRORS, 404, 409),
+            summary="stop for good (optional body {\"reason\": ...})")
 def abort_run(run_id: RunId, service: ServiceDep, body: AbortRequest | None = None):
     return service.abort_run(run_id, reason=body.reason if body is not None else None)
 
@@ -162,6 +201,7 @@ def abort_run(run_id: RunId, service: ServiceDep, body: AbortRequest | None = No
 
 
 @router.get("/runs/{run_id}/readings", tags=["readings"], response_model=ReadingsPage,
+            responses=errors(404, 422),
             summary="readings by id, paged: ?after=CURSOR&limit=N")
 def get_readings(run_id: RunId, service: ServiceDep, after: After = 0, limit: Limit = 1000):
     return service.readings_page(run_id, after, limit)
@@ -174,12 +214,14 @@ def _export(service, run_id, kind, media_type):
 
 
 @router.get("/runs/{run_id}/readings.csv", tags=["readings"], response_class=FileResponse,
+            responses=errors(404, 422),
             summary="every reading as CSV (the store's export)")
 def readings_csv(run_id: RunId, service: ServiceDep):
     return _export(service, run_id, "csv", "text/csv")
 
 
 @router.get("/runs/{run_id}/readings.npz", tags=["readings"], response_class=FileResponse,
+            responses=errors(404, 422),
             summary="every reading as NumPy arrays (.npz)")
 def readings_npz(run_id: RunId, service: ServiceDep):
     return _export(service, run_id, "npz", "application/octet-stream")
@@ -206,6 +248,7 @@ def cursor(service: ServiceDep,
 
 
 @router.get("/runs/{run_id}/events", tags=["events"], response_model=EventsPage,
+            responses=errors(404, 422),
             summary="a run's stored events, paged: ?after=CURSOR&limit=N")
 def get_events(run_id: RunId, service: ServiceDep, after: After = 0, limit: Limit = 1000):
     service.store.get_run(run_id)
@@ -226,13 +269,15 @@ def _stream(request, run_id, after):
 
 
 @router.get("/runs/{run_id}/events/stream", tags=["events"], response_class=StreamingResponse,
-            responses=SSE_RESPONSES, summary="a run's events as server-sent events (Last-Event-ID resumes)")
+            responses={**SSE_RESPONSES, **errors(404, 422)},
+            summary="a run's events as server-sent events (Last-Event-ID resumes)")
 async def stream_run_events(request: Request, run_id: Annotated[int, Depends(existing_run)],
                             after: Annotated[int, Depends(cursor)]):
     return _stream(request, run_id, after)
 
 
-@router.get("/events", tags=["events"], response_class=StreamingResponse, responses=SSE_RESPONSES,
+@router.get("/events", tags=["events"], response_class=StreamingResponse,
+            responses={**SSE_RESPONSES, **errors(422)},
             summary="every run's events as server-sent events (Last-Event-ID resumes)")
 async def stream_events(request: Request, after: Annotated[int, Depends(cursor)]):
     return _stream(request, None, after)
@@ -249,6 +294,7 @@ def _estimate_headers(info):
 
 
 @router.get("/runs/{run_id}/table", tags=["tables"], response_class=FileResponse,
+            responses=errors(404, 409, 422),
             summary="the reconstructed MERL .binary: the current estimate while running, the final one after")
 def get_table(run_id: RunId, service: ServiceDep):
     path, info = service.table_file(run_id)
@@ -257,6 +303,7 @@ def get_table(run_id: RunId, service: ServiceDep):
 
 
 @router.get("/runs/{run_id}/render.png", tags=["tables"], response_class=FileResponse,
+            responses=errors(404, 409, 422),
             summary="the current estimate's three sphere renders")
 def get_render(run_id: RunId, service: ServiceDep):
     path, info = service.render_file(run_id)
@@ -264,6 +311,7 @@ def get_render(run_id: RunId, service: ServiceDep):
 
 
 @router.get("/runs/{run_id}/comparison.png", tags=["tables"], response_class=FileResponse,
+            responses=errors(404, 409, 422),
             summary="reference / estimate / error picture (runs with a reference)")
 def get_comparison(run_id: RunId, service: ServiceDep):
     path, info = service.comparison_file(run_id)

@@ -1,26 +1,43 @@
 """The request and response bodies of the REST API (pydantic v2).
 
 Requests forbid unknown fields, so a misspelt option (``"seeed": 3``) is a
-422 naming it instead of a silent default.  Checks that need nothing but the
-value (ranges, a block shape, a material that is a built-in name or an
-existing file) live here; checks that need the store (a plan or device id
-that exists) live in :mod:`gonio.api.service`.  Responses document the shape
-for OpenAPI; they allow extra fields so the service can add figures without
-breaking clients.
+422 naming it instead of a silent default.  Every number is bounded here
+(ids, seeds, exposures, a rig's steps and speeds, a block's shape), so a
+value that would overflow SQLite or exhaust memory is a 422 naming the field
+before the library sees it.  Checks that need nothing but the value (ranges,
+a block shape, a device URL from the allow-list of
+:mod:`gonio.devices.urls`, the form of a material) live here; checks that
+need the service (a material table under its materials folder:
+:func:`resolve_material`; a plan or device id that exists) happen when the
+request is served.  Responses document the shape for OpenAPI; they allow
+extra fields so the service can add figures without breaking clients.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import os
+import stat
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
-from ..reconstruction.materials import BUILTIN, is_builtin
+from ..devices.base import AXES
+from ..devices.urls import MAX_URL_LENGTH, check_device_url
+from ..reconstruction.grid import GRID_SHAPE
+from ..reconstruction.materials import BUILTIN
+from ..reconstruction.merl import FILE_BYTES
 
 #: Most readings or events one page may hold.
 MAX_PAGE = 10_000
+#: Largest id, seed or cursor (SQLite's integers are 64-bit).
+MAX_INT = 2**63 - 1
+#: Longest exposure of one reading, ms.
+MAX_EXPOSURE_MS = 60_000.0
+#: Longest material name or table path.
+MAX_MATERIAL_LENGTH = 500
+#: Environment variable naming the folder the API may read material tables from (``gonio serve --materials``).
+MATERIALS_ENV = "GONIO_MATERIALS_DIR"
 
 
 class _Request(BaseModel):
@@ -32,16 +49,60 @@ class _Response(BaseModel):
 
 
 def check_material(value: str, what: str = "material") -> str:
-    """A built-in material name or the path of an existing MERL ``.binary`` file (ValueError otherwise)."""
-    if is_builtin(value):
+    """The form of a material from a request: a built-in name, or a ``.binary`` table name (ValueError otherwise).
+
+    Only the form: whether the table exists under the service's materials
+    folder is :func:`resolve_material`'s check, when the request is served.
+    """
+    if value in BUILTIN:
         return value
-    path = Path(value).expanduser()
-    if value.endswith(".binary") and path.is_file():
-        return str(path)
-    if value.endswith(".binary"):
-        raise ValueError(f"{what} file {value!r} does not exist on the server")
-    raise ValueError(f"{what} {value!r} is neither a built-in material ({', '.join(BUILTIN)}) "
-                     "nor the path of a MERL .binary file on the server")
+    if "\0" in value or any(ord(ch) < 32 for ch in value):
+        raise ValueError(f"{what} has control characters; give a built-in material ({', '.join(BUILTIN)}) "
+                         "or NAME.binary, a table in the service's materials folder")
+    if not value.endswith(".binary"):
+        raise ValueError(f"{what} {value!r} is neither a built-in material ({', '.join(BUILTIN)}) "
+                         "nor NAME.binary, a MERL table in the service's materials folder")
+    return value
+
+
+def resolve_material(value, materials_dir, what="material") -> str:
+    """A built-in name as it is, or the real path of a MERL table inside ``materials_dir``.
+
+    ``value`` is a name relative to the folder (``gold.binary``,
+    ``metals/gold.binary``) or an absolute path inside it; symlinks are
+    followed and must stay inside.  Only ``stat`` is used: the file is a
+    regular file of a MERL table's size, and nothing is opened or read here
+    (a table that is malformed inside fails when it is read, naming what is
+    wrong, never quoting it).  With no folder (``materials_dir`` None) only
+    the built-in names are accepted.  A refusal is a
+    :class:`~gonio.api.errors.ServiceError` (422) naming ``value``.
+    """
+    from .errors import ServiceError
+
+    if value in BUILTIN:
+        return value
+    builtin = f"a built-in material ({', '.join(BUILTIN)})"
+    if materials_dir is None:
+        raise ServiceError(422, f"{what} {value!r}: this service reads no table files (gonio serve --materials "
+                                f"DIR or ${MATERIALS_ENV} allows tables in DIR); give {builtin}")
+    folder = os.path.realpath(materials_dir)
+    try:
+        path = os.path.realpath(os.path.join(folder, value))  # an absolute value replaces the folder
+    except (OSError, ValueError):
+        path = ""
+    accepted = f"give {builtin} or NAME.binary, a table in the materials folder {folder}"
+    if os.path.commonpath([folder, path or "/"]) != folder or path == folder:
+        raise ServiceError(422, f"{what} {value!r} is not inside the materials folder; {accepted}")
+    try:
+        st = os.stat(path)
+    except OSError:
+        raise ServiceError(422, f"{what} {value!r} does not exist in the materials folder; {accepted}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ServiceError(422, f"{what} {value!r} is not a regular file; {accepted}")
+    if st.st_size != FILE_BYTES:
+        raise ServiceError(422, f"{what} {value!r} is {st.st_size:,} bytes, not a MERL table "
+                                f"({FILE_BYTES:,} bytes); {accepted}")
+    return path
 
 
 # --------------------------------------------------------------------------- devices
@@ -50,12 +111,13 @@ def check_material(value: str, what: str = "material") -> str:
 class SimulatorSpec(_Request):
     """A simulated rig the service launches (``gonio sim``) and owns."""
 
-    material: str = Field(description="a built-in material (" + ", ".join(BUILTIN) + ") or the path of a MERL "
-                                      ".binary table on the server")
+    material: str = Field(min_length=1, max_length=MAX_MATERIAL_LENGTH,
+                          description="a built-in material (" + ", ".join(BUILTIN) + ") or NAME.binary, a MERL "
+                                      "table in the service's materials folder (gonio serve --materials DIR)")
     noise: bool = Field(True, description="shot and read noise on the readings (false: exact readings)")
-    speed: float = Field(0.0, ge=0, allow_inf_nan=False,
+    speed: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False,
                          description="wall seconds per rig second: 0 instant (default), 1 real time")
-    seed: int = Field(0, ge=0, description="seed of the simulator's noise")
+    seed: int = Field(0, ge=0, le=MAX_INT, description="seed of the simulator's noise")
 
     @field_validator("material")
     @classmethod
@@ -66,8 +128,10 @@ class SimulatorSpec(_Request):
 class DeviceCreate(_Request):
     """Register a rig by its port URL, or a simulator the service launches: exactly one of the two."""
 
-    url: str | None = Field(None, min_length=1, max_length=500,
-                            description="any pyserial URL: socket://HOST:PORT, /dev/ttyUSB0, rfc2217://...")
+    url: str | None = Field(None, min_length=1, max_length=MAX_URL_LENGTH,
+                            description="the rig's port: socket://HOST:PORT, rfc2217://HOST:PORT (port 1-65535, "
+                                        "no options) or the path of a serial terminal device (/dev/ttyUSB0, "
+                                        "/dev/serial/by-id/..., a pty /dev/pts/N)")
     simulator: SimulatorSpec | None = None
 
     @model_validator(mode="after")
@@ -79,18 +143,7 @@ class DeviceCreate(_Request):
     @field_validator("url")
     @classmethod
     def _url(cls, value):
-        if value is None:
-            return value
-        if value != value.strip() or any(ch in value for ch in "\r\n\t"):
-            raise ValueError(f"url {value!r} has surrounding blanks or control characters")
-        import serial
-
-        try:
-            serial.serial_for_url(value, do_not_open=True)
-        except (ValueError, serial.SerialException) as error:
-            raise ValueError(f"url {value!r} is not a port pyserial can open ({error}); accepted: "
-                             "socket://HOST:PORT, /dev/ttyUSB0, rfc2217://HOST:PORT, ...") from None
-        return value
+        return None if value is None else check_device_url(value)  # stat only: nothing is opened
 
 
 class DeviceOut(_Response):
@@ -101,10 +154,51 @@ class DeviceOut(_Response):
     error: str | None = None
     simulator: dict | None = None
     busy_run: int | None = Field(None, description="the run using the device now, if any")
+    pid: int | None = Field(None, description="a simulator's process id (null unless the request has the token)")
     created: float
 
 
 # --------------------------------------------------------------------------- plans
+
+
+class AxisIn(_Request):
+    """One axis of a rig (degrees, seconds): as a table of the rig file."""
+
+    min: float = Field(ge=-360, le=360, allow_inf_nan=False, description="travel limit, degrees")
+    max: float = Field(ge=-360, le=360, allow_inf_nan=False, description="travel limit, degrees")
+    speed: float = Field(ge=0.01, le=10_000, allow_inf_nan=False, description="cruise speed, degrees per second")
+    accel: float = Field(ge=0.01, le=100_000, allow_inf_nan=False,
+                         description="acceleration, degrees per second squared")
+
+
+class RigIn(_Request):
+    """A rig geometry as JSON (the rig file's tables: ``RigModel.as_dict()``), each number bounded.
+
+    The bounds keep a request's cost sane (an ``azimuth_step`` under 1 degree
+    multiplies the planner's search and memory); the library's checks
+    (:mod:`gonio.devices.rig_file`) then apply: ``azimuth_step`` divides 180,
+    ``min < max``, elevations within 0..90, ``home`` within the limits.
+    """
+
+    name: str | None = Field(None, max_length=200)
+    settle_time: float = Field(ge=0, le=60, allow_inf_nan=False, description="seconds")
+    min_arm_angle: float = Field(ge=0, lt=180, allow_inf_nan=False, description="degrees")
+    azimuth_step: float = Field(ge=1, le=180, allow_inf_nan=False,
+                                description="degrees, dividing 180 (1 to 180: finer costs the planner memory)")
+    home: list[float] | None = Field(None, min_length=len(AXES), max_length=len(AXES),
+                                     description="[" + ", ".join(AXES) + "], degrees")
+    axes: dict[Literal[AXES], AxisIn] = Field(description="one table per axis: " + ", ".join(AXES))
+
+    @field_validator("home")
+    @classmethod
+    def _home(cls, value):
+        if value is not None and not all(-360 <= a <= 360 for a in value):
+            raise ValueError("home angles must be finite degrees within -360..360")
+        return value
+
+    def as_rig_dict(self):
+        """The dict :meth:`~gonio.devices.rig_model.RigModel.from_dict` reads."""
+        return self.model_dump(exclude_none=True)
 
 
 class PlanCreate(_Request):
@@ -114,11 +208,12 @@ class PlanCreate(_Request):
                                description="share of the valid cells to measure, in (0, 1]; e.g. 0.05")
     block: tuple[int, int, int] | str = Field((10, 10, 10), validate_default=True,
                                               description="block shape of the per-block draw: "
-                                                          "\"10x10x10\" or [10, 10, 10]")
-    seed: int = Field(0, ge=0, description="seed of the draw")
-    rig: dict[str, Any] | None = Field(None, description="a rig geometry (RigModel.as_dict(), the TOML file's "
-                                                         "tables as JSON); default the reference rig")
-    exposure_ms: float = Field(DEFAULT_EXPOSURE_MS, gt=0, allow_inf_nan=False)
+                                                          "\"10x10x10\" or [10, 10, 10]; each side within "
+                                                          + "x".join(f"1..{n}" for n in GRID_SHAPE))
+    seed: int = Field(0, ge=0, le=MAX_INT, description="seed of the draw")
+    rig: RigIn | None = Field(None, description="a rig geometry (RigModel.as_dict(), the TOML file's tables as "
+                                                "JSON); default the reference rig")
+    exposure_ms: float = Field(DEFAULT_EXPOSURE_MS, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False)
     note: str | None = Field(None, max_length=2000)
     file: dict[str, Any] | None = Field(None, description="a whole plan file (format gonio-plan, version 1) "
                                                           "instead of rate/block/seed/rig")
@@ -129,9 +224,12 @@ class PlanCreate(_Request):
         from ..reconstruction.sampling import parse_block
 
         if isinstance(value, str):
-            return parse_block(value)
-        if min(value) < 1:
-            raise ValueError(f"block {list(value)} is not three integers >= 1")
+            if len(value) > 40:
+                raise ValueError(f"block {value[:40]!r}... is too long; give three integers like 10x10x10")
+            value = parse_block(value)
+        sides = "x".join(f"1..{n}" for n in GRID_SHAPE)
+        if not all(1 <= b <= n for b, n in zip(value, GRID_SHAPE)):
+            raise ValueError(f"block {list(value)} is not three integers within {sides}")
         return tuple(value)
 
     @model_validator(mode="after")
@@ -165,14 +263,15 @@ class PlanSummary(_Response):
 
 
 class RunCreate(_Request):
-    plan_id: int = Field(ge=1)
-    device_id: int = Field(ge=1)
-    reference: str | None = Field(None, description="ground truth to score the final table against: a built-in "
-                                                    "material or a MERL .binary path on the server")
-    exposure_ms: float | None = Field(None, gt=0, allow_inf_nan=False,
+    plan_id: int = Field(ge=1, le=MAX_INT)
+    device_id: int = Field(ge=1, le=MAX_INT)
+    reference: str | None = Field(None, min_length=1, max_length=MAX_MATERIAL_LENGTH,
+                                  description="ground truth to score the final table against: a built-in "
+                                              "material or NAME.binary in the service's materials folder")
+    exposure_ms: float | None = Field(None, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False,
                                       description="exposure of a reading (default the plan's)")
-    every: int | None = Field(None, ge=100, description="readings between two online reconstructions "
-                                                        "(default a fifth of the plan, at least 1000)")
+    every: int | None = Field(None, ge=100, le=10**9, description="readings between two online reconstructions "
+                                                                  "(default a fifth of the plan, at least 1000)")
 
     @field_validator("reference")
     @classmethod
@@ -223,5 +322,17 @@ class EventsPage(_Response):
     next: int | None
 
 
-__all__ = ["AbortRequest", "DeviceCreate", "DeviceOut", "EventsPage", "MAX_PAGE", "PlanCreate", "PlanSummary",
-           "Progress", "ReadingsPage", "RunCreate", "RunOut", "SimulatorSpec", "check_material"]
+class ErrorOut(_Response):
+    """Every error answer: ``detail`` says what was wrong and what is accepted.
+
+    Some add fields: a 422 for a malformed request has pydantic's list
+    (``errors``), a 409 for an action the state does not allow has ``state``,
+    ``action`` and ``allowed``, a busy device ``busy_run``.
+    """
+
+    detail: str
+
+
+__all__ = ["AbortRequest", "AxisIn", "DeviceCreate", "DeviceOut", "ErrorOut", "EventsPage", "MATERIALS_ENV",
+           "MAX_EXPOSURE_MS", "MAX_INT", "MAX_PAGE", "PlanCreate", "PlanSummary", "Progress", "ReadingsPage",
+           "RigIn", "RunCreate", "RunOut", "SimulatorSpec", "check_material", "resolve_material"]

@@ -27,6 +27,9 @@ def add_serve(sub):
     p.add_argument("--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug"),
                    help="uvicorn's log level (default warning)")
     p.add_argument("--access-log", action="store_true", help="log every request")
+    p.add_argument("--materials", type=Path, metavar="DIR",
+                   help="folder of MERL .binary tables requests may name as a material or reference "
+                        "(default $GONIO_MATERIALS_DIR; unset: built-in materials only)")
     p.set_defaults(func=cmd_serve)
 
 
@@ -38,4 +41,7 @@ def cmd_serve(args):
         raise UsageError(f"{db}: is a folder; give the store's file name")
     if not db.parent.is_dir():
         raise UsageError(f"{db}: folder {db.parent} does not exist")
-    serve(db, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log)
+    if args.materials is not None and not args.materials.is_dir():
+        raise UsageError(f"--materials {args.materials}: not a folder")
+    serve(db, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log,
+          materials_dir=args.materials)
