@@ -18,6 +18,7 @@ import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .. import __version__
 from ..acquisition import run_errors
@@ -145,6 +146,15 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, error: ServiceError):
         return _error_response(error.status, str(error), **error.extra)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException):
+        if error.status_code == 400 and error.detail == "There was an error parsing the body":
+            return _error_response(422, "the body is not valid JSON (it must be UTF-8 text); send JSON with "
+                                        "'Content-Type: application/json'")
+        response = _error_response(error.status_code, str(error.detail))
+        response.headers.update(error.headers or {})  # e.g. Allow on a 405
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError):

@@ -1,0 +1,113 @@
+"""A schemathesis run over a live gonio service: every operation of its OpenAPI schema, checked response by response.
+
+:func:`fuzz` loads the schema from the server, draws cases for every
+operation with schemathesis's Hypothesis strategies -- data that fits the
+schema (positive) and data that does not (negative) -- sends them with the
+token and checks each answer: no 5xx, a status the operation declares, the
+declared content type, headers and body schema, and (negative cases) a
+refusal.  Failures are collected, not raised, so one run reports them all::
+
+    report = fuzz("http://127.0.0.1:8000", TOKEN, max_examples=20)
+    report["requests"], report["by_status"], report["failures"]
+
+Left out or held back, and why:
+
+- the two endless event streams (``GET /events``,
+  ``GET /runs/{id}/events/stream``): a stream never ends, so a request
+  would only time out (their 404 and 422 are tested in test_api_contract);
+- ``POST /devices`` with a ``simulator`` that fits the schema: each would
+  launch a simulator process the service then owns for good (cases with a
+  ``url``, and every negative case, are sent);
+- ``POST /plans`` that fits the schema runs the planner (seconds of CPU
+  each): at most ``plan_examples`` of them.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import requests
+import schemathesis
+from hypothesis import HealthCheck, Phase, given, reject, settings
+from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    negative_data_rejection,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+#: Operations never sent (method, path).
+EXCLUDED = {("GET", "/events"), ("GET", "/runs/{run_id}/events/stream")}
+RESPONSE_CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
+                   response_headers_conformance, response_schema_conformance]
+MODES = (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)
+
+
+def _launches_a_simulator(case):
+    return (case.method == "POST" and case.path == "/devices" and isinstance(case.body, dict)
+            and case.body.get("simulator") is not None)
+
+
+def _plans_the_rig(case):
+    return case.method == "POST" and case.path == "/plans"
+
+
+def fuzz(base_url, token, *, max_examples=10, plan_examples=3, deadline_s=None, timeout=60.0):
+    """Run schemathesis against the service at ``base_url``; a report dict (module docstring)."""
+    schema = schemathesis.openapi.from_url(f"{base_url}/openapi.json")
+    session = requests.Session()
+    session.headers["Authorization"] = f"Bearer {token}"
+    report = {"requests": 0, "by_status": collections.Counter(), "by_operation": collections.Counter(),
+              "skipped_simulators": 0, "failures": [], "seconds": 0.0}
+    started = time.monotonic()
+    plans = [0]
+
+    def sender(operation, label, mode):
+        checks = RESPONSE_CHECKS + ([negative_data_rejection] if mode is MODES[1] else [])
+
+        @given(case=operation.as_strategy(generation_mode=mode))
+        @settings(max_examples=max_examples, deadline=None, database=None,
+                  phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+        def send(case):
+            if mode is MODES[0] and _launches_a_simulator(case):
+                report["skipped_simulators"] += 1
+                reject()
+            if mode is MODES[0] and _plans_the_rig(case):
+                if plans[0] >= plan_examples:
+                    reject()
+                plans[0] += 1
+            response = case.call(base_url=base_url, session=session, timeout=timeout)
+            report["requests"] += 1
+            report["by_status"][response.status_code] += 1
+            report["by_operation"][label] += 1
+            try:
+                case.validate_response(response, checks=checks)
+            except (Exception, BaseExceptionGroup) as error:  # a check failed (a FailureGroup): keep it, go on
+                report["failures"].append({"operation": label, "mode": mode.value, "status": response.status_code,
+                                           "error": str(error).strip().splitlines()[:8],
+                                           "curl": case.as_curl_command()})
+        return send
+
+    for result in schema.get_all_operations():
+        operation = result.ok()
+        label = f"{operation.method.upper()} {operation.path}"
+        if (operation.method.upper(), operation.path) in EXCLUDED:
+            continue
+        for mode in MODES:
+            if deadline_s is not None and time.monotonic() - started > deadline_s:
+                break
+            try:
+                sender(operation, label, mode)()
+            except Exception as error:  # Hypothesis gave up (every case rejected): nothing more to send
+                if type(error).__name__ not in ("Unsatisfiable", "FailedHealthCheck"):
+                    raise
+    report["seconds"] = round(time.monotonic() - started, 1)
+    report["by_status"] = dict(sorted(report["by_status"].items()))
+    report["by_operation"] = dict(sorted(report["by_operation"].items()))
+    return report
+
+
+__all__ = ["EXCLUDED", "fuzz"]
