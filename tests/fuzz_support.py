@@ -2,7 +2,9 @@
 
 :func:`fuzz` loads the schema from the server, draws cases for every
 operation with schemathesis's Hypothesis strategies -- data that fits the
-schema (positive) and data that does not (negative) -- sends them with the
+schema (positive), data that does not (negative), and for an operation on
+an id, data that fits with the ids pinned to 1 (the seeded plan, device and
+run, so the operations get past the 404) -- sends them with the
 token and checks each answer: no 5xx, a status the operation declares, the
 declared content type, headers and body schema, and (negative cases) a
 refusal.  Failures are collected, not raised, so one run reports them all::
@@ -65,10 +67,10 @@ def fuzz(base_url, token, *, max_examples=10, plan_examples=3, deadline_s=None, 
     started = time.monotonic()
     plans = [0]
 
-    def sender(operation, label, mode):
+    def sender(operation, label, mode, path_parameters=None):
         checks = RESPONSE_CHECKS + ([negative_data_rejection] if mode is MODES[1] else [])
 
-        @given(case=operation.as_strategy(generation_mode=mode))
+        @given(case=operation.as_strategy(generation_mode=mode, path_parameters=path_parameters))
         @settings(max_examples=max_examples, deadline=None, database=None,
                   phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
         def send(case):
@@ -96,11 +98,13 @@ def fuzz(base_url, token, *, max_examples=10, plan_examples=3, deadline_s=None, 
         label = f"{operation.method.upper()} {operation.path}"
         if (operation.method.upper(), operation.path) in EXCLUDED:
             continue
-        for mode in MODES:
+        ids = {p.name: 1 for p in operation.path_parameters}
+        passes = [(mode, None) for mode in MODES] + ([(MODES[0], ids)] if ids else [])
+        for mode, path_parameters in passes:
             if deadline_s is not None and time.monotonic() - started > deadline_s:
                 break
             try:
-                sender(operation, label, mode)()
+                sender(operation, label, mode, path_parameters)()
             except Exception as error:  # Hypothesis gave up (every case rejected): nothing more to send
                 if type(error).__name__ not in ("Unsatisfiable", "FailedHealthCheck"):
                     raise
