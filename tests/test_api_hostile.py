@@ -18,6 +18,7 @@ import stat
 
 import pytest
 
+from gonio.acquisition.planner import make_plan
 from gonio.devices.rig_model import RigModel
 from gonio.devices.urls import DeviceUrlError, check_device_url
 
@@ -223,7 +224,25 @@ def test_huge_numbers_in_a_plan_request_are_422_naming_the_field(server):
         for url in (f"/runs/{2**70}", f"/plans/{2**64}", f"/devices/{10**400}", f"/runs/1/readings?after={2**64}"):
             response = http.get(url)
             assert response.status_code == 422, (url, response.text)
+        plan = make_plan(0.0005, seed=2).to_dict()
+        plan["entries"] = plan["entries"][:20]
+        deep = {"file": plan, "x": 1}
+        for _ in range(50):
+            deep = {"a": deep}
+        for file, field in (({**plan, "exposure_ms": 10**400}, "file.exposure_ms"),
+                            ({**plan, "exposure_ms": 1e308}, "file.exposure_ms"),
+                            ({**plan, "seed": 2**70}, "file.seed"),
+                            ({**plan, "block": [2**62, 1, 1]}, "file.block"),
+                            ({**plan, "rig": {**plan["rig"], "azimuth_step": 0.00005}}, "file.rig.azimuth_step"),
+                            ({**plan, "rig": {**plan["rig"], "settle_time": 1e308}}, "file.rig.settle_time"),
+                            ({**plan, "note": deep}, "nested deeper")):
+            response = http.post("/plans", json={"file": file})
+            assert response.status_code == 422 and field in response.json()["detail"], (field, response.text[:300])
+        response = http.post("/plans", content="[" * 100_000 + "]" * 100_000,
+                             headers={"Content-Type": "application/json"})
+        assert response.status_code == 422 and "JSON" in response.json()["detail"], response.text[:300]
         assert http.get("/plans").json() == []
+        assert http.post("/plans", json={"file": plan}).status_code == 201  # the same plan, bounded, is fine
 
 
 def test_store_path_and_pids_only_with_the_token(tmp_path):

@@ -150,8 +150,8 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException):
         if error.status_code == 400 and error.detail == "There was an error parsing the body":
-            return _error_response(422, "the body is not valid JSON (it must be UTF-8 text); send JSON with "
-                                        "'Content-Type: application/json'")
+            return _error_response(422, "the body cannot be read as JSON (not UTF-8 text, or nested too deeply); "
+                                        "send JSON with 'Content-Type: application/json'")
         response = _error_response(error.status_code, str(error.detail))
         response.headers.update(error.headers or {})  # e.g. Allow on a 405
         return response

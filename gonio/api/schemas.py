@@ -19,7 +19,7 @@ import os
 import stat
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..devices.base import AXES
@@ -46,6 +46,41 @@ class _Request(BaseModel):
 
 class _Response(BaseModel):
     model_config = ConfigDict(extra="allow")
+
+
+#: Deepest nesting and most values of a plan file sent as JSON (a plan at rate 1 has ~900,000 entries).
+MAX_FILE_DEPTH = 10
+MAX_FILE_VALUES = 20_000_000
+
+
+def check_json_bounds(value, what="file", max_depth=MAX_FILE_DEPTH, max_values=MAX_FILE_VALUES):
+    """``value`` if its nesting, its size and every integer are bounded (ValueError naming the place otherwise).
+
+    Run on a JSON value before the library reads it, so an integer of 400
+    digits or a list nested 10,000 deep is a 422 naming where it is, not an
+    overflow or a recursion error.
+    """
+    count = 0
+    stack = [(value, what, 0)]
+    while stack:
+        item, where, depth = stack.pop()
+        count += 1
+        if count > max_values:
+            raise ValueError(f"{what} has more than {max_values:,} values")
+        if isinstance(item, bool) or item is None or isinstance(item, (str, float)):
+            continue
+        if isinstance(item, int):
+            if not -MAX_INT <= item <= MAX_INT:
+                raise ValueError(f"{where} is an integer of {len(str(abs(item)))} digits; integers must lie "
+                                 f"within +-{MAX_INT} (2**63 - 1)")
+            continue
+        if depth >= max_depth:
+            raise ValueError(f"{where} is nested deeper than {max_depth} levels")
+        if isinstance(item, dict):
+            stack.extend((v, f"{where}.{k}", depth + 1) for k, v in item.items())
+        elif isinstance(item, list):
+            stack.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(item))
+    return value
 
 
 def check_material(value: str, what: str = "material") -> str:
@@ -232,6 +267,31 @@ class PlanCreate(_Request):
             raise ValueError(f"block {list(value)} is not three integers within {sides}")
         return tuple(value)
 
+    @field_validator("file")
+    @classmethod
+    def _file(cls, value):
+        """Bounded as a request's own fields are (the store then checks the format, naming the field)."""
+        if value is None:
+            return None
+        check_json_bounds(value)
+        if isinstance(value.get("rig"), dict):
+            try:
+                RigIn.model_validate(value["rig"])
+            except ValidationError as error:
+                first = error.errors()[0]
+                where = ".".join(str(part) for part in first["loc"])
+                raise ValueError(f"file.rig.{where}: {first['msg']}") from None
+        exposure = value.get("exposure_ms")
+        if isinstance(exposure, (int, float)) and not isinstance(exposure, bool) and exposure > MAX_EXPOSURE_MS:
+            raise ValueError(f"file.exposure_ms {exposure:g} is over {MAX_EXPOSURE_MS:g} ms")
+        block = value.get("block")
+        if (isinstance(block, list) and len(block) == len(GRID_SHAPE)
+                and all(isinstance(b, int) and not isinstance(b, bool) for b in block)
+                and not all(1 <= b <= n for b, n in zip(block, GRID_SHAPE))):
+            raise ValueError(f"file.block {block} is not three integers within "
+                             + "x".join(f"1..{n}" for n in GRID_SHAPE))
+        return value
+
     @model_validator(mode="after")
     def _rate_or_file(self):
         if (self.rate is None) == (self.file is None):
@@ -335,4 +395,4 @@ class ErrorOut(_Response):
 
 __all__ = ["AbortRequest", "AxisIn", "DeviceCreate", "DeviceOut", "ErrorOut", "EventsPage", "MATERIALS_ENV",
            "MAX_EXPOSURE_MS", "MAX_INT", "MAX_PAGE", "PlanCreate", "PlanSummary", "Progress", "ReadingsPage",
-           "RigIn", "RunCreate", "RunOut", "SimulatorSpec", "check_material", "resolve_material"]
+           "RigIn", "RunCreate", "RunOut", "SimulatorSpec", "check_json_bounds", "check_material", "resolve_material"]
