@@ -12,11 +12,12 @@ time -- so a restarted service keeps the token its users already have.
 
 The check is an ASGI middleware rather than a route dependency so that it
 runs before FastAPI reads the body: an unauthenticated client learns
-nothing from body validation errors.  On a GET it only notes whether the
-right token came (:func:`is_authorized`): a GET answers everyone, but the
-store's path and the simulators' pids only to a token holder.  Missing or malformed credentials:
+nothing from body validation errors.  Missing or malformed credentials:
 401 with ``WWW-Authenticate: Bearer``; a wrong token: 403.  The comparison
 is :func:`secrets.compare_digest` (no timing leak of the token's prefix).
+On a GET it only notes whether the right token came (:func:`is_authorized`):
+a GET answers everyone, but the store's path and the simulators' pids only
+to a token holder.
 """
 
 from __future__ import annotations
