@@ -20,8 +20,10 @@ Left out or held back, and why:
 - ``POST /devices`` with a ``simulator`` that fits the schema: each would
   launch a simulator process the service then owns for good (cases with a
   ``url``, and every negative case, are sent);
-- ``POST /plans`` that fits the schema runs the planner (seconds of CPU
-  each): at most ``plan_examples`` of them.
+- ``POST /plans`` with a rate runs the planner (5 s of CPU at 5 %, a
+  minute and 800 MB at rate 1): at most ``plan_examples`` of them, and none
+  above :data:`MAX_RATE` (in both modes: a negative case may still be a
+  valid plan).
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ EXCLUDED = {("GET", "/events"), ("GET", "/runs/{run_id}/events/stream")}
 RESPONSE_CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
                    response_headers_conformance, response_schema_conformance]
 MODES = (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)
+#: Highest rate of a plan the fuzz asks for (rate 1 is ~1 minute of planning; test_planner covers it).
+MAX_RATE = 0.05
 
 
 def _launches_a_simulator(case):
@@ -53,8 +57,12 @@ def _launches_a_simulator(case):
             and case.body.get("simulator") is not None)
 
 
-def _plans_the_rig(case):
-    return case.method == "POST" and case.path == "/plans"
+def _plan_rate(case):
+    """The rate of a ``POST /plans`` that would run the planner (None for any other case)."""
+    if case.method != "POST" or case.path != "/plans" or not isinstance(case.body, dict):
+        return None
+    rate = case.body.get("rate")
+    return rate if isinstance(rate, (int, float)) else None
 
 
 def fuzz(base_url, token, *, max_examples=10, plan_examples=3, deadline_s=None, timeout=60.0):
@@ -77,8 +85,9 @@ def fuzz(base_url, token, *, max_examples=10, plan_examples=3, deadline_s=None, 
             if mode is MODES[0] and _launches_a_simulator(case):
                 report["skipped_simulators"] += 1
                 reject()
-            if mode is MODES[0] and _plans_the_rig(case):
-                if plans[0] >= plan_examples:
+            rate = _plan_rate(case)
+            if rate is not None:
+                if plans[0] >= plan_examples or rate > MAX_RATE:
                     reject()
                 plans[0] += 1
             response = case.call(base_url=base_url, session=session, timeout=timeout)

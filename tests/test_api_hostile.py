@@ -211,6 +211,9 @@ def test_huge_numbers_in_a_plan_request_are_422_naming_the_field(server):
         ({"rate": 0.01, "exposure_ms": 10**400}, "exposure_ms"),
         ({"rate": 0.01, "seed": 2**70}, "seed"),
         ({"rate": 10**400}, "rate"),
+        ({"rate": True}, "rate"),  # not a rate of 1: a minute of planning and 800 MB
+        ({"rate": "0.01"}, "rate"),
+        ({"rate": 0.01, "seed": "5"}, "seed"),
     ]
     with client(server) as http:
         for body, field in cases:

@@ -1,7 +1,8 @@
 """The request and response bodies of the REST API (pydantic v2).
 
 Requests forbid unknown fields, so a misspelt option (``"seeed": 3``) is a
-422 naming it instead of a silent default.  Every number is bounded here
+422 naming it instead of a silent default, and take JSON types strictly
+(``true`` is not a rate of 1, ``"5"`` not a seed; an integer is a number).  Every number is bounded here
 (ids, seeds, exposures, a rig's steps and speeds, a block's shape), so a
 value that would overflow SQLite or exhaust memory is a 422 naming the field
 before the library sees it.  Checks that need nothing but the value (ranges,
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import os
 import stat
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -41,7 +42,7 @@ MATERIALS_ENV = "GONIO_MATERIALS_DIR"
 
 
 class _Request(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # strict: true is not a rate of 1, "5" not a seed
 
 
 class _Response(BaseModel):
@@ -241,10 +242,10 @@ class PlanCreate(_Request):
 
     rate: float | None = Field(None, gt=0, le=1, allow_inf_nan=False,
                                description="share of the valid cells to measure, in (0, 1]; e.g. 0.05")
-    block: tuple[int, int, int] | str = Field((10, 10, 10), validate_default=True,
-                                              description="block shape of the per-block draw: "
-                                                          "\"10x10x10\" or [10, 10, 10]; each side within "
-                                                          + "x".join(f"1..{n}" for n in GRID_SHAPE))
+    block: Annotated[list[int], Field(min_length=3, max_length=3)] | str = Field(
+        [10, 10, 10], validate_default=True,
+        description="block shape of the per-block draw: \"10x10x10\" or [10, 10, 10]; each side within "
+                    + "x".join(f"1..{n}" for n in GRID_SHAPE))
     seed: int = Field(0, ge=0, le=MAX_INT, description="seed of the draw")
     rig: RigIn | None = Field(None, description="a rig geometry (RigModel.as_dict(), the TOML file's tables as "
                                                 "JSON); default the reference rig")
