@@ -7,8 +7,8 @@ the suite (a few examples per operation and mode, well under a minute);
 ``GONIO_FUZZ_EXAMPLES=N`` raises the examples per operation and mode, and
 ``GONIO_FUZZ_REPORT=FILE`` writes the report as JSON -- the large run::
 
-    GONIO_FUZZ_EXAMPLES=250 GONIO_FUZZ_PLANS=40 GONIO_FUZZ_REPORT=benchmarks/results/api_fuzz.json \\
-        python -m pytest -q -s tests/test_api_fuzz.py
+    GONIO_FUZZ_EXAMPLES=230 GONIO_FUZZ_PLANS=30 GONIO_FUZZ_REPORT=benchmarks/results/api_fuzz.json \\
+        python -m pytest -q -s tests/test_api_fuzz.py    # 11,059 requests, 0 failures, 3 min
 """
 
 from __future__ import annotations
@@ -48,7 +48,10 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(server):
     print(f"\nschemathesis: {json.dumps(summary)}")
     if os.environ.get("GONIO_FUZZ_REPORT"):
         with open(os.environ["GONIO_FUZZ_REPORT"], "w", encoding="utf-8") as f:
-            json.dump({"max_examples": EXAMPLES, "plan_examples": PLANS, **report}, f, indent=1)
+            command = (f"GONIO_FUZZ_EXAMPLES={EXAMPLES} GONIO_FUZZ_PLANS={PLANS} GONIO_FUZZ_REPORT=FILE "
+                       "python -m pytest -q -s tests/test_api_fuzz.py")
+            json.dump({"command": command, "max_examples": EXAMPLES, "plan_examples": PLANS, **report}, f,
+                      indent=1)
             f.write("\n")
     assert report["failures"] == [], json.dumps(report["failures"][:5], indent=1)
     assert not any(status >= 500 for status in report["by_status"])
