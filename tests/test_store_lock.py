@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from gonio.acquisition.store import ReadOnlyStore, Store, StoreLocked
+from gonio.acquisition.store import ReadOnlyStore, Store, StoreError, StoreLocked
 from gonio.acquisition.store.lock import lock_path, read_holder
 from gonio.sim.launch import start_simulator, stop_simulator
 
@@ -324,3 +324,15 @@ def test_a_second_gonio_acquire_on_the_same_store_is_refused_and_the_first_run_c
         assert len(reader.measured_entries(run["id"])) == planned
         states = [e["data"]["state"] for e in reader.events(run["id"]) if e["kind"] == "state"]
         assert states == ["created", "running", "completed"]
+
+
+def test_a_file_that_is_not_a_store_is_refused_before_any_sidecar_file_is_made(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("not a database\n")
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for path, why in ((text, "not an SQLite file"), (fifo, "not a regular file")):
+        with pytest.raises(StoreError, match=why):
+            Store(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "pipe"]
+    assert text.read_text() == "not a database\n"

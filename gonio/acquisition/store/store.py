@@ -13,6 +13,7 @@ recorded as an event of kind ``"state"``.  Times are Unix seconds
 from __future__ import annotations
 
 import json
+import stat
 import time as _time
 import weakref
 from pathlib import Path
@@ -31,6 +32,7 @@ from .schema import check_current, create_or_upgrade, schema_version
 
 __all__ = ["Store"]
 
+_SQLITE_MAGIC = b"SQLite format 3\x00"
 _INSERT_READING = (f"INSERT INTO readings ({', '.join(rows.READING_COLUMNS[1:])}) "
                    f"VALUES ({', '.join('?' * len(rows.READING_COLUMNS[1:]))})")
 _SELECT_READINGS = f"SELECT {', '.join(rows.READING_COLUMNS)} FROM readings"
@@ -43,6 +45,25 @@ def _close(connections, writer):
     connections.close()
     if writer is not None:
         writer_lock.release(writer)
+
+
+def _check_existing_file(path):
+    """Refuse an existing ``path`` that cannot be a store (a FIFO, a device, a non-SQLite file), reading 16 bytes."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return
+    except OSError as error:
+        raise StoreError(f"store {path}: cannot be opened ({error.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        return  # said below, with the folder's own message
+    if not stat.S_ISREG(st.st_mode):
+        raise StoreError(f"store {path}: is not a regular file (a FIFO, a device or a socket)")
+    if st.st_size:
+        with open(path, "rb") as f:
+            if f.read(len(_SQLITE_MAGIC)) != _SQLITE_MAGIC:
+                raise StoreError(f"store {path}: is not a gonio store (not an SQLite file); "
+                                 "give a new file name or an existing store")
 
 
 def _state_event(state, previous, reason):
@@ -74,6 +95,7 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
             raise StoreError(f"store {self.path}: is a folder; give a file name")
         if not self.path.parent.is_dir():
             raise StoreError(f"store {self.path}: folder {self.path.parent} does not exist")
+        _check_existing_file(self.path)  # before the writer lock makes a sidecar file next to it
         if self.read_only and not self.path.is_file():
             raise StoreError(f"store {self.path}: no such file (a read-only store opens an existing store)")
         self._writer = None if self.read_only else writer_lock.acquire(self.path)
