@@ -90,6 +90,14 @@ def _shown(text):
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def _float(text):
+    """``float(text)``, or NaN for text that is not a number (which every range check below refuses)."""
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
 def non_negative_int(text):
     return _integer(text, 0, MAX_INT)
 
@@ -107,10 +115,7 @@ def exposure(text):
     """An exposure in ms: > 0 and at most :data:`~gonio.acquisition.plan_file.MAX_EXPOSURE_MS`."""
     from ..acquisition.plan_file import MAX_EXPOSURE_MS
 
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
+    value = _float(text)
     if not (math.isfinite(value) and 0 < value <= MAX_EXPOSURE_MS):
         raise argparse.ArgumentTypeError(f"exposure {_shown(text)} is not a number of ms > 0 and at most "
                                          f"{MAX_EXPOSURE_MS:g}")
@@ -121,10 +126,7 @@ def noise(text):
     """A relative standard deviation in 0..1."""
     from ..reconstruction.trial import MAX_NOISE
 
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
+    value = _float(text)
     if not (math.isfinite(value) and 0 <= value <= MAX_NOISE):
         raise argparse.ArgumentTypeError(
             f"noise {_shown(text)} is not a relative standard deviation in 0..{MAX_NOISE:g} (e.g. 0.01 for 1 %)")
@@ -132,40 +134,28 @@ def noise(text):
 
 
 def non_negative_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
+    value = _float(text)
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"{text!r} is not a number >= 0")
     return value
 
 
 def positive_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
+    value = _float(text)
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"{text!r} is not a number > 0")
     return value
 
 
 def finite_float(text):
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
+    value = _float(text)
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a number")
     return value
 
 
 def probability(text):
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
+    value = _float(text)
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError(f"{text!r} is not a probability in [0, 1]")
     return value
