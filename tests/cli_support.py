@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
+
+from gonio.self_command import gonio_command
 
 
 def run_gonio(*args, cwd=None, timeout=300):
-    """``python -m gonio ARGS`` in a subprocess; the CompletedProcess (text)."""
-    return subprocess.run([sys.executable, "-m", "gonio", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout)
+    """``gonio ARGS`` in a subprocess (:func:`gonio.self_command.gonio_command`); the CompletedProcess (text)."""
+    return subprocess.run(gonio_command(*args), capture_output=True, text=True, cwd=cwd, timeout=timeout)
 
 
 def strict_json(text):

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
 from gonio import cli
 from gonio.acquisition.estimate import format_duration
 from gonio.acquisition.plan import Plan
+
+from cli_support import run_gonio
 
 
 def test_cli_plan(tmp_path, capsys):
@@ -32,11 +32,6 @@ def test_cli_plan(tmp_path, capsys):
     assert summary["entries"] == summary["counts"]["planned"] == len(Plan.load(out2))
 
 
-def _run_gonio(*args):
-    return subprocess.run([sys.executable, "-m", "gonio", *map(str, args)], capture_output=True, text=True,
-                          timeout=120)
-
-
 @pytest.mark.parametrize("args,words", [
     (["--rate", "0"], ["--rate", "(0, 1]"]),
     (["--rate", "abc"], ["--rate", "not a number"]),
@@ -44,7 +39,7 @@ def _run_gonio(*args):
     (["--rate", "0.05", "--exposure", "-1"], ["--exposure"]),
 ])
 def test_cli_plan_bad_arguments(tmp_path, args, words):
-    result = _run_gonio("plan", *args, "-o", tmp_path / "p.json")
+    result = run_gonio("plan", *args, "-o", tmp_path / "p.json", timeout=120)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("gonio: error: "), result.stderr

@@ -41,6 +41,7 @@ from gonio.acquisition.store import Store
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.merl import write_merl
+from gonio.self_command import gonio_command
 from gonio.sim.launch import simulator, start_simulator, stop_simulator
 
 from run_support import TIMEOUT, wait_for
@@ -192,10 +193,6 @@ def test_resume_after_the_simulator_stopped_measures_exactly_the_unmeasured_entr
         stop_simulator(proc)
 
 
-def gonio(*args):
-    return [sys.executable, "-P", "-m", "gonio", *map(str, args)]
-
-
 def test_resume_after_kill_9_of_gonio_acquire_measures_exactly_the_unmeasured_entries(tmp_path, table_path,
                                                                                        plan):
     path = tmp_path / "crash.sqlite"
@@ -203,7 +200,7 @@ def test_resume_after_kill_9_of_gonio_acquire_measures_exactly_the_unmeasured_en
     with simulator(table_path, "--speed", "0") as (_, url):
         with Store(path) as store:
             run_id = store.create_run(store.add_plan(plan), url)
-        command = gonio("acquire", "--device", url, "--db", path, "--run", run_id, "--every", 100_000)
+        command = gonio_command("acquire", "--device", url, "--db", path, "--run", run_id, "--every", 100_000)
         child = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
             with Store(path, read_only=True) as watcher:  # the child is the store's one writer
