@@ -25,6 +25,8 @@ against their readings (:func:`held_out_error`):
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..reconstruction.geometry import incoming_cosine
@@ -68,8 +70,11 @@ def unique_readings(cells, values):
     return unique, sums / counts[:, None]
 
 
+@functools.cache
 def _cosines():
+    """``cos theta_i`` of every grid cell, clamped to [0, 1]; computed once (a grid-sized transform), read-only."""
     cos = np.clip(incoming_cosine(), 0.0, 1.0).reshape(-1)
+    cos.setflags(write=False)
     return cos
 
 

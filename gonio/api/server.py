@@ -160,7 +160,9 @@ def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning",
     # the thread holding it (the event loop answering polls, a reconstruction) is asked to let go: after the
     # switch interval.  At Python's 5 ms that wait, once per exchange, throttled the acquisition under load.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    config = uvicorn.Config(app, log_level=log_level, access_log=access_log, lifespan="on",
+    # httptools parses a request in C (about a third of h11's time per poll, under the same GIL as the run
+    # thread); uvloop, where installed, is uvicorn's "auto" loop.
+    config = uvicorn.Config(app, http="httptools", log_level=log_level, access_log=access_log, lifespan="on",
                             timeout_graceful_shutdown=10, timeout_keep_alive=30)
     server = Server(config, announce=announce)
     try:
