@@ -53,6 +53,7 @@ Examples
 from __future__ import annotations
 
 import collections
+import os
 import select
 import time
 
@@ -68,6 +69,9 @@ BAUDRATE = 115200
 CHUNK = 4096
 #: Blocking-read slice on ports without a file descriptor (``loop://``).
 SLICE = 0.01
+#: pyserial port classes whose file descriptor is read and written directly (their own read and write add a
+#: ``select`` per call, each one more wait for the GIL under load); others (``spy://``, ``rfc2217://``) keep theirs.
+_DIRECT_PORTS = ("serial.urlhandler.protocol_socket", "serial.serialposix")
 #: Requests after a damaged reply during which ``confirm="auto"`` confirms every reply.
 CONFIRM_WINDOW = 200
 #: Reject reasons that mean our bytes were damaged on the way: the request is sent again.
@@ -178,6 +182,7 @@ class SerialLink(Link):
         self._suspect_until = -1
         self.port = None
         self._fd = None
+        self._direct = False
         self._buffer = bytearray()
         self._skipping = False  # inside an overlong line: drop bytes up to its LF
         self._next_id = 1  # 01 first, as in the protocol's worked exchange (section 7)
@@ -235,6 +240,7 @@ class SerialLink(Link):
             self._fd = None
         if self._fd is not None:
             port.timeout = 0  # non-blocking: we wait with select and read what has come
+        self._direct = self._fd is not None and type(port).__module__ in _DIRECT_PORTS
         try:
             port.reset_input_buffer()
         except (serial.SerialException, OSError):
@@ -275,11 +281,26 @@ class SerialLink(Link):
 
     def _write(self, frame):
         try:
-            self.port.write(frame)
+            if self._direct:
+                self._write_fd(frame)
+            else:
+                self.port.write(frame)
         except (serial.SerialException, OSError) as error:
             raise _Drop(error) from error
         self.stats["sent"] += 1
         self.transcript.log("TX", frame)
+
+    def _write_fd(self, frame):
+        """Write all of ``frame`` to the port's (non-blocking) descriptor, waiting only when its buffer is full."""
+        view, deadline = memoryview(frame), time.monotonic() + self.reply_timeout
+        while view:
+            try:
+                view = view[os.write(self._fd, view):]
+            except BlockingIOError:
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select((), (self._fd,), (), left)[1]:
+                    raise serial.SerialTimeoutException(
+                        f"the port took no bytes for {self.reply_timeout:g} s") from None
 
     def _read_line(self, deadline):
         """The next line (with its LF), :data:`OVERLONG`, or None when ``deadline`` passes first.
@@ -318,7 +339,10 @@ class SerialLink(Link):
                     ready, _, _ = select.select((self._fd,), (), (), left)
                     if not ready:
                         return None
-                    chunk = self.port.read(CHUNK)
+                    try:
+                        chunk = os.read(self._fd, CHUNK) if self._direct else self.port.read(CHUNK)
+                    except BlockingIOError:  # readable, then taken by nobody else: a spurious wake-up
+                        continue
                     if not chunk:  # readable but nothing: the peer is gone
                         raise serial.SerialException("port readable but no data (peer closed?)")
                 else:
