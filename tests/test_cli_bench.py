@@ -275,34 +275,54 @@ def test_memory_probe_measures_a_fresh_process(merl_file):
     assert probe["peak_rss_bytes"] < 8e9
 
 
-def test_sim_quality_reports_the_target_and_resumes(tmp_path):
+def test_sim_quality_reports_every_target_and_resumes(tmp_path):
     from gonio.bench import sim_quality
 
     calls = []
 
-    def runner(table, rate):
-        calls.append("default demo" if table is None else Path(table).name)
-        psnr = 41.5 if "dark-red" in str(table) else 38.0
+    def runner(material, rate, options=()):
+        name = "default demo" if material is None else Path(str(material)).stem
+        calls.append(" ".join([name, *map(str, options)]))
+        psnr = 41.5 if "dark-red" in name else 38.0
+        if "--drift" in options:
+            psnr -= 0.4
+        if "--exposure" in options and "10" in options:
+            psnr -= 3.0
         seconds = 40.0 + calls.count("default demo")
         return {"render_psnr": psnr, "paper_psnr": psnr + 1, "log_rmse": 0.05, "readings": 100, "planned": 120,
                 "seconds": seconds, "readings_per_s": 800.0, "material": "glossy-plastic",
-                "timings": {"setup": 4.0, "acquisition": 30.0, "final_reconstruction": 4.5}}
+                "estimated_render_psnr": psnr + (2.5 if name == "glossy-plastic" else 0.5),
+                "rig_seconds": 5.0 * 3600, "timings": {"setup": 4.0, "acquisition": 30.0,
+                                                       "final_reconstruction": 4.5}}
 
-    for name in ("dark-red-paint", "chrome-steel"):
+    for name in ("dark-red-paint", "chrome-steel", "maroon-plastic"):
         (tmp_path / f"{name}.binary").write_bytes(b"")  # table_path only checks the file is there
-    options = dict(merl_dir=tmp_path, materials=["chrome-steel", "dark-red-paint"], out=tmp_path / "results",
-                   command="gonio bench sim-quality (test)", runner=runner,
-                   reach=lambda table, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 44.0,
-                                              "reachable_share": 0.79})
+    policies = (("fixed 10 ms", ("--exposure", "10")), ("auto (default)", ()))
+    options = dict(merl_dir=tmp_path, materials=["chrome-steel", "dark-red-paint", "glossy-plastic"],
+                   out=tmp_path / "results", command="gonio bench sim-quality (test)", runner=runner,
+                   reach=lambda material, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 39.5,
+                                                 "reachable_share": 0.79},
+                   planner=lambda rate, opts: 16000.0 if opts else 18000.0, policies=policies,
+                   drift_materials=["dark-red-paint"])
     data = sim_quality.run(**options, demo_runs=3)
-    assert calls == ["chrome-steel.binary", "dark-red-paint.binary"] + ["default demo"] * 3
-    assert data["target"]["passed"] is True and data["target"]["value"] == 41.5
-    assert data["demo_target"] == {**data["demo_target"], "median": 42.0, "max": 43.0, "runs": 3, "passed": True}
+    assert calls == ["chrome-steel", "dark-red-paint", "glossy-plastic",  # built-ins go by name
+                     "dark-red-paint --drift 0.05", "maroon-plastic --exposure 10", "maroon-plastic",
+                     "default demo", "default demo", "default demo"]
+    targets = data["targets"]
+    assert targets["dark_red"]["passed"] is True and targets["dark_red"]["value"] == 41.5
+    assert targets["gap"]["passed"] is True and targets["gap"]["value"] == 1.5  # 39.5 - 38.0, chrome-steel first
+    assert targets["estimate"]["passed"] is False and targets["estimate"]["worst_material"] == "glossy-plastic"
+    assert targets["time_ratio"]["passed"] is True and targets["time_ratio"]["value"] == 18000.0 / 16000.0
+    assert targets["drift"]["passed"] is True and abs(targets["drift"]["value"] + 0.4) < 1e-9
+    assert targets["demo_time"] == {**targets["demo_time"], "median": 42.0, "max": 43.0, "runs": 3, "passed": True}
     md = (tmp_path / "results" / "sim_quality.md").read_text()
-    assert "| dark-red-paint | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 44.00 |" in md
-    assert "PASS (41.50 dB)" in md
+    assert "| dark-red-paint | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 39.50 | -2.00 | 42.00 | +0.50 |" in md
+    assert "| glossy-plastic | 100 / 120 | 38.00 |" in md and "+2.50 | 5.00 |" in md
+    assert "| fixed 10 ms | --exposure 10 | 4.44 | 1.000 | 5.00 | 35.00 |" in md
+    assert "| auto (default) | (none) | 5.00 | 1.125 |" in md
     assert "| 2 | glossy-plastic | 100 | 42.0 | 4.0 | 30.0 | 800 | 4.5 |" in md
     assert "PASS (median 42.0 s, slowest 43.0 s, 3 runs)" in md
+    assert "worst +2.50 dB (glossy-plastic)" in md and "FAIL" in md
     calls.clear()
     sim_quality.run(**options, resume=True, demo_runs=3)
     assert calls == []  # all recorded already
@@ -310,12 +330,15 @@ def test_sim_quality_reports_the_target_and_resumes(tmp_path):
     assert calls == ["default demo"] and len(data["demo_timing"]) == 4
 
 
-def test_sim_quality_target_fails_below_40_db(tmp_path):
-    from gonio.bench import sim_quality
+def test_sim_quality_targets_fail_when_missed(tmp_path):
+    from gonio.bench import sim_quality_report as report
 
-    data = {"config": {"rate": 0.05}, "results": [{"material": "dark-red-paint", "render_psnr": 39.9}]}
-    assert sim_quality.check_target(data)["passed"] is False
-    assert sim_quality.check_demo_time(data)["passed"] is None  # not timed: no verdict
+    data = {"config": {"rate": 0.05}, "results": [{"material": "dark-red-paint", "render_psnr": 39.9,
+                                                   "reachable_only_psnr": 42.5}]}
+    assert report.check_target(data)["passed"] is False
+    assert report.check_gap(data)["passed"] is False and abs(report.check_gap(data)["value"] - 2.6) < 1e-9
+    assert report.check_estimate(data)["passed"] is None  # no estimate: not measured, never a pass
+    assert report.check_demo_time(data)["passed"] is None  # not timed: no verdict
     data["demo_timing"] = [{"seconds": 41.0}, {"seconds": 60.5}, {"seconds": 44.0}]
-    timing = sim_quality.check_demo_time(data)
+    timing = report.check_demo_time(data)
     assert timing["passed"] is False and timing["median"] == 44.0 and timing["max"] == 60.5  # one slow run fails

@@ -136,21 +136,29 @@ def cmd_bench_paper_blocks(args):
 
 def add_bench_sim_quality(benches):
     from ..bench import sim_quality
+    from ..bench import sim_quality_report as report
 
     p = benches.add_parser(
-        "sim-quality", help="gonio demo on the six seed materials, scored against the clean tables",
+        "sim-quality", help="gonio demo on the seed and built-in materials, scored against the clean tables",
         description="For each material, one gonio demo --material TABLE in a fresh process (simulator with "
-                    "its default noise, a plan on the reference rig, acquisition over the serial protocol "
-                    "into SQLite, online fast reconstruction), scored against the clean table. Target: "
-                    f"Metric 1 of {sim_quality.TARGET_MATERIAL} at 5 % >= {sim_quality.TARGET_DB:g} dB. Then "
-                    "times the README's gonio demo (built-in material) --demo-runs times; target: every run "
-                    f"under {sim_quality.TARGET_DEMO_SECONDS:g} s.")
+                    "its default noise, a plan on the reference rig with the default exposure policy, "
+                    "acquisition over the serial protocol into SQLite, online fast reconstruction), scored "
+                    "against the clean table, beside a noise-free trial on the same reachable cells and the "
+                    "run's own estimate. Then the same demo with lamp drift, the exposure policies on a "
+                    "tuning material (Metric 1 against rig hours), and the README's gonio demo timed "
+                    f"--demo-runs times. Targets: every row within {report.TARGET_GAP_DB:g} dB of the "
+                    f"noise-free reachable trial and its estimate within {report.TARGET_ESTIMATE_DB:g} dB of "
+                    f"the truth; the default plan at most {report.TARGET_TIME_RATIO:g}x the fixed 10 ms plan's "
+                    f"rig time; drift within {report.TARGET_DRIFT_DB:g} dB; Metric 1 of "
+                    f"{report.TARGET_MATERIAL} >= {report.TARGET_DB:g} dB; every demo under "
+                    f"{report.TARGET_DEMO_SECONDS:g} s.")
     p.add_argument("--demo-runs", type=options.non_negative_int, default=sim_quality.DEFAULT_DEMO_RUNS, metavar="N",
                    help=f"fresh default demos to time (default {sim_quality.DEFAULT_DEMO_RUNS}; 0 skips)")
     p.add_argument("--rate", type=options.rate, default=sim_quality.DEFAULT_RATE,
                    help=f"share of the valid cells to plan (default {sim_quality.DEFAULT_RATE:g})")
-    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
-                   help="materials (default the seed's six)")
+    p.add_argument("--materials", nargs="+", default=list(sim_quality.DEFAULT_MATERIALS), metavar="NAME",
+                   help="materials: seed table names or built-in names (default the seed's six and the "
+                        "built-ins)")
     _common_bench_options(p)
     p.set_defaults(func=cmd_bench_sim_quality)
 
@@ -162,9 +170,10 @@ def cmd_bench_sim_quality(args):
                            materials=args.materials, out=args.out, command=args.command, resume=args.resume,
                            tools_dir=args.tools_dir, demo_runs=args.demo_runs)
     for r in data["results"]:
-        print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB, metric 2 "
-              f"{common.fmt(r['paper_psnr'])} dB, metric 3 {common.fmt(r['log_rmse'], '.4f')}")
-    for target in (data["target"], data["demo_target"]):
+        print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB (estimated "
+              f"{common.fmt(r.get('estimated_render_psnr'))}), metric 2 {common.fmt(r['paper_psnr'])} dB, "
+              f"metric 3 {common.fmt(r['log_rmse'], '.4f')}")
+    for target in data["targets"].values():
         print(f"{target['target']}: {common.verdict(target['passed'])}")
     _print_outputs(args.out, sim_quality.NAME)
 
