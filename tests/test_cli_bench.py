@@ -342,3 +342,44 @@ def test_sim_quality_targets_fail_when_missed(tmp_path):
     data["demo_timing"] = [{"seconds": 41.0}, {"seconds": 60.5}, {"seconds": 44.0}]
     timing = report.check_demo_time(data)
     assert timing["passed"] is False and timing["median"] == 44.0 and timing["max"] == 60.5  # one slow run fails
+
+
+def test_service_bench_judges_the_medians_over_its_pairs(tmp_path):
+    from gonio.bench import service
+
+    rates = iter([1000.0, 950.0,   # pair 1: 95 %
+                  1200.0, 960.0,   # pair 2: 80 %
+                  1100.0, 990.0])  # pair 3: 90 %: the median pair
+    p99s = iter([5.0, 20.0, 5.0, 80.0, 5.0, 30.0])
+
+    def measurer(*, material, rate, pollers, interval, streams):
+        return {"readings_per_s": next(rates), "poll_p50_ms": 1.0, "poll_p99_ms": next(p99s), "poll_max_ms": 90.0,
+                "poll_p99_reconstructing_ms": 10.0, "poll_p99_final_ms": 12.0, "polls_acquiring": 400,
+                "poll_failures": 0, "cpu_service": 0.5, "cpu_simulator": 0.2, "cpu_bench": 0.1,
+                "stream_lag_p50_ms": 3.0 if streams else None, "stream_lag_max_ms": 9.0 if streams else None,
+                "stream_events_missed": 0, "streams_failed": 0, "metrics": {"render_psnr": 40.5},
+                "planned": 43864, "readings": 43864, "online_reconstructions": 5,
+                "online_reconstruction_seconds": 18.0, "pollers": pollers, "streams": streams,
+                "load_average_at_start": "0.5 0.5 0.5", "stream_events": 100, "stream_progress_events": 50,
+                "acquisition_seconds": 40.0, "final_seconds": 8.0}
+
+    data = service.run(pairs=3, out=tmp_path, command="gonio bench service (test)", measurer=measurer)
+    assert [round(p["rate_ratio"], 3) for p in data["pairs"]] == [0.95, 0.8, 0.9]
+    assert abs(data["rate_ratio"] - 0.9) < 1e-12 and data["ratio_passed"] is True
+    assert data["loaded"]["readings_per_s"] == 990.0  # the detailed figures are the median pair's
+    assert data["medians"]["loaded_poll_p99_ms"] == 30.0 and data["poll_passed"] is True  # one bad pair of three
+    assert data["target_passed"] is True
+    md = (tmp_path / "service.md").read_text()
+    assert "| median | 1100 | 960 | 90.0 % | 30.0 |" in md
+    assert "| 2 | 1200 | 960 | 80.0 % | 80.0 |" in md
+
+
+def test_service_bench_fails_on_a_median_under_the_target(tmp_path):
+    from gonio.bench import service
+
+    pairs = [{"unloaded": {"readings_per_s": 1000.0}, "loaded": {"readings_per_s": 850.0, "poll_failures": 0},
+              "streams_passed": True}] * 3
+    medians = {"rate_ratio": 0.85, "unloaded_readings_per_s": 1000.0, "loaded_readings_per_s": 850.0,
+               "loaded_poll_p99_ms": 12.0}
+    verdict = service.median_verdicts(pairs, medians)
+    assert verdict["ratio_passed"] is False and verdict["target_f_passed"] is False and verdict["poll_passed"]

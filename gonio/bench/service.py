@@ -47,10 +47,9 @@ import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from ..reconstruction.sampling import percent
 from ..self_command import gonio_command
 from . import common
-from .common import fmt, markdown_table
+from .service_report import TARGET_POLL_P99_MS, TARGET_RATE_RATIO, TARGET_READINGS_PER_S, render_markdown
 
 NAME = "service"
 DEFAULT_MATERIAL = "glossy-plastic"
@@ -58,12 +57,10 @@ DEFAULT_RATE = 0.05
 DEFAULT_POLLERS = 50
 DEFAULT_STREAMS = 50
 DEFAULT_INTERVAL = 0.1
+#: Unloaded-then-loaded pairs measured; the verdicts are on their medians.
+DEFAULT_PAIRS = 3
 #: Pollers of the unloaded run (its latency figures come from them).
 UNLOADED_POLLERS = 1
-TARGET_READINGS_PER_S = 300.0
-TARGET_POLL_P99_MS = 50.0
-#: The loaded run's acquisition rate over the unloaded run's, at least.
-TARGET_RATE_RATIO = 0.9
 START_TIMEOUT = 90.0
 RUN_TIMEOUT = 1800.0
 #: Seconds the streams get, after the final table, to deliver its event.
@@ -407,81 +404,61 @@ def verdicts(unloaded, loaded) -> dict:
 
 
 def run(*, material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLERS, interval=DEFAULT_INTERVAL,
-        streams=DEFAULT_STREAMS, out=common.DEFAULT_OUT, command="gonio bench service") -> dict:
-    """Measure the unloaded run, then the loaded one, and write ``service.json`` / ``service.md``; the data."""
+        streams=DEFAULT_STREAMS, pairs=DEFAULT_PAIRS, out=common.DEFAULT_OUT, command="gonio bench service",
+        measurer=None) -> dict:
+    """Measure ``pairs`` times an unloaded run then a loaded one; write ``service.json`` / ``service.md``.
+
+    The verdicts are taken on the medians over the pairs (each pair's rate
+    ratio compares two runs minutes apart, on the same machine load); the
+    detailed figures shown are those of the pair with the median ratio.
+    """
+    measurer = measure if measurer is None else measurer
     header = common.machine_header(command, material=material, rate=rate, pollers=pollers, streams=streams,
-                                   poll_interval_s=interval, load_average_at_start=_load_average())
-    unloaded = measure(material=material, rate=rate, pollers=UNLOADED_POLLERS, interval=interval, streams=0)
-    loaded = measure(material=material, rate=rate, pollers=pollers, interval=interval, streams=streams)
+                                   poll_interval_s=interval, pairs=pairs, load_average_at_start=_load_average())
+    measured = []
+    for _ in range(pairs):
+        unloaded = measurer(material=material, rate=rate, pollers=UNLOADED_POLLERS, interval=interval, streams=0)
+        loaded = measurer(material=material, rate=rate, pollers=pollers, interval=interval, streams=streams)
+        measured.append({"unloaded": unloaded, "loaded": loaded, **verdicts(unloaded, loaded)})
     header["load_average_at_end"] = _load_average()
+    ratios = [pair["rate_ratio"] if pair["rate_ratio"] is not None else 0.0 for pair in measured]
+    middle = measured[sorted(range(len(measured)), key=ratios.__getitem__)[(len(measured) - 1) // 2]]
+    medians = {
+        "rate_ratio": common.median(ratios),
+        "unloaded_readings_per_s": common.median([p["unloaded"]["readings_per_s"] or 0.0 for p in measured]),
+        "loaded_readings_per_s": common.median([p["loaded"]["readings_per_s"] or 0.0 for p in measured]),
+        "loaded_poll_p99_ms": common.median([p["loaded"]["poll_p99_ms"] or float("inf") for p in measured]),
+    }
     data = {"bench": NAME, "runs": [header],
             "targets": {"readings_per_s": TARGET_READINGS_PER_S, "poll_p99_ms": TARGET_POLL_P99_MS,
                         "rate_ratio": TARGET_RATE_RATIO},
             "material": material, "rate": rate, "seed": 0, "interval_s": interval,
-            "unloaded": unloaded, "loaded": loaded, **verdicts(unloaded, loaded)}
+            "unloaded": middle["unloaded"], "loaded": middle["loaded"],
+            "pairs": [{"unloaded_readings_per_s": p["unloaded"]["readings_per_s"],
+                       "loaded_readings_per_s": p["loaded"]["readings_per_s"], "rate_ratio": p["rate_ratio"],
+                       "loaded_poll_p99_ms": p["loaded"]["poll_p99_ms"],
+                       "unloaded_load_average": p["unloaded"].get("load_average_at_start"),
+                       "loaded_load_average": p["loaded"].get("load_average_at_start")} for p in measured],
+            "medians": medians, **median_verdicts(measured, medians)}
     common.ResultFiles(out, NAME).write(data, render_markdown(data))
     return data
 
 
-def render_markdown(data) -> str:
-    def verdict(passed):
-        return "**PASS**" if passed else "**FAIL**"
-
-    u, lo = data["unloaded"], data["loaded"]
-    metrics = lo.get("metrics") or {}
-
-    def row(label, key, spec=".1f", target="", passed=None):
-        return (label, fmt(u[key], spec), fmt(lo[key], spec), target, "" if passed is None else verdict(passed))
-
-    rows = [
-        row("readings stored / s (end to end)", "readings_per_s", ".0f", f">= {TARGET_READINGS_PER_S:.0f}",
-            data["readings_passed"]),
-        ("loaded / unloaded readings per second", "", fmt(data["rate_ratio"], ".1%").replace("%", " %"),
-         f">= {TARGET_RATE_RATIO:.0%}".replace("%", " %"), verdict(data["ratio_passed"])),
-        row("poll p50 during acquisition (ms)", "poll_p50_ms"),
-        row("poll p99 during acquisition (ms)", "poll_p99_ms", target=f"<= {TARGET_POLL_P99_MS:.0f}",
-            passed=data["poll_passed"]),
-        row("slowest poll during acquisition (ms)", "poll_max_ms"),
-        row("poll p99 while an online reconstruction ran (ms)", "poll_p99_reconstructing_ms"),
-        row("poll p99 while the final table was made (ms)", "poll_p99_final_ms"),
-        ("polls during acquisition (failed)", f"{u['polls_acquiring']:,} ({u['poll_failures']})",
-         f"{lo['polls_acquiring']:,} ({lo['poll_failures']})", "0 failed", ""),
-        row("CPU of the service process during acquisition (cores; its preview worker not counted)", "cpu_service",
-            ".2f"),
-        row("CPU of the simulator during acquisition (cores)", "cpu_simulator", ".2f"),
-        row("CPU of the bench's clients during acquisition (cores)", "cpu_bench", ".2f"),
-        row("stored event to stream, p50 (ms)", "stream_lag_p50_ms"),
-        row("stored event to stream, slowest (ms)", "stream_lag_max_ms"),
-        ("stream events missed, streams failed", "", f"{lo['stream_events_missed']}, {lo['streams_failed']}",
-         "0, 0", verdict(data["streams_passed"])),
-    ]
-    return "\n".join([
-        "# The REST service under load",
-        "",
-        common.header_markdown(data["runs"][-1], data["runs"]),
-        "",
-        f"Twice, one after the other, each with a fresh `gonio serve` process and `gonio sim --material "
-        f"{data['material']} --speed 0` process on a socket: through the HTTP API a {percent(data['rate'])} plan "
-        f"({lo['planned']:,} entries), the simulator's port as the device, a run with the material as its "
-        f"reference, started; the service reconstructs online while it measures ({lo['online_reconstructions']} "
-        f"online reconstructions, {lo['online_reconstruction_seconds']:.1f} s in all, in the loaded run). "
-        f"**Unloaded**: {u['pollers']} poller polling `GET /runs/{{id}}` every {data['interval_s'] * 1000:g} ms "
-        f"(load average {u['load_average_at_start']} at its start). **Loaded**: {lo['pollers']} pollers, "
-        f"{data['interval_s'] * 1000:g} ms apart each, and {lo['streams']} server-sent-event streams (half "
-        f"`/runs/{{id}}/events/stream`, half `/events`; {lo['stream_events']:,} stored events and "
-        f"{lo['stream_progress_events']:,} progress events received) in the bench process (load average "
-        f"{lo['load_average_at_start']} at its start).",
-        "",
-        f"Loaded acquisition: {lo['readings']:,} readings in {lo['acquisition_seconds']:.1f} s (unloaded "
-        f"{u['acquisition_seconds']:.1f} s); final table {lo['final_seconds']:.1f} s later. Final table against "
-        f"the truth: render PSNR {fmt(metrics.get('render_psnr'))} dB, paper PSNR "
-        f"{fmt(metrics.get('paper_psnr'))} dB, log RMSE {fmt(metrics.get('log_rmse'), '.4f')}.",
-        "",
-        markdown_table(["figure", "unloaded", "loaded", "target", ""], rows),
-        "",
-        f"Target (f), poll p99 <= {TARGET_POLL_P99_MS:.0f} ms and >= {TARGET_RATE_RATIO * 100:.0f} % of the unloaded "
-        f"rate under load: {verdict(data['target_f_passed'])}. All targets: {verdict(data['target_passed'])}",
-    ])
+def median_verdicts(measured, medians) -> dict:
+    """The targets' verdicts on the medians over the pairs (streams and polls: no failure in any pair)."""
+    result = {
+        "rate_ratio": medians["rate_ratio"],
+        "readings_passed": min(medians["unloaded_readings_per_s"],
+                               medians["loaded_readings_per_s"]) >= TARGET_READINGS_PER_S,
+        "poll_passed": medians["loaded_poll_p99_ms"] <= TARGET_POLL_P99_MS
+        and all(p["loaded"]["poll_failures"] == 0 for p in measured),
+        "ratio_passed": medians["rate_ratio"] >= TARGET_RATE_RATIO,
+        "streams_passed": all(p["streams_passed"] for p in measured),
+    }
+    result["target_f_passed"] = result["poll_passed"] and result["ratio_passed"]
+    result["target_passed"] = all(result[k] for k in ("readings_passed", "poll_passed", "ratio_passed",
+                                                      "streams_passed"))
+    return result
 
 
-__all__ = ["measure", "percentile", "render_markdown", "run", "verdicts"]
+__all__ = ["measure", "median_verdicts", "percentile", "run", "verdicts"]

@@ -222,9 +222,10 @@ def add_bench_service(benches):
     p = benches.add_parser(
         "service", help="readings per second through the REST API, unloaded and under pollers and event streams",
         description="Start gonio serve and a simulator (--speed 0, socket), create and start a run through the HTTP "
-                    f"API, twice: unloaded ({service.UNLOADED_POLLERS} poller), then loaded (--pollers polling GET "
-                    "/runs/ID and --streams server-sent-event streams) while it measures and reconstructs online. "
-                    f"Targets: at least {service.TARGET_READINGS_PER_S:.0f} readings stored per second end to end, "
+                    f"API, --pairs times: unloaded ({service.UNLOADED_POLLERS} poller), then loaded (--pollers "
+                    "polling GET /runs/ID and --streams server-sent-event streams) while it measures and reconstructs "
+                    "online. Targets, on the medians over the pairs: at least "
+                    f"{service.TARGET_READINGS_PER_S:.0f} readings stored per second end to end, "
                     f"under load poll p99 at most {service.TARGET_POLL_P99_MS:.0f} ms and at least "
                     f"{service.TARGET_RATE_RATIO:.0%} of the unloaded rate, every stream gets every event.")
     p.add_argument("--material", default=service.DEFAULT_MATERIAL, metavar="NAME|PATH",
@@ -236,9 +237,12 @@ def add_bench_service(benches):
                    help=f"event streams of the loaded run (default {service.DEFAULT_STREAMS})")
     p.add_argument("--interval", type=options.non_negative_float, default=service.DEFAULT_INTERVAL, metavar="S",
                    help=f"seconds between two polls of a poller (default {service.DEFAULT_INTERVAL:g})")
+    p.add_argument("--pairs", type=options.positive_int, default=service.DEFAULT_PAIRS, metavar="N",
+                   help=f"unloaded-then-loaded pairs to measure (default {service.DEFAULT_PAIRS}); the verdicts are on "
+                        "their medians")
     p.add_argument("--json", action="store_true",
-                   help="print one JSON object {unloaded: {readings_per_s, poll_p99_ms, ...}, loaded: {...}, "
-                        "rate_ratio, target_passed, ...}")
+                   help="print one JSON object {unloaded: {readings_per_s, poll_p99_ms, ...}, loaded: {...} (the "
+                        "median pair), pairs: [...], medians: {...}, rate_ratio, target_passed, ...}")
     p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
                    help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
     p.set_defaults(func=cmd_bench_service)
@@ -250,22 +254,27 @@ def cmd_bench_service(args):
 
     check_material(args.material)  # before a server and a simulator start for it
     data = service.run(material=args.material, rate=args.rate, pollers=args.pollers, interval=args.interval,
-                       streams=args.streams, out=args.out, command=args.command)
+                       streams=args.streams, pairs=args.pairs, out=args.out, command=args.command)
     keys = ("readings_per_s", "poll_p50_ms", "poll_p99_ms", "poll_max_ms", "poll_p99_reconstructing_ms",
             "poll_p99_final_ms", "readings", "acquisition_seconds", "polls_acquiring", "poll_failures",
             "streams_failed", "stream_events_missed", "stream_lag_p50_ms", "metrics")
     if args.json:
         print_json({"unloaded": {key: data["unloaded"][key] for key in keys},
                     "loaded": {key: data["loaded"][key] for key in keys},
-                    **{key: data[key] for key in ("rate_ratio", "target_f_passed", "target_passed")}})
+                    **{key: data[key] for key in ("pairs", "medians", "rate_ratio", "target_f_passed",
+                                                  "target_passed")}})
         return
     for phase in ("unloaded", "loaded"):
         d = data[phase]
-        print(f"{phase}: {d['readings']:,} readings in {d['acquisition_seconds']:.1f} s = {d['readings_per_s']:.0f} "
-              f"readings/s; {d['polls_acquiring']:,} polls by {d['pollers']} pollers, p50 "
+        print(f"{phase} (the median pair): {d['readings']:,} readings in {d['acquisition_seconds']:.1f} s = "
+              f"{d['readings_per_s']:.0f} readings/s; {d['polls_acquiring']:,} polls by {d['pollers']} pollers, p50 "
               f"{common.fmt(d['poll_p50_ms'], '.1f')} ms, p99 {common.fmt(d['poll_p99_ms'], '.1f')} ms, max "
               f"{common.fmt(d['poll_max_ms'], '.1f')} ms; {d['streams']} streams")
-    print(f"loaded / unloaded rate {common.fmt(data['rate_ratio'], '.1%')} "
+    for n, pair in enumerate(data["pairs"], 1):
+        print(f"pair {n}: unloaded {common.fmt(pair['unloaded_readings_per_s'], '.0f')}, loaded "
+              f"{common.fmt(pair['loaded_readings_per_s'], '.0f')} readings/s = {common.fmt(pair['rate_ratio'], '.1%')}"
+              f"; loaded poll p99 {common.fmt(pair['loaded_poll_p99_ms'], '.1f')} ms")
+    print(f"median loaded / unloaded rate {common.fmt(data['rate_ratio'], '.1%')} "
           f"({'PASS' if data['ratio_passed'] else 'FAIL'}: >= {service.TARGET_RATE_RATIO:.0%}); loaded poll p99 "
           f"{'PASS' if data['poll_passed'] else 'FAIL'} (<= {service.TARGET_POLL_P99_MS:.0f} ms); streams "
           f"{'PASS' if data['streams_passed'] else 'FAIL'}; all targets {'PASS' if data['target_passed'] else 'FAIL'}")
