@@ -69,6 +69,7 @@ does); an exception in a listener is logged and otherwise ignored.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 
 from ..devices.rig_model import RigModel
@@ -81,12 +82,29 @@ from .run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES, RunLo
 from .run_options import RunOptionError, check_run_options
 from .states import ALLOWED_ACTIONS, STOPPED_STATES, EventKind, RunState
 
-__all__ = ["END_WAIT_S", "RunEngine", "plan_entries"]
+__all__ = ["END_WAIT_S", "RUN_SWITCH_INTERVAL_S", "RunEngine", "favour_run_threads", "plan_entries"]
 
 log = logging.getLogger(__name__)
 
 #: Seconds an action waits for a run's thread to take up again or to end.
 END_WAIT_S = 30.0
+#: The interpreter's thread switch interval in a process that runs acquisitions (Python's default: 5 ms).
+RUN_SWITCH_INTERVAL_S = 0.0005
+
+
+def favour_run_threads():
+    """Shorten this process's thread switch interval to :data:`RUN_SWITCH_INTERVAL_S` (``sys.setswitchinterval``).
+
+    A run thread gives up the GIL at every serial read and write and gets it
+    back only when the thread holding it (the reading writer, an HTTP
+    request, a reconstruction's Python steps) is asked to let go: after the
+    switch interval.  At Python's 5 ms that wait, several times per reading,
+    throttles the acquisition whenever another thread is busy.  Called by
+    the processes whose job is to run acquisitions (``gonio acquire``,
+    ``gonio demo``, ``gonio serve``); a library user running a
+    :class:`RunEngine` in a busy process may call it too.
+    """
+    sys.setswitchinterval(RUN_SWITCH_INTERVAL_S)
 
 
 def plan_entries(plan):

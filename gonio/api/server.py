@@ -25,6 +25,7 @@ import threading
 
 import uvicorn
 
+from ..acquisition.engine import favour_run_threads
 from .app import create_app
 
 #: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
@@ -32,9 +33,6 @@ LISTENING = "gonio serve: listening on "
 
 #: The progress poll :class:`ProgressPolls` answers.
 _RUN_PATH = re.compile(r"/runs/([1-9][0-9]{0,17})")
-
-#: The interpreter's thread switch interval while serving (``sys.setswitchinterval``; Python's default 5 ms).
-SWITCH_INTERVAL_S = 0.0005
 
 
 class ProgressPolls:
@@ -156,10 +154,7 @@ def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning",
     def announce():
         print(f"{LISTENING}{url} (API documentation at {url}/docs)", file=out, flush=True)
 
-    # The run thread's serial exchanges give up the GIL on every reply they wait for, and get it back only when
-    # the thread holding it (the event loop answering polls, a reconstruction) is asked to let go: after the
-    # switch interval.  At Python's 5 ms that wait, once per exchange, throttled the acquisition under load.
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    favour_run_threads()  # the run threads share the GIL with the event loop answering polls
     # httptools parses a request in C (about a third of h11's time per poll, under the same GIL as the run
     # thread); uvloop, where installed, is uvicorn's "auto" loop.
     config = uvicorn.Config(app, http="httptools", log_level=log_level, access_log=access_log, lifespan="on",

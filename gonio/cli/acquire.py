@@ -87,6 +87,7 @@ def add_acquire(sub):
 
 
 def cmd_acquire(args):
+    from ..acquisition.engine import favour_run_threads
     from ..acquisition.plan import Plan
     from ..acquisition.session import AcquireSession
     from ..acquisition.store import Store
@@ -97,6 +98,7 @@ def cmd_acquire(args):
     if (args.plan is None) == (args.run is None):
         raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")
     plan = Plan.load(args.plan) if args.plan is not None else None
+    favour_run_threads()
     session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=args.exposure,
                              every=args.every, reference=args.reference, output=args.output)
     run_id = session.run_id
@@ -156,7 +158,9 @@ def add_demo(sub):
 
 def cmd_demo(args):
     from ..acquisition.demo import material_name, run_demo
+    from ..acquisition.engine import favour_run_threads
 
+    favour_run_threads()
     with RunBar(f"demo {material_name(args.material)}") as bar:
         result = run_demo(args.material, args.rate, args.seed, exposure_ms=args.exposure, every=args.every,
                           out_dir=args.out, on_progress=bar, command=args.command)
