@@ -18,6 +18,11 @@ without one, and plans written before the key existed must still load.
 Such a dict gets the reference rig's home pose, unchecked, as every rig
 had before the key existed (a rig whose ranges exclude it still loads).
 
+The optional ``[sensor]`` table gives the sensor's noise figures
+(``read_noise``, ``electrons_per_count``; ``docs/sensor.md``) from which
+each reading's uncertainty is computed; left out, a rig has the
+simulator's documented sensor.
+
 Examples
 --------
 >>> from gonio.devices.rig_file import default_rig_fields
@@ -38,6 +43,7 @@ from ..errors import GonioError
 from ..files import read_text
 from .base import AXES
 from .motion import trapezoid_time_scalar
+from .sensor import SensorError, SensorModel
 
 __all__ = [
     "Axis",
@@ -53,7 +59,7 @@ __all__ = [
 #: Name of the reference rig's geometry file inside the ``gonio.devices`` package.
 DEFAULT_RIG_FILE = "default_rig.toml"
 
-_TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "home", "axes")
+_TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "home", "axes", "sensor")
 _AXIS_KEYS = ("min", "max", "speed", "accel")
 #: Bounds of the values a rig file may give: a larger or smaller value is a typo (or an attack), and
 #: the planner's memory and the simulator's sleeps grow with them.
@@ -193,7 +199,11 @@ def rig_fields(data, source="<dict>", home_required=False):
     ``azimuth_step`` that does not divide 180 or gives more than
     :data:`MAX_PHI_H_CANDIDATES` phi_h candidates, or a ``home`` that is not
     four angles within the axes' limits (missing: an error with
-    ``home_required``, else the reference rig's home pose, unchecked).
+    ``home_required``, else the reference rig's home pose, unchecked), or a
+    ``sensor`` table that :meth:`SensorModel.from_dict
+    <gonio.devices.sensor.SensorModel.from_dict>` refuses (missing: the
+    simulator's sensor, :meth:`SensorModel.default
+    <gonio.devices.sensor.SensorModel.default>`).
     """
     data = _table(source, data, "", _TOP_KEYS)
     name = data.get("name", "rig")
@@ -227,7 +237,18 @@ def rig_fields(data, source="<dict>", home_required=False):
     axes = tuple(_axis_from_dict(source, n, axes_table[n]) for n in AXES)
     home = _home_from_dict(source, data, axes, home_required)
     return {"axes": axes, "settle_time": settle, "min_arm_angle": math.radians(arm),
-            "azimuth_step": math.radians(step), "home_pose_deg": home, "name": name, "source": str(source)}
+            "azimuth_step": math.radians(step), "home_pose_deg": home, "name": name,
+            "sensor": _sensor_from_dict(source, data), "source": str(source)}
+
+
+def _sensor_from_dict(source, data):
+    """The ``[sensor]`` table as a :class:`~gonio.devices.sensor.SensorModel` (missing: the simulator's)."""
+    if "sensor" not in data:
+        return SensorModel.default()
+    try:
+        return SensorModel.from_dict(data["sensor"])
+    except SensorError as error:
+        raise RigConfigError(source, f"sensor.{error.key}" if error.key else "sensor", error.detail) from None
 
 
 def rig_fields_of_text(text, source):
@@ -269,4 +290,5 @@ def rig_as_dict(rig):
                      "speed": math.degrees(a.speed), "accel": math.degrees(a.accel)}
             for a in rig.axes
         },
+        "sensor": rig.sensor.as_dict(),
     }

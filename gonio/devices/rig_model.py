@@ -46,6 +46,7 @@ import numpy as np
 from . import cell_poses, kinematics, motion, reach, rig_file
 from .base import AXES, Pose
 from .rig_file import Axis
+from .sensor import SensorModel
 
 __all__ = ["RigModel"]
 
@@ -75,6 +76,8 @@ class RigModel:
     azimuth_step: float
     home_pose_deg: tuple[float, float, float, float]
     name: str = "rig"
+    #: The sensor's noise figures (the rig file's ``[sensor]`` table), for each reading's uncertainty.
+    sensor: SensorModel = field(default_factory=SensorModel.default)
     source: str = field(default="<dict>", compare=False)
 
     # -- construction ------------------------------------------------------

@@ -1,0 +1,149 @@
+"""The sensor's noise model, and the standard deviation it gives each calibrated reflectance.
+
+A reading's raw counts per channel (``docs/protocol.md`` section 6,
+``docs/sensor.md``) have, around their mean, the variance::
+
+    var(counts) = gain * max(counts - dark, 0) / electrons_per_count + read_noise**2
+
+(shot noise: ``electrons_per_count`` electrons make one count at gain 1, so
+at gain ``g`` one count is ``electrons_per_count / g`` electrons; read noise:
+``read_noise`` counts sd, whatever the signal).  The dark level the rig
+reports is the mean of its dark pixels and is taken as exact.  The lamp
+reference (``REF``) has the same model.  Through ``rho = (counts - dark) /
+((ref - dark_ref) * scale * cos theta_i)`` (``scale`` the exposure and gain
+rescale of the reference, 1 when they match) the relative variances add, to
+first order::
+
+    sigma_rho**2 = var(counts) / (S_ref * scale * cos)**2 + rho**2 * var(ref) / S_ref**2
+
+with ``S_ref = ref - dark_ref``.  A reading at or below dark has no shot
+term but keeps its read noise, so its sigma is finite and positive.
+
+Use::
+
+    from gonio.devices.sensor import SensorModel, reflectance_sigma
+
+    sensor = SensorModel.default()                  # the simulator's documented sensor
+    sensor = SensorModel.from_dict({"read_noise": 3.2, "electrons_per_count": 0.8})
+    sigma = reflectance_sigma(reading, calibration, cos_theta_i, sensor)   # array of 3
+
+A rig's owner gives their sensor's figures in the rig file's ``[sensor]``
+table (:mod:`gonio.devices.rig_file`); :attr:`RigModel.sensor
+<gonio.devices.rig_model.RigModel.sensor>` carries them to the run loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import GonioError
+from .calibration import reflectance
+
+__all__ = ["DEFAULT_DARK", "DEFAULT_ELECTRONS_PER_COUNT", "DEFAULT_FULL_WELL", "DEFAULT_LAMP",
+           "DEFAULT_READ_NOISE", "ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS",
+           "SensorError", "SensorModel", "counts_variance", "reflectance_sigma"]
+
+# The simulator's documented sensor (gonio/sim/optics.py, docs/protocol.md section 6).
+#: Read noise, counts (sd).
+DEFAULT_READ_NOISE = 5.0
+#: Electrons per count at gain 1 (the simulator: one count is one electron).
+DEFAULT_ELECTRONS_PER_COUNT = 1.0
+#: Dark level, counts (reported by the rig with every reading).
+DEFAULT_DARK = 100.0
+#: Full well, counts (reported by the rig with every reading).
+DEFAULT_FULL_WELL = 1_000_000.0
+#: Lamp, counts per ms at gain 1 (what ``REF`` reads above dark).
+DEFAULT_LAMP = 5000.0
+
+#: The keys of a rig file's ``[sensor]`` table.
+SENSOR_KEYS = ("read_noise", "electrons_per_count")
+#: Accepted ``read_noise`` (counts sd), ends included.
+READ_NOISE_RANGE = (0.0, 100_000.0)
+#: Accepted ``electrons_per_count`` (at gain 1), ends included.
+ELECTRONS_PER_COUNT_RANGE = (1e-6, 1e6)
+
+
+class SensorError(GonioError, ValueError):
+    """A ``[sensor]`` table that is not a sensor; ``key`` names the key (None: the table itself)."""
+
+    def __init__(self, key, message):
+        self.key = key
+        self.detail = message
+        super().__init__(f"sensor: key '{key}': {message}" if key else f"sensor: {message}")
+
+
+def _bounded(data, key, bounds, default, what):
+    if key not in data:
+        return default
+    value = data[key]
+    accepted = f"{what} within {bounds[0]:g}..{bounds[1]:g}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SensorError(key, f"expected {accepted}, got {type(value).__name__} {value!r}"[:200])
+    value = float(value)
+    if not (math.isfinite(value) and bounds[0] <= value <= bounds[1]):
+        raise SensorError(key, f"expected {accepted}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """A sensor's noise figures: ``read_noise`` (counts sd) and ``electrons_per_count`` at gain 1."""
+
+    read_noise: float = DEFAULT_READ_NOISE
+    electrons_per_count: float = DEFAULT_ELECTRONS_PER_COUNT
+
+    @classmethod
+    def default(cls) -> SensorModel:
+        """The simulator's documented sensor: read noise 5 counts, 1 electron per count at gain 1."""
+        return cls(DEFAULT_READ_NOISE, DEFAULT_ELECTRONS_PER_COUNT)
+
+    @classmethod
+    def from_dict(cls, data) -> SensorModel:
+        """A sensor from a rig file's ``[sensor]`` table; a key left out keeps the default's figure.
+
+        Raises :class:`SensorError` naming the key for an unknown key, a
+        value that is not a number, or one outside :data:`READ_NOISE_RANGE`
+        / :data:`ELECTRONS_PER_COUNT_RANGE`.
+        """
+        if not isinstance(data, dict):
+            raise SensorError(None, f"expected a table with keys {', '.join(SENSOR_KEYS)}, "
+                                    f"got {type(data).__name__} {data!r}"[:200])
+        for key in data:
+            if key not in SENSOR_KEYS:
+                raise SensorError(key, f"unknown key; accepted: {', '.join(SENSOR_KEYS)}")
+        return cls(_bounded(data, "read_noise", READ_NOISE_RANGE, DEFAULT_READ_NOISE, "a number of counts (sd)"),
+                   _bounded(data, "electrons_per_count", ELECTRONS_PER_COUNT_RANGE, DEFAULT_ELECTRONS_PER_COUNT,
+                            "a positive number of electrons per count at gain 1"))
+
+    def as_dict(self) -> dict:
+        """The ``[sensor]`` table of this sensor (``from_dict(as_dict())`` gives it back)."""
+        return {"read_noise": self.read_noise, "electrons_per_count": self.electrons_per_count}
+
+
+def counts_variance(counts, dark, gain, sensor: SensorModel) -> np.ndarray:
+    """Variance (counts squared) of raw ``counts`` (array-like) above a reported ``dark``, at ``gain``."""
+    signal = np.maximum(np.asarray(counts, dtype=float) - float(dark), 0.0)
+    return gain * signal / sensor.electrons_per_count + sensor.read_noise ** 2
+
+
+def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, rescale=True) -> np.ndarray:
+    """Standard deviation (3,) of :func:`~gonio.devices.calibration.reflectance` of ``reading``, per channel.
+
+    Shot and read noise of the reading and of ``calibration``'s lamp
+    reference, propagated through the dark subtraction and the
+    normalisation (first order; see the module docstring).  Raises
+    :class:`~gonio.devices.calibration.CalibrationError` where
+    ``reflectance`` does (saturated, mismatched exposure without
+    ``rescale``, ``cos_theta_i <= 0``).
+    """
+    rho = reflectance(reading, calibration, cos_theta_i, rescale=rescale)  # checks the arguments
+    ref = calibration.reference
+    scale = (reading.gain * reading.exposure_ms) / (ref.gain * ref.exposure_ms)
+    ref_signal = calibration.signal
+    var_reading = counts_variance(reading.counts, reading.dark, reading.gain, sensor)
+    var_ref = counts_variance(ref.counts, ref.dark, ref.gain, sensor)
+    denominator = ref_signal * scale * float(cos_theta_i)
+    return np.sqrt(var_reading / denominator ** 2 + rho ** 2 * var_ref / ref_signal ** 2)
