@@ -81,9 +81,20 @@ def test_reading_values_in_column_order():
         B = 4
 
     row = checks.reading_values(np.int64(5), 17, [1, 2, 3, 4], (10, 20, 30), 1, 1e6, 10, 2, Flags.A | Flags.B, 1.5)
-    assert row == (5, 17, 1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 1.0, 1e6, 10.0, 2, 5, 1.5, None, None, None)
+    assert row == (5, 17, 1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 1.0, 1e6, 10.0, 2, 5, 1.5, None, None, None,
+                   None, None, None)
     assert type(row[13]) is int
     row = checks.reading_values(5, 17, [1, 2, 3, 4], (10, 20, 30), 1, 1e6, 10, 2, 0, 1.5, (0.1, 0.2, 0.3))
-    assert row[-3:] == (0.1, 0.2, 0.3)
+    assert row[-6:] == (0.1, 0.2, 0.3, None, None, None)
+    row = checks.reading_values(5, 17, [1, 2, 3, 4], (10, 20, 30), 1, 1e6, 10, 2, 0, 1.5, (0.1, -0.002, 0.3),
+                                (0.01, 0.004, np.float32(0)))
+    assert row[-6:] == (0.1, -0.002, 0.3, 0.01, 0.004, 0.0)
+    for sigma, message in (((0.1, -0.01, 0.2), r"sigma\[1\] must be a standard deviation >= 0, got -0.01"),
+                           ((0.1, math.nan, 0.2), r"sigma\[1\] must be a finite number, got nan"),
+                           ((0.1, 0.2), "sigma must be 3 numbers, got 2")):
+        with pytest.raises(InvalidInput, match=message):
+            checks.reading_values(5, 17, [1, 2, 3, 4], (10, 20, 30), 1, 1e6, 10, 2, 0, 1.5, (0.1, 0.2, 0.3), sigma)
+    with pytest.raises(InvalidInput, match="give it only with a reflectance"):
+        checks.reading_values(5, 17, [1, 2, 3, 4], (10, 20, 30), 1, 1e6, 10, 2, 0, 1.5, None, (0.1, 0.1, 0.1))
     with pytest.raises(InvalidInput, match="full_well must be > 0"):
         checks.reading_values(5, 17, [1, 2, 3, 4], (10, 20, 30), 1, 0, 10, 2, 0, 1.5)

@@ -9,6 +9,7 @@ import pytest
 
 from gonio.acquisition.store import NotFound, Store
 from gonio.acquisition.store.export import export_csv, export_npz
+from gonio.acquisition.store.rows import READING_COLUMNS
 
 import store_support
 from store_support import DATA, reading_args, running_run, v2_file
@@ -19,7 +20,9 @@ plan, store = store_support.plan, store_support.store  # the fixtures
 def test_exports(store, plan, tmp_path):
     run_id = running_run(store, plan)
     for i in range(6):
-        store.add_reading(run_id, **reading_args(plan, i, reflectance=None if i == 2 else (0.1 * i, 0.2, 1 / 3)))
+        calibrated = i != 2
+        store.add_reading(run_id, **reading_args(plan, i, reflectance=(0.1 * i, 0.2, 1 / 3) if calibrated else None),
+                          sigma=(0.001 * i, 0.002, 1 / 300) if calibrated and i != 4 else None)
     store.export_csv(run_id, tmp_path / "run.csv")
     with open(tmp_path / "run.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -33,25 +36,36 @@ def test_exports(store, plan, tmp_path):
             assert row["reflectance_r"] == row["reflectance_g"] == ""
         else:
             assert float(row["reflectance_b"]) == 1 / 3
+        if r["sigma"] is None:  # not calibrated, or unknown
+            assert row["sigma_r"] == row["sigma_g"] == row["sigma_b"] == ""
+        else:
+            assert [float(row[k]) for k in ("sigma_r", "sigma_g", "sigma_b")] == r["sigma"]
+            assert float(row["sigma_b"]) == 1 / 300
+    assert [r["sigma"] is None for r in expected] == [False, False, True, False, True, False]
     store.export_npz(run_id, tmp_path / "run.npz")
     with np.load(tmp_path / "run.npz") as data:
         arrays = store.reading_arrays(run_id)
         assert int(data["run_id"]) == run_id
+        assert data["sigma"].shape == (6, 3) and np.isnan(data["sigma"][[2, 4]]).all()
+        assert data["sigma"][5].tolist() == [0.005, 0.002, 1 / 300]
         for key, value in arrays.items():
             np.testing.assert_array_equal(data[key], value)
     assert not list(tmp_path.glob(".*tmp"))
 
 
-def test_a_version_2_file_exports_the_same_bytes_as_version_2_did(tmp_path):
-    with Store(v2_file(tmp_path / "v2.db")) as store:
+def test_a_version_2_file_exports_what_version_2_did_with_empty_sigma_columns(tmp_path):
+    with Store(v2_file(tmp_path / "v2.db")) as store:  # migrated to version 3: sigma unknown (NULL)
         export_csv(store, 1, tmp_path / "run1.csv")
         export_npz(store, 1, tmp_path / "run1.npz")
         arrays = store.reading_arrays(1)
-    assert (tmp_path / "run1.csv").read_bytes() == (DATA / "store_v2_run1.csv").read_bytes()
+    old = (DATA / "store_v2_run1.csv").read_text().splitlines()
+    assert (tmp_path / "run1.csv").read_text().splitlines() == (
+        [old[0] + ",sigma_r,sigma_g,sigma_b"] + [line + ",,," for line in old[1:]])
     with np.load(tmp_path / "run1.npz") as data:
         assert int(data["run_id"]) == 1 and int(data["plan_id"]) == 1
         assert data["run_id"].dtype == data["plan_id"].dtype == np.int64
         assert np.isnan(data["reflectance"][1]).all() and data["flags"].tolist() == [0, 1, 2]
+        assert data["sigma"].shape == (3, 3) and np.isnan(data["sigma"]).all()
         for key, value in arrays.items():
             np.testing.assert_array_equal(data[key], value)
 
@@ -59,7 +73,7 @@ def test_a_version_2_file_exports_the_same_bytes_as_version_2_did(tmp_path):
 def test_a_run_without_readings_exports_a_header_and_empty_arrays(store, plan, tmp_path):
     run_id = running_run(store, plan)
     store.export_csv(run_id, tmp_path / "run.csv")
-    assert (tmp_path / "run.csv").read_text().splitlines() == [(DATA / "store_v2_run1.csv").read_text().split()[0]]
+    assert (tmp_path / "run.csv").read_text().splitlines() == [",".join(READING_COLUMNS)]
     store.export_npz(run_id, tmp_path / "run.npz")
     with np.load(tmp_path / "run.npz") as data:
         assert data["pose_deg"].shape == (0, 4) and data["ids"].shape == (0,)

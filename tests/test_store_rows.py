@@ -6,7 +6,8 @@ import numpy as np
 
 from gonio.acquisition.store import rows
 
-READING = (3, 1, 5, 17, 1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 100.0, 1e6, 10.0, 2, 4, 1.5, None, None, None)
+READING = (3, 1, 5, 17, 1.0, 2.0, 3.0, 4.0, 10.0, 20.0, 30.0, 100.0, 1e6, 10.0, 2, 4, 1.5, None, None, None,
+           None, None, None)
 
 
 def test_reading_dict_and_arrays():
@@ -14,9 +15,14 @@ def test_reading_dict_and_arrays():
     assert rows.reading_dict(READING) == {
         "id": 3, "run_id": 1, "entry": 5, "cell": 17, "pose_deg": [1.0, 2.0, 3.0, 4.0],
         "counts": [10.0, 20.0, 30.0], "dark": 100.0, "full_well": 1e6, "exposure_ms": 10.0, "gain": 2,
-        "flags": 4, "time": 1.5, "reflectance": None}
-    calibrated = READING[:-3] + (0.1, 0.2, 0.3)
+        "flags": 4, "time": 1.5, "reflectance": None, "sigma": None}
+    calibrated = READING[:-6] + (0.1, 0.2, 0.3, None, None, None)  # a version 2 reading: sigma unknown
     assert rows.reading_dict(calibrated)["reflectance"] == [0.1, 0.2, 0.3]
+    assert rows.reading_dict(calibrated)["sigma"] is None
+    with_sigma = READING[:-6] + (0.1, 0.2, 0.3, 0.01, 0.0, 0.03)
+    assert rows.reading_dict(with_sigma)["sigma"] == [0.01, 0.0, 0.03]
+    arrays = rows.reading_arrays([READING, calibrated, with_sigma])
+    assert np.isnan(arrays["sigma"][:2]).all() and arrays["sigma"][2].tolist() == [0.01, 0.0, 0.03]
     arrays = rows.reading_arrays([READING, calibrated])
     assert arrays["ids"].dtype == arrays["gain"].dtype == np.int64 and arrays["ids"].tolist() == [3, 3]
     assert arrays["pose_deg"].shape == (2, 4) and arrays["pose_deg"].flags["C_CONTIGUOUS"]
@@ -29,7 +35,7 @@ def test_no_readings_are_empty_arrays_of_the_right_shape():
     shapes = {key: value.shape for key, value in arrays.items()}
     assert shapes == {"ids": (0,), "entries": (0,), "cells": (0,), "pose_deg": (0, 4), "counts": (0, 3),
                       "dark": (0,), "full_well": (0,), "exposure_ms": (0,), "gain": (0,), "flags": (0,),
-                      "time": (0,), "reflectance": (0, 3)}
+                      "time": (0,), "reflectance": (0, 3), "sigma": (0, 3)}
 
 
 def test_run_device_calibration_and_event_dicts():

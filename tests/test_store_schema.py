@@ -6,7 +6,9 @@ calibration, run and service events, a device of each kind), dumped as SQL
 text by ``tests/data/make_store_v2.py`` at commit 40d699d (``git show
 40d699d:tests/data/make_store_v2.py``; run there, before the store
 became a package); ``data/store_v2_run1.csv`` is its run 1 exported by the
-same commit.  Today's gonio must open that file without changing it.
+same commit.  Today's gonio (schema version 3) migrates it when a writer
+opens it; ``test_store_migration.py`` checks the migration on a store made
+by the version 2 code itself.
 """
 
 from __future__ import annotations
@@ -40,28 +42,42 @@ def dump_of(path):
 
 
 def test_new_file_has_the_schema(tmp_path, store):
-    assert store.schema_version() == SCHEMA_VERSION == 2
+    assert store.schema_version() == SCHEMA_VERSION == 3
     conn = sqlite3.connect(tmp_path / "gonio.db")
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     assert {"meta", "plans", "runs", "readings", "events", "calibrations", "devices"} <= tables
     conn.close()
 
 
-def test_a_new_file_has_the_tables_of_a_version_2_file(tmp_path):
-    """Same tables, columns, constraints and indexes as the file version 2 wrote (whitespace aside)."""
+def columns_of(path, table):
+    conn = sqlite3.connect(path)
+    found = conn.execute(f"PRAGMA table_info({table})").fetchall()
+    conn.close()
+    return found
+
+
+def test_a_new_file_has_the_tables_of_a_version_2_file_plus_the_sigma_columns(tmp_path):
+    """Same tables, constraints and indexes as the file version 2 wrote (whitespace aside); readings has
+    the three sigma columns more, at the end, as a migrated version 2 file has them."""
     Store(tmp_path / "new.db").close()
     new, old = schema_of(tmp_path / "new.db"), schema_of(v2_file(tmp_path / "v2.db"))
-    assert new == old
+    assert new.keys() == old.keys()
+    assert {k: v for k, v in new.items() if k != "readings"} == {k: v for k, v in old.items() if k != "readings"}
+    assert new["readings"][2] == old["readings"][2].replace(
+        "reflectance_b REAL, UNIQUE", "reflectance_b REAL, sigma_r REAL, sigma_g REAL, sigma_b REAL, UNIQUE")
+    Store(tmp_path / "v2.db").close()  # a writer migrates it
+    assert columns_of(tmp_path / "v2.db", "readings") == columns_of(tmp_path / "new.db", "readings")
+    assert [c[1] for c in columns_of(tmp_path / "new.db", "readings")][-6:] == [
+        "reflectance_r", "reflectance_g", "reflectance_b", "sigma_r", "sigma_g", "sigma_b"]
     # The CHECK lists are the vocabularies, in order; a new state or kind needs a new schema version.
     assert "CHECK (state IN ({}))".format(", ".join(f"'{s}'" for s in RunState)) in new["runs"][2]
     assert "CHECK (kind IN ({}))".format(", ".join(f"'{k}'" for k in DeviceKind)) in new["devices"][2]
 
 
-def test_a_version_2_file_opens_unchanged_and_reads_back(tmp_path):
+def test_a_version_2_file_is_migrated_and_reads_back(tmp_path):
     path = v2_file(tmp_path / "v2.db")
-    before = dump_of(path)
     with Store(path) as store:
-        assert store.schema_version() == 2
+        assert store.schema_version() == 3
         runs = store.list_runs()
         assert [(r["id"], r["state"], r["readings"], r["planned"]) for r in runs] == [
             (1, "interrupted", 3, 4), (2, "paused", 0, 4), (3, "created", 0, 4)]
@@ -74,12 +90,15 @@ def test_a_version_2_file_opens_unchanged_and_reads_back(tmp_path):
         readings = store.readings(1)
         assert [r["entry"] for r in readings] == [5, 7, 9] and readings[1]["reflectance"] is None
         assert readings[2]["reflectance"] == [0.2, 0.2, 1 / 3] and readings[2]["flags"] == 2
+        assert [r["sigma"] for r in readings] == [None, None, None]  # unknown: version 2 had none
         assert store.latest_calibration(1)["ref"] == [5e5, 5.1e5, 5.2e5]
         states = [(e["data"]["previous"], e["data"]["state"]) for e in store.events(1) if e["kind"] == "state"]
         assert states == [(None, "created"), ("created", "running"), ("running", "interrupted")]
         assert [e["data"] for e in store.events() if e["run_id"] is None] == [{"started": True}]
         assert store.measured_entries(1) == {5, 7, 9}
-    assert dump_of(path) == before  # opening it wrote nothing
+    before = dump_of(path)
+    Store(path).close()
+    assert dump_of(path) == before  # opening a version 3 file writes nothing
 
 
 def test_a_version_2_file_goes_on_where_it_stopped(tmp_path):
@@ -102,10 +121,10 @@ def test_newer_schema_is_refused(tmp_path):
     path = tmp_path / "new.db"
     Store(path).close()
     conn = sqlite3.connect(path)
-    conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
-    with pytest.raises(StoreError, match=r"schema version 3.*version 2"):
+    with pytest.raises(StoreError, match=r"schema version 4.*version 3"):
         Store(path)
 
 
@@ -115,6 +134,8 @@ def v1_file(path, plan):
         run_id = store.create_run(store.add_plan(plan), "socket://127.0.0.1:1")
     conn = sqlite3.connect(path)
     conn.execute("DROP TABLE devices")
+    for column in ("sigma_r", "sigma_g", "sigma_b"):
+        conn.execute(f"ALTER TABLE readings DROP COLUMN {column}")
     conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
@@ -125,7 +146,8 @@ def test_version_1_file_is_migrated_with_its_runs_kept(tmp_path, plan):
     path = tmp_path / "v1.db"
     run_id = v1_file(path, plan)
     with Store(path) as store:
-        assert store.schema_version() == 2
+        assert store.schema_version() == 3  # both steps, in one transaction
+        assert [c[1] for c in columns_of(path, "readings")][-3:] == ["sigma_r", "sigma_g", "sigma_b"]
         assert store.get_run(run_id)["device"] == "socket://127.0.0.1:1"
         assert store.list_devices() == []
         device = store.add_device("port", {"url": "socket://127.0.0.1:1"})
@@ -167,16 +189,16 @@ def test_a_read_only_store_opens_only_a_store_of_todays_schema_and_changes_nothi
     old = tmp_path / "v1.db"
     run_id = v1_file(old, plan)
     before = old.read_bytes()
-    with pytest.raises(StoreError, match=r"schema version 1, older than 2; a read-only store does not migrate it: "
+    with pytest.raises(StoreError, match=r"schema version 1, older than 3; a read-only store does not migrate it: "
                                          r"open it once as a writer \(Store\(path\)\) to migrate it"):
         Store(old, read_only=True)
     assert old.read_bytes() == before
     Store(old).close()  # a writer migrates it; then it opens read-only
     with Store(old, read_only=True) as reader:
-        assert reader.schema_version() == 2 and reader.get_run(run_id)["state"] == "created"
+        assert reader.schema_version() == 3 and reader.get_run(run_id)["state"] == "created"
     conn = sqlite3.connect(old)
-    conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
-    with pytest.raises(StoreError, match=r"schema version 3.*version 2"):
+    with pytest.raises(StoreError, match=r"schema version 4.*version 3"):
         Store(old, read_only=True)

@@ -97,14 +97,16 @@ def row_id(value, name) -> int:
 
 
 def reading_values(entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain, flags, time,
-                   reflectance=None) -> tuple:
+                   reflectance=None, sigma=None) -> tuple:
     """The checked values of one reading (the arguments of :meth:`Store.add_reading` after the run id).
 
     Returned in the column order of the ``readings`` table from ``entry`` on
     (:data:`~gonio.acquisition.store.rows.READING_COLUMNS`): entry, cell,
     la, le, sa, se, r, g, b, dark, full_well, exposure_ms, gain, flags, time,
-    reflectance_r, reflectance_g, reflectance_b (None when not calibrated).
-    Whether the entry is in the run's plan is the store's to check.
+    reflectance_r, reflectance_g, reflectance_b (None when not calibrated),
+    sigma_r, sigma_g, sigma_b (the reflectance's standard deviation, each
+    finite and >= 0; None when unknown; only with a reflectance).  Whether
+    the entry is in the run's plan is the store's to check.
     """
     entry = integer(entry, "entry", minimum=0)
     cell = integer(cell, "cell", minimum=0)
@@ -117,4 +119,14 @@ def reading_values(entry, cell, pose_deg, counts, dark, full_well, exposure_ms, 
     flags = integer(int(flags) if isinstance(flags, enum.IntFlag) else flags, "flags", minimum=0)
     time = finite(time, "time")
     rho = [None, None, None] if reflectance is None else vector(reflectance, "reflectance", 3)
-    return (entry, cell, *pose, *rgb, dark, full_well, exposure_ms, gain, flags, time, *rho)
+    if sigma is None:
+        sd = [None, None, None]
+    elif reflectance is None:
+        raise InvalidInput("sigma is the standard deviation of the reflectance: give it only with a "
+                           "reflectance (None for a reading that is not calibrated)")
+    else:
+        sd = vector(sigma, "sigma", 3)
+        for i, v in enumerate(sd):
+            if v < 0:
+                raise InvalidInput(f"sigma[{i}] must be a standard deviation >= 0, got {v!r}")
+    return (entry, cell, *pose, *rgb, dark, full_well, exposure_ms, gain, flags, time, *rho, *sd)

@@ -29,7 +29,8 @@ def export_csv(store, run_id, path):
 
     Columns: ``id, run_id, entry, cell, la, le, sa, se`` (degrees), ``r, g, b`` (raw counts), ``dark,
     full_well, exposure_ms, gain, flags, time, reflectance_r, reflectance_g, reflectance_b`` (empty when
-    not calibrated); numbers written exactly (shortest round-tripping text).
+    not calibrated), ``sigma_r, sigma_g, sigma_b`` (the reflectance's standard deviation; empty when
+    unknown or not calibrated); numbers written exactly (shortest round-tripping text).
     """
     _, rows = store.reading_rows(run_id)
     buffer = io.StringIO()
@@ -43,7 +44,8 @@ def export_csv(store, run_id, path):
 def export_npz(store, run_id, path):
     """Write run ``run_id``'s readings in ``store`` to a NumPy ``.npz`` file (atomically).
 
-    Arrays as :meth:`Store.reading_arrays <gonio.acquisition.store.Store.reading_arrays>`, plus ``run_id``
+    Arrays as :meth:`Store.reading_arrays <gonio.acquisition.store.Store.reading_arrays>` (``sigma`` the
+    reflectance's standard deviation, NaN where unknown), plus ``run_id``
     and ``plan_id`` (0-d).
     """
     plan_id, rows = store.reading_rows(run_id)  # checks run_id: an int (or numpy integer) >= 1

@@ -8,8 +8,9 @@ columns, and the matching function turns one such row into what
     device_dict(row)        # {"id": 1, "created": ..., "kind": "port", "spec": {"url": ...}}
 
 JSON columns are parsed, the r, g, b and angle columns gathered into lists,
-and reflectance that was not calibrated (NULL) is ``None`` in a dict and NaN
-in :func:`reading_arrays`.
+and reflectance that was not calibrated (NULL), like a standard deviation
+that is unknown (NULL: a version 2 store's readings), is ``None`` in a dict
+and NaN in :func:`reading_arrays`.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ __all__ = ["CALIBRATION_COLUMNS", "DEVICE_COLUMNS", "EVENT_COLUMNS", "READING_CO
 
 #: The columns of ``readings``, in table order (also the header of a CSV export).
 READING_COLUMNS = ("id", "run_id", "entry", "cell", "la", "le", "sa", "se", "r", "g", "b", "dark", "full_well",
-                   "exposure_ms", "gain", "flags", "time", "reflectance_r", "reflectance_g", "reflectance_b")
+                   "exposure_ms", "gain", "flags", "time", "reflectance_r", "reflectance_g", "reflectance_b",
+                   "sigma_r", "sigma_g", "sigma_b")
 
 RUN_COLUMNS = ("id", "plan_id", "device", "state", "created", "started", "finished", "reason", "reference",
                "options")
@@ -63,14 +65,16 @@ def event_dict(row) -> dict:
 
 def reading_dict(row) -> dict:
     """A reading (``READING_COLUMNS``): id, run_id, entry, cell, pose_deg [4], counts [3], dark, full_well,
-    exposure_ms, gain, flags, time, reflectance [3] or None."""
+    exposure_ms, gain, flags, time, reflectance [3] or None, sigma [3] or None (its standard deviation)."""
     r = dict(zip(READING_COLUMNS, row))
     rho = [r.pop("reflectance_r"), r.pop("reflectance_g"), r.pop("reflectance_b")]
+    sigma = [r.pop("sigma_r"), r.pop("sigma_g"), r.pop("sigma_b")]
     return {
         "id": r["id"], "run_id": r["run_id"], "entry": r["entry"], "cell": r["cell"],
         "pose_deg": [r["la"], r["le"], r["sa"], r["se"]], "counts": [r["r"], r["g"], r["b"]],
         "dark": r["dark"], "full_well": r["full_well"], "exposure_ms": r["exposure_ms"], "gain": r["gain"],
         "flags": r["flags"], "time": r["time"], "reflectance": None if rho[0] is None else rho,
+        "sigma": None if sigma[0] is None else sigma,
     }
 
 
@@ -93,4 +97,5 @@ def reading_arrays(rows) -> dict:
         "dark": floats("dark"), "full_well": floats("full_well"), "exposure_ms": floats("exposure_ms"),
         "gain": ints("gain"), "flags": ints("flags"), "time": floats("time"),
         "reflectance": floats("reflectance_r", "reflectance_g", "reflectance_b"),
+        "sigma": floats("sigma_r", "sigma_g", "sigma_b"),
     }

@@ -20,6 +20,8 @@ Schema (version :data:`SCHEMA_VERSION`, in table ``meta``)::
              la, le, sa, se REAL (degrees), r, g, b REAL (raw counts), dark REAL,
              full_well REAL, exposure_ms REAL, gain INTEGER, flags INTEGER, time REAL,
              reflectance_r, reflectance_g, reflectance_b REAL (NULL: not calibrated),
+             sigma_r, sigma_g, sigma_b REAL (standard deviation of the reflectance;
+                                             NULL: unknown or not calibrated),
              UNIQUE(run_id, entry))
     events(id INTEGER PRIMARY KEY, run_id -> runs (NULL: the service), time REAL,
            kind TEXT, data TEXT)                           -- data: JSON
@@ -30,7 +32,12 @@ Schema (version :data:`SCHEMA_VERSION`, in table ``meta``)::
 
 Version 2 added ``devices`` (the rigs a service has registered, so that a
 restarted service knows them again); a version 1 file is migrated when it is
-opened (the table is created, nothing else changes).
+opened (the table is created, nothing else changes).  Version 3 added the
+reflectance's standard deviation per channel (``readings.sigma_r``,
+``sigma_g``, ``sigma_b``; docs/sensor.md); a version 2 file is migrated by
+adding the columns, NULL (unknown) for the readings it holds.  Migrations
+follow one another in the same transaction (a version 1 file goes to 3 whole
+or not at all).
 
 The ``CHECK`` constraints on ``runs.state`` and ``devices.kind`` list
 :class:`~gonio.acquisition.states.RunState` and :class:`DeviceKind` as they
@@ -47,7 +54,7 @@ from .errors import StoreError
 
 __all__ = ["DeviceKind", "SCHEMA", "SCHEMA_VERSION", "check_current", "create_or_upgrade", "schema_version"]
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class DeviceKind(enum.StrEnum):
@@ -73,8 +80,16 @@ CREATE TABLE devices (
 );
 """
 
+#: The readings' reflectance standard deviations (version 3); ``ALTER TABLE`` appends them, as a new
+#: file has them: after the reflectance.
+_SIGMA_COLUMNS = """
+ALTER TABLE readings ADD COLUMN sigma_r REAL;
+ALTER TABLE readings ADD COLUMN sigma_g REAL;
+ALTER TABLE readings ADD COLUMN sigma_b REAL;
+"""
+
 #: ``version -> script`` that migrates a file of that version to the next one.
-_MIGRATIONS = {1: _DEVICES_SCHEMA}
+_MIGRATIONS = {1: _DEVICES_SCHEMA, 2: _SIGMA_COLUMNS}
 
 #: The tables of a new file.
 SCHEMA = f"""
@@ -110,6 +125,7 @@ CREATE TABLE readings (
     flags INTEGER NOT NULL,
     time REAL NOT NULL,
     reflectance_r REAL, reflectance_g REAL, reflectance_b REAL,
+    sigma_r REAL, sigma_g REAL, sigma_b REAL,
     UNIQUE (run_id, entry)
 );
 CREATE TABLE events (

@@ -314,21 +314,23 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
     # -- readings -------------------------------------------------------------
 
     def add_reading(self, run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain, flags, time,
-                    reflectance=None) -> int:
+                    reflectance=None, sigma=None) -> int:
         """Store one reading of plan entry ``entry`` (cell ``cell``) of run ``run_id``; returns its id.
 
         Committed to disk when this returns.  ``pose_deg``: the four arm
         angles in degrees; ``counts``: raw (r, g, b); ``dark``,
         ``full_well``: counts; ``exposure_ms`` > 0; ``gain`` >= 1; ``flags``
         the reply's status flags (int); ``time`` Unix seconds;
-        ``reflectance``: calibrated (r, g, b) or None.  Every number must be
+        ``reflectance``: calibrated (r, g, b) or None; ``sigma``: its
+        standard deviation per channel (each >= 0), or None (unknown; always
+        None without a reflectance).  Every number must be
         finite.  Raises :class:`NotFound` (run), :class:`InvalidInput`
         (a bad value, an entry not in the run's plan, a cell that is not the
         entry's), :class:`StateError` (the run is not running or paused) and
         :class:`DuplicateReading` (the entry has a reading; it is kept).
         """
         row = self._reading_row(run_id, entry, cell, pose_deg, counts, dark, full_well, exposure_ms, gain,
-                                flags, time, reflectance)
+                                flags, time, reflectance, sigma)
         with self._write() as conn:
             self._check_accepting(conn, row[0])
             existing = conn.execute("SELECT id FROM readings WHERE run_id = ? AND entry = ?",
@@ -341,7 +343,7 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
         """Store several readings of run ``run_id`` in one transaction; their ids, in order.
 
         ``readings``: tuples of :meth:`add_reading`'s arguments after the
-        run id (``reflectance`` last, or left out).  All are validated
+        run id (``reflectance`` then ``sigma`` last, or left out).  All are validated
         before any is written, and all are committed to disk together when
         this returns: one disk flush for the lot, which is what lets a run
         store readings as fast as the rig takes them.  An entry that already
@@ -396,7 +398,8 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
 
         Page with ``after = last["id"]``.  Each is a dict: id, run_id, entry,
         cell, pose_deg [4], counts [3], dark, full_well, exposure_ms, gain,
-        flags, time, reflectance [3] or None.
+        flags, time, reflectance [3] or None, sigma [3] or None (the
+        reflectance's standard deviation; None: unknown or not calibrated).
         """
         run_id = self._check_run(run_id)
         after, limit = checks.page(after, limit)
@@ -411,7 +414,8 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
         ``(n, 4)``, ``counts`` ``(n, 3)``, ``dark``, ``full_well``,
         ``exposure_ms``, ``time`` (float ``(n,)``), ``gain``, ``flags``
         (int64 ``(n,)``), ``reflectance`` ``(n, 3)`` (NaN where not
-        calibrated).  A cell a plan measures twice appears twice; average
+        calibrated), ``sigma`` ``(n, 3)`` (its standard deviation; NaN where
+        unknown or not calibrated).  A cell a plan measures twice appears twice; average
         before reconstructing.
         """
         run_id = self._check_run(run_id)
