@@ -214,7 +214,7 @@ class RunEngine:
             return {"run_id": run_id, "state": run["state"], "done": done, "planned": planned,
                     "fraction": done / planned if planned else 1.0, "readings_per_s": None,
                     "eta_s": 0.0 if done >= planned else None, "session_readings": 0,
-                    "saturation_retries": 0, "saturated_readings": 0, "calibrations": 0}
+                    "saturation_retries": 0, "saturated_readings": 0, "dim_readings": 0, "calibrations": 0}
         return live_progress(live)
 
     # ------------------------------------------------------------------ actions
@@ -292,7 +292,7 @@ class RunEngine:
         return RunSettings(exposure_ms=float(option("exposure_ms", self.exposure_ms)),
                            reference_every=int(option("reference_every", self.reference_every)),
                            saturation_retries=int(option("saturation_retries", self.saturation_retries)),
-                           dark_check=self.dark_check)
+                           dark_check=self.dark_check, sensor=self.rig.sensor)
 
     def _busy_in_store(self, run_id, key):
         """A run on the same device the store says is running (another engine or process)."""

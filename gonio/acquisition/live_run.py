@@ -48,6 +48,8 @@ class LiveRun:
         self.session_readings = 0
         self.saturation_retries = 0
         self.saturated_readings = 0
+        #: Readings with a channel at or below dark (stored as measured: reflectance <= 0 there).
+        self.dim_readings = 0
         self.calibrations = 0
         self.finished = threading.Event()
 
@@ -75,4 +77,5 @@ def live_progress(live):
             "fraction": live.done / live.planned if live.planned else 1.0, "readings_per_s": rate,
             "eta_s": eta, "session_readings": live.session_readings,
             "saturation_retries": live.saturation_retries, "saturated_readings": live.saturated_readings,
-            "calibrations": live.calibrations, "elapsed_s": time.time() - live.started}
+            "dim_readings": live.dim_readings, "calibrations": live.calibrations,
+            "elapsed_s": time.time() - live.started}

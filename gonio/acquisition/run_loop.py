@@ -16,7 +16,9 @@
    reading is saturated, again at a quarter of the exposure, at most
    ``saturation_retries`` times -- and hand the raw counts with the
    calibrated reflectance (:func:`~gonio.devices.calibration.reflectance`,
-   the reference rescaled to the reading's exposure) to the run's
+   the reference rescaled to the reading's exposure) and its standard
+   deviation (:func:`~gonio.devices.sensor.reflectance_sigma`, from the
+   settings' sensor) to the run's
    :class:`~gonio.acquisition.writer.ReadingWriter`; an entry whose
    exchanges needed retries is noted as an event ``link``;
 4. commit what is queued, then lamp off, close the device, and store the
@@ -43,6 +45,7 @@ import logging
 from ..devices.base import DeviceError, Pose
 from ..devices.calibration import Calibration, CalibrationError, reflectance
 from ..devices.kinematics import cos_theta_i
+from ..devices.sensor import SensorModel, reflectance_sigma
 from .states import EventKind, RunState
 from .writer import ReadingWriter, reading_args
 
@@ -67,6 +70,8 @@ class RunSettings:
     saturation_retries: int = DEFAULT_SATURATION_RETRIES
     #: Take a lamp-off exposure at the first calibration and check it against the rig's dark level.
     dark_check: bool = True
+    #: The rig's sensor noise figures, for each reading's standard deviation (``RigModel.sensor``).
+    sensor: SensorModel = dataclasses.field(default_factory=SensorModel.default)
 
 
 def _first_line(text):
@@ -155,16 +160,25 @@ class RunLoop:
         return False
 
     def _take(self, entry, index, pose):
-        """Measure at the pose reached and queue the reading (reflectance None when saturated)."""
+        """Measure at the pose reached and queue the reading with its reflectance and the reflectance's
+        standard deviation (both None when saturated).
+
+        A reading at or below dark in a channel is stored as measured (a
+        reflectance <= 0 there, its sigma from the read noise) and counted
+        in ``live.dim_readings``.
+        """
         reading = self._measure()
         self.link = self._link_trouble(index)
-        rho = None
+        rho = sigma = None
         if not reading.saturated:
-            rho = reflectance(reading, self.calibration, cos_theta_i(pose), rescale=True)
-            rho = [float(x) for x in rho]
+            cos = cos_theta_i(pose)
+            rho = [float(x) for x in reflectance(reading, self.calibration, cos, rescale=True)]
+            sigma = [float(x) for x in reflectance_sigma(reading, self.calibration, cos, self.settings.sensor)]
+            if min(rho) <= 0.0:
+                self.live.dim_readings += 1
         else:
             self.live.saturated_readings += 1
-        self.writer.put(reading_args(index, int(entry["cell"]), list(entry["pose_deg"]), reading), rho)
+        self.writer.put(reading_args(index, int(entry["cell"]), list(entry["pose_deg"]), reading), rho, sigma)
         self.since_reference += 1
 
     # ------------------------------------------------------------------ the steps

@@ -9,7 +9,7 @@ writer's thread for each reading once its transaction is committed, never
 before, so whoever it tells hears only of stored readings::
 
     writer = ReadingWriter(store, run_id, committed=lambda entry, cell, reading_id, rho: ...)
-    writer.put(reading_args(entry, cell, pose_deg, reading), rho)   # returns at once
+    writer.put(reading_args(entry, cell, pose_deg, reading), rho, sigma)   # returns at once
     writer.drain()          # every reading put so far is committed (re-raises the writer's error)
     writer.close()          # drains and ends the thread (and closes its store connection)
 
@@ -70,11 +70,12 @@ class ReadingWriter:
         self.thread = threading.Thread(target=self._loop, name=f"gonio-run-{run_id}-writer", daemon=True)
         self.thread.start()
 
-    def put(self, args, rho):
-        """Queue one reading (:func:`reading_args` and its reflectance, None when saturated)."""
+    def put(self, args, rho, sigma=None):
+        """Queue one reading (:func:`reading_args`, its reflectance (None when saturated) and the
+        reflectance's standard deviation (None: unknown))."""
         if self.error is not None:
             raise self.error
-        self.queue.put((args, rho))
+        self.queue.put((args, rho, sigma))
 
     def drain(self):
         """Wait until every queued reading is committed; re-raises the writer's error."""
@@ -121,6 +122,6 @@ class ReadingWriter:
 
     def _commit(self, readings):
         # None: stored already (by a writer of a process that died): nothing lost
-        ids = self.store.add_readings(self.run_id, [(*args, rho) for args, rho in readings])
-        for (args, rho), reading_id in zip(readings, ids):
+        ids = self.store.add_readings(self.run_id, [(*args, rho, sigma) for args, rho, sigma in readings])
+        for (args, rho, _), reading_id in zip(readings, ids):
             self.committed(args[0], args[1], reading_id, rho)
