@@ -382,7 +382,7 @@ class SerialLink(Link):
                 except (ValueError, IndexError, TypeError) as error:
                     self._damaged()
                     self.note(f"reply data {reply.data!r} do not make sense ({error}): damaged on the way")
-                    reply, why = None, "damaged reply data"
+                    reply, why = None, f"damaged reply data ({error})"
             if reply is not None and self._confirming():
                 seen = copies.get(key, 0)
                 copies[key] = seen + 1

@@ -69,13 +69,19 @@ def _describe(command, args):
 
 
 def _numbers(reply, count):
-    """The reply's DATA as ``count`` finite floats (ValueError otherwise: damaged data)."""
+    """The reply's DATA as ``count`` finite floats (ValueError naming the word otherwise: damaged data)."""
     if len(reply.data) != count:
         raise ValueError(f"{len(reply.data)} data words, expected {count}")
-    values = tuple(float(x) for x in reply.data)
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError("a number is not finite")
-    return values
+    values = []
+    for i, word in enumerate(reply.data):
+        try:
+            value = float(word)
+        except ValueError:
+            raise ValueError(f"data word {i + 1} {word!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"data word {i + 1} {word!r} is not a finite number")
+        values.append(value)
+    return tuple(values)
 
 
 def _parse_id(reply):
@@ -92,9 +98,19 @@ def _parse_id(reply):
 
 
 def _parse_reading(reply):
+    """``R G B DARK FULLWELL`` of a ``MEAS``/``REF`` reply; a ValueError naming the value that makes no sense.
+
+    A NaN, infinite or negative count, a dark level or count above full well,
+    or a full well <= 0 can only be damage on the line (or a faulty sensor):
+    the link asks again, and names the value in the DeviceTimeout when it
+    never comes right, so no such number is ever stored.
+    """
     r, g, b, dark, full = _numbers(reply, 5)
-    if not (full > 0 and 0 <= dark <= full and all(0 <= c <= full for c in (r, g, b))):
-        raise ValueError("counts or dark level outside 0..FULLWELL")
+    if not full > 0:
+        raise ValueError(f"full well {full:g} is not > 0")
+    for name, value in (("count R", r), ("count G", g), ("count B", b), ("dark level", dark)):
+        if not 0 <= value <= full:
+            raise ValueError(f"{name} {value:g} is outside 0..FULLWELL {full:g}")
     return r, g, b, dark, full
 
 
