@@ -19,7 +19,8 @@ from gonio.devices.rig_model import RigModel
 
 N_ENTRIES = 60
 
-#: Test data: ``store_v2.sql``, a store written by the version 2 schema (see ``test_store_schema.py``).
+#: Test data: ``store_v2.sql``, a store written by the version 2 schema (see ``test_store_schema.py``), and
+#: ``store_v2_start.sql``, one made by the version 2 code itself (see ``test_store_migration.py``).
 DATA = Path(__file__).parent / "data"
 
 #: The arguments of ``Store.add_reading`` after the run id, in order.
@@ -83,5 +84,13 @@ def v2_file(path):
     """``path``, made the store of ``data/store_v2.sql``."""
     conn = sqlite3.connect(path)
     conn.executescript((DATA / "store_v2.sql").read_text(encoding="utf-8"))
+    conn.close()
+    return path
+
+
+def v2_start_file(path):
+    """``path``, made the store of ``data/store_v2_start.sql`` (schema version 2, as that code wrote it)."""
+    conn = sqlite3.connect(path)
+    conn.executescript((DATA / "store_v2_start.sql").read_text(encoding="utf-8"))
     conn.close()
     return path

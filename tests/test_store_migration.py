@@ -30,16 +30,9 @@ from gonio.devices.sensor import SensorModel, reflectance_sigma
 from gonio.sim.launch import simulator
 
 from run_support import TIMEOUT
-from store_support import DATA
+from store_support import v2_start_file
 
 TABLES = ("meta", "plans", "runs", "readings", "events", "calibrations", "devices")
-
-
-def start_file(path):
-    conn = sqlite3.connect(path)
-    conn.executescript((DATA / "store_v2_start.sql").read_text(encoding="utf-8"))
-    conn.close()
-    return path
 
 
 def rows_of(path):
@@ -52,7 +45,7 @@ def rows_of(path):
 @pytest.fixture()
 def migrated(tmp_path):
     """``(path, rows before)``: the version 2 file, opened once by a writer (so migrated)."""
-    path = start_file(tmp_path / "v2.db")
+    path = v2_start_file(tmp_path / "v2.db")
     before = rows_of(path)
     assert before["meta"] == [("schema_version", "2")]
     Store(path).close()

@@ -23,6 +23,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
+from ..devices import sensor as _sensor
 from ..devices.base import AXES
 from ..devices.urls import MAX_URL_LENGTH, check_device_url
 from ..reconstruction.grid import GRID_SHAPE
@@ -207,6 +208,17 @@ class AxisIn(_Request):
                          description="acceleration, degrees per second squared")
 
 
+class SensorIn(_Request):
+    """A rig's sensor noise figures (the rig file's ``[sensor]`` table; docs/sensor.md)."""
+
+    read_noise: float = Field(_sensor.DEFAULT_READ_NOISE, ge=_sensor.READ_NOISE_RANGE[0],
+                              le=_sensor.READ_NOISE_RANGE[1], allow_inf_nan=False,
+                              description="read noise, counts (sd)")
+    electrons_per_count: float = Field(_sensor.DEFAULT_ELECTRONS_PER_COUNT, ge=_sensor.ELECTRONS_PER_COUNT_RANGE[0],
+                                       le=_sensor.ELECTRONS_PER_COUNT_RANGE[1], allow_inf_nan=False,
+                                       description="electrons one count stands for at gain 1")
+
+
 class RigIn(_Request):
     """A rig geometry as JSON (the rig file's tables: ``RigModel.as_dict()``), each number bounded.
 
@@ -224,6 +236,8 @@ class RigIn(_Request):
     home: list[float] | None = Field(None, min_length=len(AXES), max_length=len(AXES),
                                      description="[" + ", ".join(AXES) + "], degrees")
     axes: dict[Literal[AXES], AxisIn] = Field(description="one table per axis: " + ", ".join(AXES))
+    sensor: SensorIn | None = Field(None, description="the sensor's noise figures, for each reading's sigma "
+                                                      "(default the simulator's sensor)")
 
     @field_validator("home")
     @classmethod
@@ -373,7 +387,11 @@ class RunOut(_Response):
 
 class ReadingsPage(_Response):
     run_id: int
-    readings: list[dict]
+    readings: list[dict] = Field(description="readings in id order, each: id, run_id, entry, cell, pose_deg [4] "
+                                             "(degrees), counts [3] (raw), dark, full_well, exposure_ms, gain, "
+                                             "flags, time, reflectance [3] (1/sr; null when saturated), sigma [3] "
+                                             "(the reflectance's standard deviation; null when unknown, e.g. a "
+                                             "reading stored before gonio kept it, or not calibrated)")
     next: int | None = Field(description="pass as ?after= for the next page; null when this page is the last "
                                          "one so far")
 
@@ -396,4 +414,5 @@ class ErrorOut(_Response):
 
 __all__ = ["AbortRequest", "AxisIn", "DeviceCreate", "DeviceOut", "ErrorOut", "EventsPage", "MATERIALS_ENV",
            "MAX_EXPOSURE_MS", "MAX_INT", "MAX_PAGE", "PlanCreate", "PlanSummary", "Progress", "ReadingsPage",
-           "RigIn", "RunCreate", "RunOut", "SimulatorSpec", "check_json_bounds", "check_material", "resolve_material"]
+           "RigIn", "RunCreate", "RunOut", "SensorIn", "SimulatorSpec", "check_json_bounds", "check_material",
+           "resolve_material"]
