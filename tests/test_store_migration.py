@@ -83,12 +83,18 @@ def test_a_migrated_store_reads_back_with_sigma_unknown(migrated):
         assert [e["data"] for e in store.events() if e["run_id"] is None] == [{"started": True}]
 
 
-def test_a_run_measured_into_a_migrated_store_stores_its_sigma(migrated, tmp_path):
+@pytest.mark.parametrize("where", ["engine rig", "plan rig"])
+def test_a_run_measured_into_a_migrated_store_stores_its_sigma(migrated, where):
+    """The sigma is the one of the plan's rig's sensor when the plan embeds one, else the engine rig's."""
     path, before = migrated
     sensor = SensorModel(read_noise=40.0, electrons_per_count=0.5)  # not the simulator's: sigma follows the rig
-    rig = dataclasses.replace(RigModel.default(), sensor=sensor)
     with simulator("glossy-plastic", "--speed", "0", "--seed", "3") as (_, url), Store(path) as store:
-        run_id = store.create_run(1, url, reference="glossy-plastic", options={"exposure_ms": 10.0})
+        if where == "engine rig":  # plan 1 was made by version 2: its rig has no sensor table
+            plan_id, rig = 1, dataclasses.replace(RigModel.default(), sensor=sensor)
+        else:
+            plan = store.get_plan(1)
+            plan_id, rig = store.add_plan({**plan, "rig": {**plan["rig"], "sensor": sensor.as_dict()}}), None
+        run_id = store.create_run(plan_id, url, reference="glossy-plastic", options={"exposure_ms": 10.0})
         engine = RunEngine(store, rig=rig)
         engine.start(run_id)
         assert engine.wait(run_id, TIMEOUT) == "completed"
@@ -107,9 +113,7 @@ def test_a_run_measured_into_a_migrated_store_stores_its_sigma(migrated, tmp_pat
             assert r["sigma"] is None
             continue
         reading = Reading(tuple(r["counts"]), r["dark"], r["full_well"], r["exposure_ms"], r["gain"], Flag(r["flags"]))
-        expected = reflectance_sigma(reading, ref, cos_theta_i(Pose.from_degrees(r["pose_deg"])), sensor)
-        assert r["sigma"] == pytest.approx(expected.tolist(), rel=1e-12)
+        cos = cos_theta_i(Pose.from_degrees(r["pose_deg"]))
+        assert r["sigma"] == pytest.approx(reflectance_sigma(reading, ref, cos, sensor).tolist(), rel=1e-12)
         assert all(math.isfinite(s) and s > 0 for s in r["sigma"])
-        default = reflectance_sigma(reading, ref, cos_theta_i(Pose.from_degrees(r["pose_deg"])),
-                                    SensorModel.default())
-        assert np.all(np.asarray(r["sigma"]) > default)
+        assert np.all(np.asarray(r["sigma"]) > reflectance_sigma(reading, ref, cos, SensorModel.default()))

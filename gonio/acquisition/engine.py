@@ -72,6 +72,7 @@ import logging
 import threading
 
 from ..devices.rig_model import RigModel
+from ..devices.sensor import SensorModel
 from . import store as _store
 from .estimate import DEFAULT_EXPOSURE_MS
 from .live_run import LiveRun, live_progress
@@ -122,7 +123,9 @@ class RunEngine:
         ``device_factory(device)`` -> an unconnected :class:`~gonio.devices.base.Device`
         for a run's ``device`` field (default: ``SerialRig(device, rig=rig)``).
     rig : RigModel, optional
-        The rig's geometry (default the reference rig).
+        The rig's geometry (default the reference rig); its ``sensor`` gives
+        each reading's sigma unless the run's plan embeds a rig with a
+        ``sensor`` table (docs/sensor.md).
     exposure_ms : float, optional
         Exposure of a run whose options and plan name none (default
         :data:`~gonio.acquisition.plan.DEFAULT_EXPOSURE_MS`).
@@ -266,8 +269,9 @@ class RunEngine:
             self._runs[run_id] = live
             options = dict(run.get("options") or {})
             options.setdefault("exposure_ms", plan.get("exposure_ms") or self.exposure_ms)
+            sensor = self._sensor(plan)
             self._recorder.set_state(run_id, RunState.RUNNING, state, live=live)
-            live.thread = threading.Thread(target=self._run_thread, args=(live, entries, options),
+            live.thread = threading.Thread(target=self._run_thread, args=(live, entries, options, sensor),
                                            name=f"gonio-run-{run_id}", daemon=True)
             live.thread.start()
         except BaseException:
@@ -278,7 +282,12 @@ class RunEngine:
                 live.finished.set()
             raise
 
-    def _settings(self, options):
+    def _sensor(self, plan):
+        """The sensor noise figures of a run: its plan's rig's ``sensor`` table, else the engine rig's."""
+        table = (plan.get("rig") or {}).get("sensor")
+        return self.rig.sensor if table is None else SensorModel.from_dict(table)
+
+    def _settings(self, options, sensor):
         """The run's options (its exposure already defaulted to the plan's) over the engine's defaults.
 
         :class:`~gonio.acquisition.run_options.RunOptionError` names an option the engine cannot use.
@@ -292,7 +301,7 @@ class RunEngine:
         return RunSettings(exposure_ms=float(option("exposure_ms", self.exposure_ms)),
                            reference_every=int(option("reference_every", self.reference_every)),
                            saturation_retries=int(option("saturation_retries", self.saturation_retries)),
-                           dark_check=self.dark_check, sensor=self.rig.sensor)
+                           dark_check=self.dark_check, sensor=sensor)
 
     def _busy_in_store(self, run_id, key):
         """A run on the same device the store says is running (another engine or process)."""
@@ -415,7 +424,7 @@ class RunEngine:
 
     # ------------------------------------------------------------------ the run's thread
 
-    def _run_thread(self, live, entries, options):
+    def _run_thread(self, live, entries, options, sensor):
         """The run's thread: the run loop stores the end state, then the device is let go.
 
         What goes wrong before the loop (an option it cannot use, no thread
@@ -423,7 +432,7 @@ class RunEngine:
         ``running`` with its device held by a thread that has ended.
         """
         try:
-            settings = self._settings(options)
+            settings = self._settings(options, sensor)
             RunLoop(self.store, self._recorder, self.device_factory, live, entries, settings).run()
         except Exception as error:
             self._fail_before_loop(live, error)

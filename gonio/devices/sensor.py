@@ -29,7 +29,8 @@ Use::
 
 A rig's owner gives their sensor's figures in the rig file's ``[sensor]``
 table (:mod:`gonio.devices.rig_file`); :attr:`RigModel.sensor
-<gonio.devices.rig_model.RigModel.sensor>` carries them to the run loop.
+<gonio.devices.rig_model.RigModel.sensor>` carries them into the plan (its
+rig) and the run engine, which hands them to the run loop.
 """
 
 from __future__ import annotations
