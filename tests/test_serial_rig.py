@@ -215,6 +215,21 @@ def test_a_reading_that_makes_no_sense_is_damaged_and_asked_again(data):
     assert rig.stats["damaged"] == 1 and rig.stats["retries"] == 1
 
 
+@pytest.mark.parametrize("data, named", [
+    ("1 2 -3 100 1000000", r"count B -3 is outside 0\.\.FULLWELL 1e\+06"),
+    ("1 nan 3 100 1000000", r"data word 2 'nan' is not a finite number"),
+    ("1 2 3 100 -inf", r"data word 5 '-inf' is not a finite number"),
+    ("1 2 3 -5 1000000", r"dark level -5 is outside 0\.\.FULLWELL"),
+])
+def test_a_faulty_count_that_never_comes_right_is_named_in_the_error(data, named):
+    """A sensor that keeps sending a bad count: the request goes again, then a DeviceTimeout names the value."""
+    with expected_protocol([("GET GAIN", "OK IDLE 0000 1"), ("MEAS 10", f"OK IDLE 0000 {data}")]) as rig:
+        with pytest.raises(DeviceTimeout, match=r"no valid reply to MEAS \(exposure 10 ms\).*last: damaged reply "
+                                                r"data \(" + named):
+            rig.measure(10)
+    assert rig.stats["damaged"] >= 1
+
+
 def test_a_reading_that_never_makes_sense_names_the_request():
     with expected_protocol([("GET GAIN", "OK IDLE 0000 1"), ("MEAS 10", "OK IDLE 0000 1 2")]) as rig:
         with pytest.raises(DeviceTimeout, match=r"no valid reply to MEAS \(exposure 10 ms\)"):
