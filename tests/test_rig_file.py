@@ -11,6 +11,7 @@ import pytest
 
 from gonio.devices.rig_file import RigConfigError, default_rig_fields, rig_as_dict, rig_fields
 from gonio.devices.rig_model import RigModel
+from gonio.devices.sensor import SensorModel
 
 DEG = math.pi / 180
 DEFAULT_FILE = resources.files("gonio.devices").joinpath("default_rig.toml")
@@ -146,6 +147,12 @@ BAD_CASES = [
     (edit("home", [0.0, 85.0, 0.0, 30.0]), "home[1]"),     # below the light elevation limit
     (edit("home", [0.0, 0.0, 160.0, 30.0]), "home[2]"),    # beyond the sensor's cable stop
     (edit("home", [-181.0, 0.0, 0.0, 30.0]), "home[0]"),
+    (edit("sensor.read_noise", -1.0), "sensor.read_noise"),
+    (edit("sensor.read_noise", "5"), "sensor.read_noise"),
+    (edit("sensor.electrons_per_count", 0.0), "sensor.electrons_per_count"),
+    (edit("sensor.electrons_per_count", math.inf), "sensor.electrons_per_count"),
+    (edit("sensor.dark_current", 0.1), "sensor.dark_current"),
+    (edit("sensor", 5), "sensor"),
 ]
 
 
@@ -160,6 +167,21 @@ def test_bad_rig_file_names_file_and_key(tmp_path, rig, mutate, key):
     assert f"'{key}'" in message
     assert info.value.key == key
     assert isinstance(info.value, ValueError)
+
+
+def test_the_sensor_table_is_optional_and_gives_the_figures(tmp_path, rig):
+    assert rig.sensor == SensorModel.default() and rig.as_dict()["sensor"] == {"read_noise": 5.0,
+                                                                                "electrons_per_count": 1.0}
+    path = tmp_path / "lab.toml"
+    path.write_text(to_toml(edit("sensor", DELETE)(rig.as_dict())))  # a rig file written before the table
+    assert RigModel.load(path).sensor == SensorModel.default()
+    path.write_text(to_toml(edit("sensor.read_noise", 2.5)(edit("sensor.electrons_per_count", 3)(rig.as_dict()))))
+    assert RigModel.load(path).sensor == SensorModel(2.5, 3.0) != rig.sensor
+    assert RigModel.load(path) != rig
+    path.write_text(to_toml(edit("sensor.read_noise", -1.0)(rig.as_dict())))
+    with pytest.raises(RigConfigError, match=r"lab.toml: key 'sensor.read_noise': expected a number of counts \(sd\) "
+                                             r"within 0..100000, got -1.0$"):
+        RigModel.load(path)
 
 
 def test_bad_rig_file_messages_say_what_is_accepted(tmp_path, rig):
