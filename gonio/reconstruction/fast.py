@@ -70,6 +70,17 @@ class FastSettings:
     #: it weakens the denoising (1.5 dB lost at 5 % noise on diffuse
     #: materials).
     relaxation: float = 1.95
+    #: With per-reading uncertainties: the reference noise level is this
+    #: quantile of the noisy readings' log-domain standard deviations.  A
+    #: reading this precise or more takes a full data step; a noisier one a
+    #: step scaled by its inverse variance relative to it, and the final
+    #: penalty is ``noise_penalty`` times it.
+    sigma_quantile: float = 0.5
+    #: Huber threshold of the data step, in standard deviations of the
+    #: reading: a residual beyond it pulls no harder (a glitch cannot drag
+    #: the fit).  It opens in proportion to the penalty during the
+    #: continuation, so the coarse early iterations still reach real peaks.
+    huber: float = 3.0
 
 
 #: Share of the stability bound of the over-relaxed step that is used.
@@ -151,7 +162,26 @@ def warm_start(measured, logs, sigma):
     return out
 
 
-def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None):
+def _weighted_data(sigma, flat_measured, noise, settings):
+    """``(step share (3, m), Huber threshold (3, m), reference sd)`` of the weighted data step.
+
+    ``None`` when every reading is exact (the data step of today).
+    """
+    channels = sigma.shape[0]
+    s = sigma.reshape(channels, -1)[:, flat_measured].astype(np.float64)
+    s = np.where(np.isfinite(s) & (s > 0), s, 0.0)
+    if noise > 0:
+        s = np.sqrt(s * s + noise * noise)
+    noisy = s > 0
+    if not noisy.any():
+        return None
+    reference = float(np.quantile(s[noisy], settings.sigma_quantile))
+    share = np.where(noisy, np.minimum(1.0, (reference / np.where(noisy, s, 1.0)) ** 2), 1.0)
+    threshold = np.where(noisy, settings.huber * s, np.inf)
+    return share.astype(np.float32), threshold.astype(np.float32), reference
+
+
+def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -161,6 +191,12 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     noise : float
         Standard deviation of the samples in the log domain (0: exact).
     settings : FastSettings
+    sigma : float array ``(3, *GRID_SHAPE)``, optional
+        Log-domain standard deviation of each measured cell's reading (read
+        where ``measured``; 0 or NaN: exact).  Each reading then weighs by
+        its inverse variance, with a Huber data step (see
+        :attr:`FastSettings.sigma_quantile` and :attr:`FastSettings.huber`);
+        without it, or with every reading exact, the solve is today's.
     progress : callable, optional
         Called with the number of iterations done.
 
@@ -188,11 +224,13 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     observed = logs.reshape(channels, -1)[:, flat_measured].astype(np.float32)
     coef = _dct(warm_start(measured, logs, settings.warm_start_sigma))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
-    final = max(settings.final_penalty * scale, settings.noise_penalty * noise)
+    weighted = None if sigma is None else _weighted_data(sigma, flat_measured, noise, settings)
+    level = noise if weighted is None else weighted[2]
+    final = max(settings.final_penalty * scale, settings.noise_penalty * level)
     start = max(settings.start_penalty * scale, final)
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
-    relaxation = np.float32(settings.relaxation if noise == 0 else 1.0)
+    relaxation = np.float32(settings.relaxation if noise == 0 and weighted is None else 1.0)
     estimate = _idct(coef)        # idct(c), exact up to rounding (coef is not needed again)
     momentum_point = estimate.copy()
     upper, lower = np.empty_like(weights), np.empty_like(weights)
@@ -218,7 +256,13 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         for n, penalty in enumerate(penalties, start=1):
             at_cells = momentum_point.reshape(channels, -1)
             step_length = min(relaxation, np.float32(1 + _STABLE_SHARE / (1 + 2 * momentum)))
-            if step_length <= 1:
+            if weighted is not None:
+                share, threshold, _ = weighted
+                here = at_cells[:, flat_measured]
+                opening = np.float32(penalty / final)
+                pull = np.clip(observed - here, -threshold * opening, threshold * opening)
+                at_cells[:, flat_measured] = here + share * pull
+            elif step_length <= 1:
                 at_cells[:, flat_measured] = observed
             else:
                 here = at_cells[:, flat_measured]

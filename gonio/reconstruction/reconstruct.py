@@ -3,6 +3,9 @@
 Both methods share the edges: validation of what the user passes, the log
 mapping, and the finishing rules (measured cells keep their readings unless
 noise is declared; cells below the horizon are written as MERL's -1).
+With per-reading standard deviations (``sigma``) the ``fast`` solve weighs
+each reading by its uncertainty in the log domain and exact readings
+(``sigma`` 0 or NaN) are still kept as measured.
 """
 
 from __future__ import annotations
@@ -22,6 +25,23 @@ DEFAULT_NOISE = 0.0
 
 #: What a cell below the horizon holds, in reflectance: -1 in MERL's file units.
 MISSING = -CHANNEL_SCALE
+
+
+def _check_sigma(sigma, shape, method):
+    """``sigma`` as a float array of ``shape`` with NaN for exact, or None when every reading is exact."""
+    if sigma is None:
+        return None
+    sigma = np.asarray(sigma, dtype=float)
+    if sigma.shape != shape:
+        raise ValueError(f"sigma must have shape {shape}, one standard deviation per value; got {sigma.shape}")
+    if np.any(sigma < 0) or np.any(np.isinf(sigma)):
+        raise ValueError("sigma must be finite standard deviations >= 0 (0 or NaN: an exact reading)")
+    if not np.any(sigma > 0):
+        return None
+    if method != "fast":
+        raise ValueError(f"per-reading sigma is supported by method 'fast' only, not {method!r}; "
+                         "declare a single relative noise instead")
+    return sigma
 
 
 def _check(cells, values, valid, method, noise):
@@ -51,7 +71,7 @@ def _check(cells, values, valid, method, noise):
 
 
 def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, valid=None,
-                progress=None, **options):
+                progress=None, sigma=None, **options):
     """Full table ``(90, 90, 180, 3)`` from readings of some of its cells.
 
     Parameters
@@ -73,11 +93,19 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         come back as MERL's missing value (-1 in file units).
     progress : callable, optional
         Called with a fraction in [0, 1] as the work advances.
+    sigma : float array ``(m, 3)``, optional
+        Standard deviation of each value (same units; 0 or NaN: exact).
+        ``fast`` then weighs each reading by its inverse variance in the log
+        domain (``sigma / (rho + eps)``) with a data step robust to a few
+        readings far outside their uncertainty; noisy readings get the
+        reconstruction's value, exact ones keep theirs.  None, or all exact:
+        the same table as without it.
     **options
         For ``paper``: ``block``.  For ``fast``: ``settings`` (a
         :class:`~gonio.reconstruction.fast.FastSettings`) or its fields.
     """
     cells, values, valid = _check(cells, values, valid, method, noise)
+    sigma = _check_sigma(sigma, values.shape, method)
     measured, logs, eps = log_table(cells, values, robust=(method == "fast"))
     # A reading with relative error s moves log(rho + eps) by at most about s.
     log_noise = float(noise)
@@ -85,14 +113,31 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         settings = options.pop("settings", None) or FastSettings(**options)
         report = None if progress is None else (lambda n: progress(n / settings.iterations))
         estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
-                                        progress=report)
+                                        progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
         report = None if progress is None else (lambda n: progress(n / total))
         estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
                                          progress=report, **options)
-    return table_from_log(estimate, eps, valid, cells, values if noise == 0 else None)
+    if noise != 0:
+        return table_from_log(estimate, eps, valid)
+    keep = None if sigma is None else ~(sigma > 0)
+    return table_from_log(estimate, eps, valid, cells, values, keep)
+
+
+def log_sigma_table(cells, values, sigma, eps):
+    """Log-domain standard deviations ``(3, *GRID_SHAPE)`` of readings (``None`` for ``None``).
+
+    ``sigma / (max(rho, 0) + eps)`` per channel, the first-order spread of
+    ``log(rho + eps)``; exact readings (0 or NaN) hold 0.
+    """
+    if sigma is None:
+        return None
+    spread = np.where(sigma > 0, sigma, 0.0) / (np.maximum(values, 0.0) + eps)
+    table = np.zeros((3,) + GRID_SHAPE, dtype=np.float32)
+    table.reshape(3, -1)[:, cells] = spread.T
+    return table
 
 
 def log_table(cells, values, robust=True):
@@ -110,18 +155,22 @@ def log_table(cells, values, robust=True):
     return measured.reshape(GRID_SHAPE), logs, eps
 
 
-def table_from_log(estimate, eps, valid, cells=None, values=None):
+def table_from_log(estimate, eps, valid, cells=None, values=None, keep=None):
     """The MERL-shaped table ``(90, 90, 180, 3)`` of a log estimate ``(3, *GRID_SHAPE)``.
 
-    With ``cells`` and ``values`` the measured cells keep their readings;
-    cells outside ``valid`` get MERL's missing value.
+    With ``cells`` and ``values`` the measured cells keep their readings
+    (only where the bool ``(m, 3)`` ``keep`` is true, if given); cells
+    outside ``valid`` get MERL's missing value.
     """
     # exp in the solver's float32 (its values carry float32 error anyway),
     # straight into the float64 table's channel planes.
     table = np.empty(TABLE_SHAPE)
     for c in range(3):
         table[..., c] = from_log(estimate[c], estimate.dtype.type(eps[c]))
-    if values is not None:
+    if values is not None and keep is None:
         table.reshape(-1, 3)[cells] = np.maximum(values, 0.0)
+    elif values is not None:
+        flat = table.reshape(-1, 3)
+        flat[cells] = np.where(keep, np.maximum(values, 0.0), flat[cells])
     table[~valid] = MISSING
     return table

@@ -8,7 +8,12 @@ call to answer "how well would gonio do on this material at this rate?":
    ``round(rate * n_valid)``, drawn per block);
 2. optionally, each sampled value is multiplied by ``1 + noise * N(0, 1)``
    (relative Gaussian noise, drawn by ``numpy.random.default_rng(seed)``)
-   and the reconstructor is told the noise level;
+   and the reconstructor is told the noise level; or, with a ``sensor``
+   (:mod:`.sensor_noise`), each reading goes through the rig's sensor
+   model at a fixed or ``"auto"`` exposure and the reconstructor gets the
+   per-reading standard deviations (``weigh=True``) or treats the readings
+   as exact, as before noise-aware reconstruction (``weigh=False``);
+   ``measurable`` restricts the sampled cells to those a rig can reach;
 3. the table is reconstructed on the reference's valid cells and
    4. scored against the *clean* reference with the three metrics of
    ``EVALUATION.md`` (:func:`metrics.evaluate`).
@@ -26,6 +31,7 @@ from .metrics import evaluate
 from .paper import DEFAULT_PAPER_BLOCK
 from .reconstruct import DEFAULT_METHOD, DEFAULT_NOISE, METHODS, reconstruct
 from .sampling import DEFAULT_BLOCK, sample_cells
+from .sensor_noise import DEFAULT_MAX_EXPOSURE_MS, check_exposure, sensor_readings
 
 __all__ = ["run_trial", "check_rate", "sample_reference", "format_block"]
 
@@ -94,8 +100,20 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
     return valid, cells, values
 
 
+#: Exposure of a sensor trial unless told otherwise, ms (what ``gonio demo`` used before exposure control).
+DEFAULT_TRIAL_EXPOSURE_MS = 10.0
+
+
+def _sensor_noise(cells, values, seed, sensor, exposure, max_exposure_ms):
+    """``(values, sigma, exposure_ms)`` of the clean ``values`` read through ``sensor``."""
+    # A generator of its own, so the cells drawn do not depend on the sensor.
+    rng = np.random.default_rng([int(seed), 12])
+    return sensor_readings(values, cells, sensor, exposure, rng, max_exposure_ms=max_exposure_ms)
+
+
 def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOISE,
-              block=None, progress=None, **options):
+              block=None, progress=None, *, sensor=None, exposure=DEFAULT_TRIAL_EXPOSURE_MS,
+              max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS, weigh=True, measurable=None, **options):
     """Sample, reconstruct and score one table.
 
     Parameters
@@ -118,6 +136,17 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         :data:`paper.DEFAULT_PAPER_BLOCK`.
     progress : callable, optional
         Called with the fraction of the reconstruction done.
+    sensor : :class:`~.sensor_noise.SensorFigures`-like, optional
+        Read the sampled cells through this sensor model (not with ``noise``).
+    exposure : ``"auto"`` or float ms
+        The sensor trial's exposure policy (:mod:`.sensor_noise`).
+    max_exposure_ms : float
+        Cap of the ``auto`` policy.
+    weigh : bool
+        Give the sensor readings' standard deviations to the reconstructor
+        (True) or treat the readings as exact (False).
+    measurable : bool array ``(90, 90, 180)``, optional
+        Only sampled cells inside it are measured (e.g. a rig's reach).
     **options
         Passed on to :func:`reconstruct.reconstruct`.
 
@@ -128,7 +157,9 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         reference; ``inf`` for a perfect render), ``samples`` (cells
         measured), ``seconds`` (reconstruction wall time only), ``method``,
         ``rate``, ``seed``, ``noise``, ``block`` (the sampling block, as
-        ``"10x10x10"``) and, for ``paper``, ``paper_block``.
+        ``"10x10x10"``), for ``paper`` ``paper_block``, and for a sensor
+        trial ``exposure`` (``"auto"`` or ms), ``mean_exposure_ms``,
+        ``weighted`` and ``median_sigma`` (median relative sd of a reading).
     table : array ``(90, 90, 180, 3)``
         The reconstruction.
     """
@@ -136,11 +167,31 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         raise ValueError(f"method {method!r} is unknown; choose one of {', '.join(METHODS)}")
     if method == "paper":
         options.setdefault("block", DEFAULT_PAPER_BLOCK if block is None else block)
+    if sensor is not None and noise:
+        raise ValueError("give either a relative noise or a sensor model, not both")
+    if sensor is not None:
+        exposure = check_exposure(exposure, max_exposure_ms)
     block = DEFAULT_BLOCK if block is None else tuple(int(b) for b in block)
     valid, cells, values = sample_reference(reference, rate, seed=seed, block=block, noise=noise)
+    if measurable is not None:
+        measurable = np.asarray(measurable, dtype=bool)
+        if measurable.shape != TABLE_SHAPE[:-1]:
+            raise ValueError(f"measurable mask has shape {measurable.shape}, expected {TABLE_SHAPE[:-1]}")
+        keep = measurable.ravel()[cells]
+        if not keep.any():
+            raise ValueError("none of the sampled cells is measurable")
+        measured_share = float(keep.mean())
+        cells, values = cells[keep], values[keep]
+    sigma = extra = None
+    if sensor is not None:
+        values, sigma, exposure_ms = _sensor_noise(cells, values, seed, sensor, exposure,
+                                                   max_exposure_ms)
+        relative = sigma / np.maximum(np.abs(values), 1e-12)
+        extra = dict(exposure=exposure, mean_exposure_ms=float(exposure_ms.mean()), weighted=bool(weigh),
+                     median_sigma=float(np.median(relative)))
     start = time.perf_counter()
     table = reconstruct(cells, values, method=method, noise=float(noise), valid=valid,
-                        progress=progress, **options)
+                        progress=progress, sigma=sigma if weigh else None, **options)
     seconds = time.perf_counter() - start
     record = dict(evaluate(reference, table))
     record.update(
@@ -154,4 +205,8 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
     )
     if method == "paper":
         record["paper_block"] = format_block(options["block"])
+    if measurable is not None:
+        record["measured_share"] = measured_share
+    if extra is not None:
+        record.update(extra)
     return record, table
