@@ -11,6 +11,7 @@ run, one preview at a time) that runs on one CPU at ``nice`` + 10
 estimate back::
 
     estimate, eps = solve_in_background(cells, values)   # the same as solve_preview(cells, values)
+    estimate, eps = solve_in_background(cells, values, sigma=sigma)   # readings weighed by their sd
 
 Requests and answers are pickles on the worker's stdin and stdout (the
 worker is this same gonio: nothing else writes to it).  The worker ends
@@ -28,8 +29,10 @@ import subprocess
 import sys
 import threading
 
+import numpy as np
+
 from ..reconstruction.fast import FastSettings, reconstruct_fast_log
-from ..reconstruction.reconstruct import log_table
+from ..reconstruction.reconstruct import log_sigma_table, log_table
 from .background import background, background_process
 
 __all__ = ["PREVIEW_SETTINGS", "solve_in_background", "solve_preview"]
@@ -43,24 +46,33 @@ _lock = threading.Lock()
 _worker = None
 
 
-def solve_preview(cells, values, settings=PREVIEW_SETTINGS):
-    """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
+def solve_preview(cells, values, settings=PREVIEW_SETTINGS, sigma=None):
+    """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings.
+
+    ``sigma`` ``(m, 3)``: standard deviations of ``values`` (0 or NaN:
+    exact), weighed as :func:`~gonio.reconstruction.reconstruct.reconstruct`
+    does; None or all exact: the unweighted solve.
+    """
     measured, logs, eps = log_table(cells, values)
-    return reconstruct_fast_log(measured, logs, settings=settings), eps
+    if sigma is not None:
+        sigma = np.asarray(sigma, dtype=float).reshape(np.shape(values))
+        sigma = sigma if np.any(sigma > 0) else None
+    log_sigma = log_sigma_table(cells, np.asarray(values, dtype=float), sigma, eps)
+    return reconstruct_fast_log(measured, logs, settings=settings, sigma=log_sigma), eps
 
 
 def _start():
     return subprocess.Popen([sys.executable, "-P", "-m", __name__], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
 
-def solve_in_background(cells, values, settings=PREVIEW_SETTINGS):
+def solve_in_background(cells, values, settings=PREVIEW_SETTINGS, sigma=None):
     """:func:`solve_preview` in the worker process (module docstring); the same result."""
     global _worker
     with _lock:
         try:
             if _worker is None or _worker.poll() is not None:
                 _worker = _start()
-            pickle.dump((cells, values, settings), _worker.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump((cells, values, settings, sigma), _worker.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             _worker.stdin.flush()
             ok, answer = pickle.load(_worker.stdout)
         except (OSError, EOFError, pickle.UnpicklingError) as error:
@@ -72,23 +84,26 @@ def solve_in_background(cells, values, settings=PREVIEW_SETTINGS):
             ok, answer = None, None
     if ok is None:
         with background():
-            return solve_preview(cells, values, settings)
+            return solve_preview(cells, values, settings, sigma)
     if not ok:
         raise answer
     return answer
 
 
 def main():
-    """The worker's loop: a pickled ``(cells, values, settings)`` in, ``(True, result)`` or ``(False, error)`` out."""
+    """The worker's loop: a pickled ``(cells, values, settings, sigma)`` in, an ``(ok, answer)`` pair out.
+
+    ``(True, result)`` or ``(False, error)``.
+    """
     background_process()
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     while True:
         try:
-            cells, values, settings = pickle.load(stdin)
+            cells, values, settings, sigma = pickle.load(stdin)
         except EOFError:  # the service is gone
             return
         try:
-            answer = (True, solve_preview(cells, values, settings))
+            answer = (True, solve_preview(cells, values, settings, sigma))
         except Exception as error:  # sent back and raised there
             answer = (False, error)
         pickle.dump(answer, stdout, protocol=pickle.HIGHEST_PROTOCOL)

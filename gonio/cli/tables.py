@@ -8,6 +8,7 @@ and ``trial`` samples a reference, reconstructs it
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from ..bench import common
@@ -65,6 +66,32 @@ def cmd_eval(args):
 
 # --------------------------------------------------------------------------- trial
 
+SENSORS = ("default",)
+
+
+def exposure_policy(text):
+    """``auto`` or a number of ms in (0, 60000]."""
+    from ..reconstruction.sensor_noise import SensorNoiseError, check_exposure
+
+    try:
+        return check_exposure(str(text))
+    except SensorNoiseError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def max_exposure(text):
+    """A cap in ms in (0, 60000]."""
+    from ..reconstruction.sensor_noise import MAX_EXPOSURE_MS, SensorNoiseError, check_exposure
+
+    try:
+        value = check_exposure(str(text))
+    except SensorNoiseError:
+        value = "auto"
+    if value == "auto":
+        raise argparse.ArgumentTypeError(f"max exposure {text!r} is not a number of ms in (0, {MAX_EXPOSURE_MS:g}]")
+    return value
+
+
 
 def add_trial(sub):
     p = sub.add_parser(
@@ -74,7 +101,13 @@ def add_trial(sub):
                     "three metrics of EVALUATION.md.",
         epilog="With --noise SIGMA each sampled value is multiplied by (1 + SIGMA * N(0, 1)) (relative "
                "Gaussian noise drawn with numpy.random.default_rng(SEED)) and SIGMA is declared to the "
-               "reconstructor; the score is always against the clean reference. " + JSON_NOTE)
+               "reconstructor. With --sensor default each sampled value is read through the rig's sensor "
+               "model instead (lamp reference, shot and read noise, dark subtraction) at --exposure MS "
+               "(fixed) or --exposure auto (the policy's ideal: each reading's exposure chosen from the true "
+               "signal to fill half the full well, capped at --max-exposure-ms), and each reading's standard "
+               "deviation is given to the reconstructor (--ignore-noise: the readings are treated as exact). "
+               "--reachable-only keeps the sampled cells the default rig can reach, as gonio demo measures. "
+               "The score is always against the clean reference. " + JSON_NOTE)
     p.add_argument("reference", metavar="REFERENCE.binary", nargs="?",
                    help="MERL .binary table to sample (or the name of a built-in material)")
     p.add_argument("--builtin", metavar="NAME", choices=options.builtin_names(),
@@ -86,6 +119,16 @@ def add_trial(sub):
                    help="fast: gonio's global solver (default); paper: the seed's block-wise SPGL1 (slow)")
     p.add_argument("--noise", type=options.noise, default=0.0, metavar="SIGMA",
                    help="relative Gaussian noise of each reading (default 0: exact readings)")
+    p.add_argument("--sensor", choices=SENSORS, default=None,
+                   help="read the samples through this sensor model (default: the simulator's sensor)")
+    p.add_argument("--exposure", type=exposure_policy, default=None, metavar="MS|auto",
+                   help="with --sensor: a fixed exposure in ms (default 10) or auto")
+    p.add_argument("--max-exposure-ms", type=max_exposure, default=None, metavar="MS",
+                   help="with --sensor --exposure auto: the longest exposure (default 1000)")
+    p.add_argument("--ignore-noise", action="store_true",
+                   help="with --sensor: treat the readings as exact (no per-reading uncertainty)")
+    p.add_argument("--reachable-only", action="store_true",
+                   help="measure only the sampled cells the default rig can reach")
     p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
                    help="block shape of the per-block draw (default 10x10x10); with --method paper "
                         "also the reconstruction block")
@@ -112,6 +155,29 @@ def _reference(args):
     return read_merl(args.reference), Path(args.reference).name.removesuffix(".binary")
 
 
+def _sensor_options(args):
+    """The keyword arguments of :func:`run_trial` for the sensor flags; refuses flags that do not fit."""
+    from ..reconstruction.sensor_noise import DEFAULT_MAX_EXPOSURE_MS, SensorFigures
+    from ..reconstruction.trial import DEFAULT_TRIAL_EXPOSURE_MS
+
+    given = [flag for flag, value in (("--exposure", args.exposure), ("--max-exposure-ms", args.max_exposure_ms),
+                                      ("--ignore-noise", args.ignore_noise or None)) if value is not None]
+    if args.sensor is None:
+        if given:
+            raise UsageError(f"{given[0]} needs --sensor (e.g. --sensor default)")
+        return {}
+    if args.noise:
+        raise UsageError("give either --noise or --sensor, not both")
+    if args.method != "fast":
+        raise UsageError("--sensor needs --method fast (per-reading uncertainties are weighed by fast only)")
+    exposure = DEFAULT_TRIAL_EXPOSURE_MS if args.exposure is None else args.exposure
+    if args.max_exposure_ms is not None and exposure != "auto":
+        raise UsageError("--max-exposure-ms caps --exposure auto; with a fixed exposure leave it out")
+    cap = DEFAULT_MAX_EXPOSURE_MS if args.max_exposure_ms is None else args.max_exposure_ms
+    return dict(sensor=SensorFigures.default(), exposure=exposure, max_exposure_ms=cap,
+                weigh=not args.ignore_noise)
+
+
 def cmd_trial(args):
     from ..reconstruction.merl import write_merl
     from ..reconstruction.pictures import comparison_png
@@ -119,18 +185,28 @@ def cmd_trial(args):
 
     check_output(args.output)
     check_output(args.png)
+    extra = _sensor_options(args)
+    if args.reachable_only:
+        from ..devices.rig_model import RigModel
+
+        extra["measurable"] = RigModel.default().reachable_mask()
     reference, material = _reference(args)
     with common.fraction_bar(f"{args.method} {percent(args.rate)}") as progress:
         try:
             record, table = run_trial(reference, args.rate, seed=args.seed, method=args.method,
-                                      noise=args.noise, block=args.block, progress=progress)
+                                      noise=args.noise, block=args.block, progress=progress, **extra)
         except ValueError as error:  # e.g. a table with no valid cell to sample
             raise UsageError(f"{args.reference or args.builtin}: {error}") from None
     record["material"] = material
     if args.output:
         write_merl(args.output, table)
+    noise = f", noise {args.noise:g}" if args.noise else ""
+    if args.sensor:
+        exposure = "auto exposure" if record["exposure"] == "auto" else f"{record['exposure']:g} ms"
+        noise = f", sensor {args.sensor} at {exposure}{'' if record['weighted'] else ', noise ignored'}"
+    if args.reachable_only:
+        noise += f", reachable only ({record['measured_share']:.0%} of the sampled cells)"
     if args.png:
-        noise = f", noise {args.noise:g}" if args.noise else ""
         title = (f"{material}: {args.method}, {percent(args.rate)} sampling "
                  f"({record['samples']:,} cells, seed {args.seed}{noise})")
         metrics = {k: record[k] for k in ("render_psnr", "paper_psnr", "log_rmse")}
@@ -138,7 +214,6 @@ def cmd_trial(args):
     if args.json:
         print_json(record)
         return
-    noise = f", noise {args.noise:g}" if args.noise else ""
     print(f"{material}: {args.method}, {percent(args.rate)} sampling = {record['samples']:,} cells "
           f"(seed {args.seed}{noise}), reconstructed in {record['seconds']:.2f} s")
     print_metrics(record)
