@@ -15,8 +15,11 @@ samples), then FISTA with continuation on one global 3-D DCT of the log
 table, with an l1 penalty that grows with frequency; cells below the horizon
 are free variables.  :class:`FastSettings` holds the knobs (the defaults are
 what every benchmark uses).  With ``noise > 0`` the final penalty is raised
-to the noise level and measured cells keep the denoised value.  Why each of
-these choices: docs/reconstruction.md.
+to the noise level and measured cells keep the denoised value.  With
+per-reading standard deviations (``sigma``, log domain) each reading's data
+step is weighted by its inverse variance and clipped at a few of its
+standard deviations (Huber), so noisy readings are smoothed and a glitch
+cannot drag the fit.  Why each of these choices: docs/reconstruction.md.
 """
 
 from __future__ import annotations
@@ -70,16 +73,26 @@ class FastSettings:
     #: it weakens the denoising (1.5 dB lost at 5 % noise on diffuse
     #: materials).
     relaxation: float = 1.95
-    #: With per-reading uncertainties: the reference noise level is this
-    #: quantile of the noisy readings' log-domain standard deviations.  A
-    #: reading this precise or more takes a full data step; a noisier one a
-    #: step scaled by its inverse variance relative to it, and the final
-    #: penalty is ``noise_penalty`` times it.
+    #: With per-reading uncertainties: the final penalty is ``sigma_penalty``
+    #: times the ``sigma_quantile`` of the noisy readings' log-domain
+    #: standard deviations.  Lower than ``noise_penalty``: the weighted
+    #: data step already discounts the noisiest readings (on the tuning
+    #: materials at 10 ms, 5 %, 0.05 beat 0.1 by 0.5-0.8 dB and 0.2 by
+    #: 1.2-1.9 dB; the median beat the 0.25, 0.75 and 0.9 quantiles).
+    sigma_penalty: float = 0.05
     sigma_quantile: float = 0.5
+    #: ... and a reading at least as precise as this quantile of them takes
+    #: a full data step; a noisier one a step scaled by its inverse variance
+    #: relative to it (a weighted least-squares step whose longest weight is
+    #: capped there, so a few very precise readings do not shorten the step
+    #: of all the others).  Higher quantiles trust noisy readings too much
+    #: (0.75: -0.2 to -4.6 dB on the tuning materials).
+    share_quantile: float = 0.5
     #: Huber threshold of the data step, in standard deviations of the
     #: reading: a residual beyond it pulls no harder (a glitch cannot drag
     #: the fit).  It opens in proportion to the penalty during the
     #: continuation, so the coarse early iterations still reach real peaks.
+    #: On readings without glitches it costs at most 0.15 dB against no clip.
     huber: float = 3.0
 
 
@@ -163,7 +176,7 @@ def warm_start(measured, logs, sigma):
 
 
 def _weighted_data(sigma, flat_measured, noise, settings):
-    """``(step share (3, m), Huber threshold (3, m), reference sd)`` of the weighted data step.
+    """``(step share (3, m), Huber threshold (3, m), noise level)`` of the weighted data step.
 
     ``None`` when every reading is exact (the data step of today).
     """
@@ -175,10 +188,10 @@ def _weighted_data(sigma, flat_measured, noise, settings):
     noisy = s > 0
     if not noisy.any():
         return None
-    reference = float(np.quantile(s[noisy], settings.sigma_quantile))
-    share = np.where(noisy, np.minimum(1.0, (reference / np.where(noisy, s, 1.0)) ** 2), 1.0)
+    level, full = np.quantile(s[noisy], [settings.sigma_quantile, settings.share_quantile])
+    share = np.where(noisy, np.minimum(1.0, (full / np.where(noisy, s, 1.0)) ** 2), 1.0)
     threshold = np.where(noisy, settings.huber * s, np.inf)
-    return share.astype(np.float32), threshold.astype(np.float32), reference
+    return share.astype(np.float32), threshold.astype(np.float32), float(level)
 
 
 def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None):
@@ -226,7 +239,8 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     weighted = None if sigma is None else _weighted_data(sigma, flat_measured, noise, settings)
     level = noise if weighted is None else weighted[2]
-    final = max(settings.final_penalty * scale, settings.noise_penalty * level)
+    factor = settings.noise_penalty if weighted is None else settings.sigma_penalty
+    final = max(settings.final_penalty * scale, factor * level)
     start = max(settings.start_penalty * scale, final)
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight)
