@@ -11,7 +11,7 @@ deviation per channel as the run would report it::
     values, sigma, exposure = sensor_readings(truth, cells, SensorFigures.default(), "auto", rng)
 
 The exposure policy is a fixed number of milliseconds (every reading at the
-same exposure, what ``gonio demo`` did before exposure control) or
+same exposure, as a run without exposure control takes them) or
 ``"auto"``: the policy's *ideal*, the exposure that puts the brightest
 channel of the **true** signal at :data:`AUTO_TARGET` of full well, capped at
 ``max_exposure_ms`` (a real policy only knows nearby readings or an

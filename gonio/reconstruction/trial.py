@@ -12,7 +12,7 @@ call to answer "how well would gonio do on this material at this rate?":
    (:mod:`.sensor_noise`), each reading goes through the rig's sensor
    model at a fixed or ``"auto"`` exposure and the reconstructor gets the
    per-reading standard deviations (``weigh=True``) or treats the readings
-   as exact, as before noise-aware reconstruction (``weigh=False``);
+   as exact (``weigh=False``);
    ``measurable`` restricts the sampled cells to those a rig can reach;
 3. the table is reconstructed on the reference's valid cells and
    4. scored against the *clean* reference with the three metrics of
@@ -100,7 +100,7 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
     return valid, cells, values
 
 
-#: Exposure of a sensor trial unless told otherwise, ms (what ``gonio demo`` used before exposure control).
+#: Exposure of a sensor trial unless told otherwise, ms (a run's fixed exposure without exposure control).
 DEFAULT_TRIAL_EXPOSURE_MS = 10.0
 
 
