@@ -16,9 +16,9 @@ from gonio.acquisition.engine import RunEngine
 from gonio.acquisition.store import Store
 from gonio.devices.base import Pose
 from gonio.devices.kinematics import cos_theta_i
-from gonio.devices.sensor import DEFAULT_READ_NOISE
 from gonio.reconstruction.grid import TABLE_SHAPE
 from gonio.reconstruction.merl import write_merl
+from gonio.reconstruction.sensor_noise import DEFAULT_READ_NOISE
 from gonio.sim.launch import simulator
 
 from run_support import TIMEOUT

@@ -14,14 +14,13 @@ import math
 import numpy as np
 import pytest
 
-from gonio.devices import sensor as sensor_module
 from gonio.devices.base import Flag, Pose, Reading
 from gonio.devices.calibration import Calibration, CalibrationError, reflectance
 from gonio.devices.kinematics import cos_theta_i
 from gonio.devices.rig_model import RigModel
 from gonio.devices.sensor import SensorError, SensorModel, counts_variance, reflectance_sigma
+from gonio.reconstruction import sensor_noise
 from gonio.reconstruction.grid import TABLE_SHAPE
-from gonio.sim import optics as sim_optics
 from gonio.sim.optics import Optics
 
 POSE = Pose.from_degrees(0.0, 35.0, 180.0, 30.0)
@@ -30,10 +29,7 @@ DRAWS = 20_000
 
 def test_the_default_sensor_is_the_simulators():
     sensor = SensorModel.default()
-    assert (sensor.read_noise, sensor.electrons_per_count) == (sim_optics.DEFAULT_READ_NOISE, 1.0)
-    assert (sensor_module.DEFAULT_DARK, sensor_module.DEFAULT_FULL_WELL, sensor_module.DEFAULT_LAMP,
-            sensor_module.DEFAULT_READ_NOISE) == (
-        sim_optics.DEFAULT_DARK, sim_optics.DEFAULT_FULL_WELL, sim_optics.DEFAULT_LAMP, sim_optics.DEFAULT_READ_NOISE)
+    assert (sensor.read_noise, sensor.electrons_per_count) == (sensor_noise.DEFAULT_READ_NOISE, 1.0)
     assert SensorModel.from_dict({}) == sensor == SensorModel.from_dict(sensor.as_dict())
     assert SensorModel.from_dict({"read_noise": 0}) == SensorModel(0.0, 1.0)
 
@@ -60,11 +56,11 @@ def optics():
     return lambda seed: Optics(table, RigModel.default(), rng=np.random.default_rng(seed))
 
 
-DEFAULT_DARK, DEFAULT_READ_NOISE = sensor_module.DEFAULT_DARK, sensor_module.DEFAULT_READ_NOISE
+DEFAULT_DARK, DEFAULT_READ_NOISE = sensor_noise.DEFAULT_DARK, sensor_noise.DEFAULT_READ_NOISE
 
 
 def _reading(counts, exposure, gain, flags=None):
-    return Reading(tuple(counts), DEFAULT_DARK, sensor_module.DEFAULT_FULL_WELL, exposure, gain,
+    return Reading(tuple(counts), DEFAULT_DARK, sensor_noise.DEFAULT_FULL_WELL, exposure, gain,
                    Flag(0) if flags is None else flags, 0.0)
 
 

@@ -29,8 +29,9 @@ from gonio.devices.kinematics import cos_theta_i
 from gonio.devices.protocol import Flag, ProtocolError, Request, checksum, decode_reply
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.grid import TABLE_SHAPE
+from gonio.reconstruction.sensor_noise import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
 from gonio.sim.launch import simulator, start_simulator
-from gonio.sim.optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE, expected_sd
+from gonio.sim.optics import expected_sd
 from gonio.sim.rig import HOME_TIME, SimulatedRig
 
 MATERIAL = "glossy-plastic"

@@ -26,6 +26,7 @@ from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..devices import sensor as _sensor
 from ..devices.base import AXES
 from ..devices.urls import MAX_URL_LENGTH, check_device_url
+from ..reconstruction import sensor_noise as _noise
 from ..reconstruction.grid import GRID_SHAPE
 from ..reconstruction.materials import BUILTIN
 from ..reconstruction.merl import FILE_BYTES
@@ -211,10 +212,10 @@ class AxisIn(_Request):
 class SensorIn(_Request):
     """A rig's sensor noise figures (the rig file's ``[sensor]`` table; docs/sensor.md)."""
 
-    read_noise: float = Field(_sensor.DEFAULT_READ_NOISE, ge=_sensor.READ_NOISE_RANGE[0],
+    read_noise: float = Field(_noise.DEFAULT_READ_NOISE, ge=_sensor.READ_NOISE_RANGE[0],
                               le=_sensor.READ_NOISE_RANGE[1], allow_inf_nan=False,
                               description="read noise, counts (sd)")
-    electrons_per_count: float = Field(_sensor.DEFAULT_ELECTRONS_PER_COUNT, ge=_sensor.ELECTRONS_PER_COUNT_RANGE[0],
+    electrons_per_count: float = Field(_noise.DEFAULT_ELECTRONS_PER_COUNT, ge=_sensor.ELECTRONS_PER_COUNT_RANGE[0],
                                        le=_sensor.ELECTRONS_PER_COUNT_RANGE[1], allow_inf_nan=False,
                                        description="electrons one count stands for at gain 1")
 

@@ -24,7 +24,7 @@ def _load_rig(path):
 
 
 def add_sim(sub):
-    from ..sim.optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
+    from ..reconstruction.sensor_noise import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
     from ..sim.rig import AXIS_SYMBOLS, HOME_TIME
 
     p = sub.add_parser(

@@ -41,23 +41,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import GonioError
+
+# the documented sensor's figures have one home, below the devices (offline trials use them too)
+from ..reconstruction.sensor_noise import DEFAULT_ELECTRONS_PER_COUNT, DEFAULT_READ_NOISE
 from .calibration import reflectance
 
-__all__ = ["DEFAULT_DARK", "DEFAULT_ELECTRONS_PER_COUNT", "DEFAULT_FULL_WELL", "DEFAULT_LAMP",
-           "DEFAULT_READ_NOISE", "ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS",
+__all__ = ["ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS",
            "SensorError", "SensorModel", "counts_variance", "reflectance_sigma"]
-
-# The simulator's documented sensor (gonio/sim/optics.py, docs/protocol.md section 6).
-#: Read noise, counts (sd).
-DEFAULT_READ_NOISE = 5.0
-#: Electrons per count at gain 1 (the simulator: one count is one electron).
-DEFAULT_ELECTRONS_PER_COUNT = 1.0
-#: Dark level, counts (reported by the rig with every reading).
-DEFAULT_DARK = 100.0
-#: Full well, counts (reported by the rig with every reading).
-DEFAULT_FULL_WELL = 1_000_000.0
-#: Lamp, counts per ms at gain 1 (what ``REF`` reads above dark).
-DEFAULT_LAMP = 5000.0
 
 #: The keys of a rig file's ``[sensor]`` table.
 SENSOR_KEYS = ("read_noise", "electrons_per_count")

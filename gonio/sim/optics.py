@@ -41,11 +41,7 @@ import math
 import numpy as np
 
 from ..reconstruction.grid import TABLE_SHAPE
-
-DEFAULT_LAMP = 5000.0        # counts per ms at gain 1
-DEFAULT_DARK = 100.0         # counts
-DEFAULT_FULL_WELL = 1_000_000.0
-DEFAULT_READ_NOISE = 5.0     # counts (sd)
+from ..reconstruction.sensor_noise import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
 
 
 def expected_sd(signal, gain=1, read_noise=DEFAULT_READ_NOISE):

@@ -94,7 +94,8 @@ from ..devices.protocol import (
     decode_request,
     format_number,
 )
-from .optics import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE, Optics
+from ..reconstruction.sensor_noise import DEFAULT_DARK, DEFAULT_FULL_WELL, DEFAULT_LAMP, DEFAULT_READ_NOISE
+from .optics import Optics
 
 MODEL = "gonio-sim"
 #: Rig seconds a HOME takes.
