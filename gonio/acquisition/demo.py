@@ -77,9 +77,14 @@ class DemoResult:
     final_reconstruction_seconds: float
     exposure_ms: float
     saturation_retries: int
-    error_estimate: dict | None
-    timings: dict
-    command: str | None
+    #: ``"auto"`` or the fixed exposure in ms; the policy's counters (pre-exposures, re-measures, exposures);
+    #: the rig time the run used: the plan's move estimate + exposure and readout of every exposure taken.
+    exposure: object = None
+    exposures: dict | None = None
+    rig_seconds: float | None = None
+    error_estimate: dict | None = None
+    timings: dict = field(default_factory=dict)
+    command: str | None = None
     #: The online reconstruction's held-out estimates, one per version (not in the record).
     history: list = field(default_factory=list)
 
@@ -101,7 +106,7 @@ def demo_report(record, plan_summary, history) -> str:
               f"{record['planned']:,} planned, stored in `{Path(record['db']).name}`",
               f"- acquisition: {record['acquisition_seconds']:.1f} s, "
               f"{record['readings_per_s']:.0f} readings / s stored end to end",
-              f"- exposure {record['exposure_ms']:g} ms; saturated readings taken again at a quarter of "
+              f"- exposure {_exposure_words(record)}; saturated readings taken again at a quarter of "
               f"the exposure: {record['saturation_retries']:,} retries",
               "", "## Online reconstruction", "",
               "Held-out error estimate (5 % of the measured cells kept out of each intermediate "
@@ -118,6 +123,16 @@ def demo_report(record, plan_summary, history) -> str:
     lines += [f"- {line}" for line in metric_lines(record)]
     lines += ["", f"Total: {record['seconds']:.1f} s. Picture: `{Path(record['png']).name}`.", ""]
     return "\n".join(lines)
+
+
+def _exposure_words(record):
+    """The exposure line of a demo report: fixed ms, or auto with what it did."""
+    if record.get("exposure") != "auto":
+        return f"{record['exposure_ms']:g} ms"
+    counts = record.get("exposures") or {}
+    rig = record.get("rig_seconds")
+    return (f"auto ({counts.get('pre', 0):,} pre-exposures, {counts.get('remeasured_dark', 0):,} dark readings "
+            f"taken again longer; rig time {'unknown' if rig is None else f'{rig / 3600:.2f} h'})")
 
 
 class _Background:
@@ -167,7 +182,8 @@ def _prepare_out(out):
 
 
 def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=None, every=None,
-             out_dir=DEFAULT_OUT, on_progress=None, command=None) -> DemoResult:
+             out_dir=DEFAULT_OUT, on_progress=None, command=None, *, exposure=None, max_exposure_ms=None,
+             exposure_target=None) -> DemoResult:
     """Measure ``material`` on a fresh simulator at ``rate`` and reconstruct it online into ``out_dir``.
 
     Parameters
@@ -180,6 +196,8 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         Seed of the plan's draw.
     exposure_ms : float, optional
         Exposure of a reading (default the plan's).
+    exposure, max_exposure_ms, exposure_target : optional
+        The plan's exposure policy (:func:`~gonio.acquisition.planner.make_plan`; default auto).
     every : int, optional
         Reconstruct online every ``every`` readings (default four times per run, at least 1000 apart).
     out_dir : path
@@ -205,6 +223,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
     work.start("sim", lambda: start_simulator(material, "--speed", "0"))
     rig = RigModel.default()
     plan_options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
+    plan_options.update(exposure=exposure, max_exposure_ms=max_exposure_ms, exposure_target=exposure_target)
     try:
         plan = make_plan(rate, seed, rig=rig, **plan_options)
     except BaseException:
@@ -252,11 +271,20 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         seed=seed, device=url, acquisition_seconds=acquisition_seconds,
         readings_per_s=progress["session_readings"] / acquisition_seconds,
         final_reconstruction_seconds=online.final_seconds, exposure_ms=plan.exposure_ms,
-        saturation_retries=progress["saturation_retries"], error_estimate=(online.history or [None])[-1],
+        saturation_retries=progress["saturation_retries"], exposure=plan.exposure or plan.exposure_ms,
+        exposures=progress.get("exposures"), rig_seconds=_rig_seconds(plan, progress.get("exposures")),
+        error_estimate=(online.history or [None])[-1],
         timings=timings, command=command, history=online.history)
     plan_summary = plan.summary() if hasattr(plan, "summary") else {"entries": planned}
     report_path.write_text(demo_report(result.as_dict(), plan_summary, online.history), encoding="utf-8")
     return result
+
+
+def _rig_seconds(plan, exposures):
+    """The plan's move estimate plus the exposure and readout time of every exposure the run took."""
+    if not exposures:
+        return None
+    return float(plan.travel_saved["planned_seconds"]) + float(exposures["exposure_seconds"])
 
 
 __all__ = ["DemoResult", "demo_report", "material_name", "run_demo"]

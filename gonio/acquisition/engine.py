@@ -21,9 +21,11 @@ writer thread of the run committing its readings in batches
 thread lives (:mod:`gonio.acquisition.live_run`), and the errors an action
 raises (:mod:`gonio.acquisition.run_errors`).
 
-Exposure: the run's ``options["exposure_ms"]``, else the plan's
+Exposure (:func:`gonio.acquisition.exposure.exposure_options`): the run's
+``options["exposure"]`` (``"auto"`` or ms) or ``options["exposure_ms"]``,
+else the plan's ``exposure`` (``"auto"``, with its budget) or
 ``exposure_ms``, else the engine's ``exposure_ms``; the lamp reference is
-taken at the same exposure.  The options the engine reads are checked
+taken at the fixed exposure (for auto, the plan's ``exposure_ms``).  The options the engine reads are checked
 (:mod:`gonio.acquisition.run_options`): one it cannot use fails the run
 with the reason.  A run's threads end with it and close their store
 connections as they go.
@@ -74,6 +76,7 @@ import threading
 from ..devices.rig_model import RigModel
 from . import store as _store
 from .estimate import DEFAULT_EXPOSURE_MS
+from .exposure import exposure_options
 from .live_run import LiveRun, live_progress
 from .recorder import RunRecorder
 from .run_errors import DeviceBusy, InvalidTransition, RunNotFound
@@ -214,7 +217,7 @@ class RunEngine:
             return {"run_id": run_id, "state": run["state"], "done": done, "planned": planned,
                     "fraction": done / planned if planned else 1.0, "readings_per_s": None,
                     "eta_s": 0.0 if done >= planned else None, "session_readings": 0,
-                    "saturation_retries": 0, "saturated_readings": 0, "calibrations": 0}
+                    "saturation_retries": 0, "saturated_readings": 0, "calibrations": 0, "exposures": None}
         return live_progress(live)
 
     # ------------------------------------------------------------------ actions
@@ -265,9 +268,9 @@ class RunEngine:
             live.state = state
             self._runs[run_id] = live
             options = dict(run.get("options") or {})
-            options.setdefault("exposure_ms", plan.get("exposure_ms") or self.exposure_ms)
+            head = {key: value for key, value in plan.items() if key != "entries"}
             self._recorder.set_state(run_id, RunState.RUNNING, state, live=live)
-            live.thread = threading.Thread(target=self._run_thread, args=(live, entries, options),
+            live.thread = threading.Thread(target=self._run_thread, args=(live, entries, options, head),
                                            name=f"gonio-run-{run_id}", daemon=True)
             live.thread.start()
         except BaseException:
@@ -278,18 +281,23 @@ class RunEngine:
                 live.finished.set()
             raise
 
-    def _settings(self, options):
-        """The run's options (its exposure already defaulted to the plan's) over the engine's defaults.
+    def _settings(self, options, plan=None):
+        """The run's options over its plan's exposure (``plan``: the plan file's fields) over the engine's defaults.
 
-        :class:`~gonio.acquisition.run_options.RunOptionError` names an option the engine cannot use.
+        :class:`~gonio.acquisition.run_options.RunOptionError` names an option the engine cannot use
+        (:class:`~gonio.acquisition.exposure.ExposureError` an exposure setting).
         """
         check_run_options(options)
+        plan = plan or {}
+        spec = exposure_options(options, plan, self.exposure_ms)
+        moves = (plan.get("travel_saved") or {}).get("planned_seconds")
 
         def option(name, default):
             value = options.get(name)
             return default if value is None else value
 
-        return RunSettings(exposure_ms=float(option("exposure_ms", self.exposure_ms)),
+        return RunSettings(exposure_ms=spec.exposure_ms, exposure=spec,
+                           move_seconds=float(moves) if isinstance(moves, (int, float)) else None,
                            reference_every=int(option("reference_every", self.reference_every)),
                            saturation_retries=int(option("saturation_retries", self.saturation_retries)),
                            dark_check=self.dark_check)
@@ -415,7 +423,7 @@ class RunEngine:
 
     # ------------------------------------------------------------------ the run's thread
 
-    def _run_thread(self, live, entries, options):
+    def _run_thread(self, live, entries, options, plan=None):
         """The run's thread: the run loop stores the end state, then the device is let go.
 
         What goes wrong before the loop (an option it cannot use, no thread
@@ -423,7 +431,7 @@ class RunEngine:
         ``running`` with its device held by a thread that has ended.
         """
         try:
-            settings = self._settings(options)
+            settings = self._settings(options, plan)
             RunLoop(self.store, self._recorder, self.device_factory, live, entries, settings).run()
         except Exception as error:
             self._fail_before_loop(live, error)

@@ -49,6 +49,8 @@ class LiveRun:
         self.saturation_retries = 0
         self.saturated_readings = 0
         self.calibrations = 0
+        #: The session's :class:`~gonio.acquisition.exposure.ExposurePolicy` (its counters), once measuring.
+        self.exposure_policy = None
         self.finished = threading.Event()
 
     def count_reading(self):
@@ -75,4 +77,5 @@ def live_progress(live):
             "fraction": live.done / live.planned if live.planned else 1.0, "readings_per_s": rate,
             "eta_s": eta, "session_readings": live.session_readings,
             "saturation_retries": live.saturation_retries, "saturated_readings": live.saturated_readings,
-            "calibrations": live.calibrations, "elapsed_s": time.time() - live.started}
+            "calibrations": live.calibrations, "elapsed_s": time.time() - live.started,
+            "exposures": None if live.exposure_policy is None else live.exposure_policy.counters()}

@@ -35,6 +35,7 @@ import numpy as np
 from ..devices.rig_model import RigModel
 from ..files import read_text, write_atomic
 from .estimate import home_radians, move_seconds, seconds_per_reading
+from .exposure import AUTO
 from .plan_file import COUNT_KEYS, FORMAT, TRAVEL_KEYS, VERSION, PlanError, parse_json, plan_fields
 
 __all__ = ["Plan"]
@@ -69,6 +70,14 @@ class Plan:
     home_pose_deg: tuple = field(default_factory=lambda: RigModel.default().home_pose_deg)
     note: str | None = None
     source: str = field(default="<plan>", repr=False)
+    #: ``"auto"`` for the automatic exposure policy (:mod:`gonio.acquisition.exposure`); None: fixed at
+    #: ``exposure_ms``.  Auto: ``exposure_ms`` is the lamp reference's exposure, ``exposure_budget_ms`` the
+    #: exposure + readout time per entry the run may spend, ``max_exposure_ms`` and ``exposure_target``
+    #: (None: the policy's defaults) bound and aim the exposures.
+    exposure: str | None = None
+    max_exposure_ms: float | None = None
+    exposure_target: float | None = None
+    exposure_budget_ms: float | None = None
 
     def __len__(self):
         return int(self.cells.size)
@@ -98,8 +107,18 @@ class Plan:
         rig = RigModel.from_dict(self.rig, source=f"{self.source} rig")
         return replace(rig, home_pose_deg=tuple(float(a) for a in self.home_pose_deg))
 
+    @property
+    def auto_exposure(self):
+        """True when the run chooses each exposure (``exposure`` ``"auto"``)."""
+        return self.exposure == AUTO
+
     def reading_seconds(self):
-        """Seconds per reading besides the move: ``(exposure_ms + readout_ms) / 1000``."""
+        """Seconds per reading besides the move: ``(exposure_ms + readout_ms) / 1000``.
+
+        With auto exposure: the budget per entry (``exposure_budget_ms / 1000``), the most the policy spends.
+        """
+        if self.auto_exposure:
+            return self.exposure_budget_ms / 1000.0
         return seconds_per_reading(self.exposure_ms, self.readout_ms)
 
     def estimate(self, skip=()):
@@ -107,7 +126,8 @@ class Plan:
 
         Returns ``{"entries", "move_seconds", "reading_seconds", "total_seconds"}``:
         moves from the home pose through the remaining entries in order plus
-        the overhead per reading.  A resumed run passes the entries already
+        the overhead per reading (with auto exposure the budget per entry, a
+        bound: the run never spends more).  A resumed run passes the entries already
         measured (its remaining time is then counted from the home pose).
         """
         keep = ~np.isin(self.entry_ids, np.fromiter(skip, dtype=np.int64)) if skip else slice(None)
@@ -147,6 +167,12 @@ class Plan:
         }
         if self.note is not None:
             data["note"] = self.note
+        if self.auto_exposure:
+            data["exposure"] = AUTO
+            data["exposure_budget_ms"] = float(self.exposure_budget_ms)
+            for key in ("max_exposure_ms", "exposure_target"):
+                if getattr(self, key) is not None:
+                    data[key] = float(getattr(self, key))
         data["entries"] = self.entries
         return data
 

@@ -21,6 +21,13 @@ with :func:`plan_fields`::
       "travel_saved": {"random_order_seconds": ..., "planned_seconds": ...,
                        "seconds": ..., "fraction": ...},   # moves only
       "note": "...",                     # optional, free text
+      "exposure": "auto",                # optional: each exposure chosen by the run (gonio.acquisition.exposure);
+                                         # without it every reading is at exposure_ms, and with it
+                                         # exposure_ms is the lamp reference's exposure
+      "exposure_budget_ms": 123.4,       # auto: exposure + readout ms per entry the run may spend
+                                         # (readout_ms + 0.05 .. 70000; default 1.15 x (exposure_ms + readout_ms))
+      "max_exposure_ms": 1000.0,         # auto, optional: longest exposure (> 0, at most 10000)
+      "exposure_target": 0.5,            # auto, optional: share of full well aimed at (0.01 .. 0.95)
       "entries": [
         {"entry": 0, "cell": 123456, "pose_deg": [LA, LE, SA, SE]},
         ...
@@ -67,6 +74,7 @@ from ..devices.rig_file import RigConfigError
 from ..devices.rig_model import RigModel
 from ..errors import GonioError
 from ..reconstruction.grid import GRID_SHAPE, N_CELLS
+from .exposure import AUTO, BUDGET_RATIO, MAX_AUTO_EXPOSURE_MS, MIN_EXPOSURE_MS, TARGET_RANGE
 
 __all__ = ["COUNT_KEYS", "FORMAT", "MAX_EXPOSURE_MS", "MAX_REPEATS", "PlanError", "TRAVEL_KEYS", "VERSION",
            "parse_json", "plan_fields"]
@@ -76,8 +84,10 @@ VERSION = 1
 
 _TOP_KEYS = ("format", "version", "created", "rate", "seed", "block", "rig", "exposure_ms", "readout_ms",
              "home_pose_deg", "ordering", "counts", "estimated_seconds", "full_grid_seconds",
-             "travel_saved", "note", "entries")
-_OPTIONAL_KEYS = ("note",)
+             "travel_saved", "note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms", "entries")
+_OPTIONAL_KEYS = ("note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms")
+#: The fields of the automatic exposure policy (only with ``"exposure": "auto"``).
+_AUTO_KEYS = ("max_exposure_ms", "exposure_target", "exposure_budget_ms")
 COUNT_KEYS = ("valid", "sampled", "planned", "unreachable")
 TRAVEL_KEYS = ("random_order_seconds", "planned_seconds", "seconds", "fraction")
 _ENTRY_KEYS = ("entry", "cell", "pose_deg")
@@ -209,6 +219,7 @@ def plan_fields(data, source="<dict>"):
     note = data.get("note")
     if note is not None:
         note = v.string(note, "note", "text")
+    auto = _auto_fields(v, data, exposure, readout)
     counts = v.table(data["counts"], "counts", COUNT_KEYS)
     counts = {k: v.integer(counts[k], f"counts.{k}", f"an integer in 0..{N_CELLS}", minimum=0, maximum=N_CELLS)
               for k in COUNT_KEYS}
@@ -226,7 +237,38 @@ def plan_fields(data, source="<dict>"):
     return dict(rate=rate, seed=seed, block=block, rig=data["rig"], exposure_ms=exposure, readout_ms=readout,
                 counts=counts, estimated_seconds=estimated, full_grid_seconds=full, travel_saved=travel,
                 entry_ids=entry_ids, cells=cells, poses_deg=poses, created=created, ordering=ordering,
-                home_pose_deg=home, note=note, source=str(source))
+                home_pose_deg=home, note=note, source=str(source), **auto)
+
+
+def _auto_fields(v, data, exposure_ms, readout_ms):
+    """The exposure policy's fields of a plan (none for a fixed exposure), checked."""
+    mode = data.get("exposure")
+    if mode is None:
+        for key in _AUTO_KEYS:
+            if key in data:
+                raise PlanError(v.source, key, "only with \"exposure\": \"auto\"; accepted: add that field, "
+                                               "or remove this one for a fixed exposure at exposure_ms")
+        return {}
+    if mode != AUTO:
+        raise PlanError(v.source, "exposure", f"expected \"auto\" (without the field every reading is at "
+                                              f"exposure_ms), got {type(mode).__name__} {mode!r:.40}")
+    lowest, highest = readout_ms + MIN_EXPOSURE_MS, MAX_AUTO_EXPOSURE_MS * 7
+    budget = data.get("exposure_budget_ms")
+    if budget is None:
+        budget = BUDGET_RATIO * (exposure_ms + readout_ms)
+    accepted = f"a number of ms of exposure + readout per entry from {lowest:g} to {highest:g}"
+    budget = v.number(budget, "exposure_budget_ms", accepted, minimum=lowest, maximum=highest)
+    fields = {"exposure": AUTO, "exposure_budget_ms": budget, "max_exposure_ms": None, "exposure_target": None}
+    if data.get("max_exposure_ms") is not None:
+        fields["max_exposure_ms"] = v.number(data["max_exposure_ms"], "max_exposure_ms",
+                                             f"a number of ms > 0 and at most {MAX_AUTO_EXPOSURE_MS:g}",
+                                             minimum=1e-9, maximum=MAX_AUTO_EXPOSURE_MS)
+    if data.get("exposure_target") is not None:
+        low, high = TARGET_RANGE
+        fields["exposure_target"] = v.number(data["exposure_target"], "exposure_target",
+                                             f"a share of full well from {low:g} to {high:g}",
+                                             minimum=low, maximum=high)
+    return fields
 
 
 class _Validator:

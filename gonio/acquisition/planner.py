@@ -20,7 +20,11 @@
 4. **time** -- the moves from the home pose through every entry plus a
    fixed overhead per reading (:mod:`gonio.acquisition.estimate`), and the
    same for every reachable valid cell in serpentine order
-   (``full_grid_seconds``) for comparison.
+   (``full_grid_seconds``) for comparison.  With the automatic exposure
+   (``exposure="auto"``, the default unless ``exposure_ms`` is given) the
+   overhead per reading is the policy's budget
+   (:func:`gonio.acquisition.exposure.auto_budget_ms`: the plan's time is
+   at most 1.15x the same plan's at a fixed 10 ms), which the run enforces.
 5. **saving** -- ``travel_saved`` compares the plan's move seconds with
    those of the same cells in a random order (drawn from the plan's seed),
    poses re-chosen along it by the same chained rule -- what the ordering
@@ -55,6 +59,7 @@ from .estimate import (
     move_seconds,
     seconds_per_reading,
 )
+from .exposure import AUTO, ExposureError, auto_budget_ms, check_max_exposure, check_target, parse_exposure
 from .plan import Plan
 from .plan_file import MAX_EXPOSURE_MS
 from .tour import order_cells, random_order_seconds
@@ -154,8 +159,9 @@ def _checked_degrees(rig, cells, poses):
     return deg, ~bad
 
 
-def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_EXPOSURE_MS,
-              readout_ms=READOUT_MS, note=None) -> Plan:
+def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
+              readout_ms=READOUT_MS, note=None, *, exposure=None, max_exposure_ms=None,
+              exposure_target=None) -> Plan:
     """Plan a run measuring ``round(rate * valid cells)`` cells (module docstring for the steps).
 
     Parameters
@@ -169,7 +175,15 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
     rig : RigModel, optional
         Default: the reference rig (:meth:`RigModel.default`).
     exposure_ms, readout_ms : float
-        Time per reading for the estimate (exposure > 0, readout >= 0).
+        Time per reading for the estimate (exposure > 0, readout >= 0);
+        ``exposure_ms`` alone makes a fixed-exposure plan, with
+        ``exposure="auto"`` it is the lamp reference's exposure and the base
+        of the budget (default :data:`DEFAULT_EXPOSURE_MS`).
+    exposure : "auto" or float, optional
+        ``"auto"`` (the default without ``exposure_ms``): each reading's
+        exposure chosen by the run within a time budget; a number: fixed.
+    max_exposure_ms, exposure_target : float, optional
+        The automatic policy's longest exposure and target share of full well.
 
     Raises PlanningError (a ValueError) for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
@@ -186,6 +200,18 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
         block = check_block(block)
     except ValueError as error:
         raise PlanningError(str(error)) from None
+    try:
+        mode = parse_exposure(exposure if exposure is not None else (AUTO if exposure_ms is None else exposure_ms))
+        if mode != AUTO:
+            exposure_ms = mode
+        elif max_exposure_ms is not None or exposure_target is not None:
+            max_exposure_ms = None if max_exposure_ms is None else check_max_exposure(max_exposure_ms)
+            exposure_target = None if exposure_target is None else check_target(exposure_target)
+    except ExposureError as error:
+        raise PlanningError(str(error)) from None
+    if mode != AUTO and (max_exposure_ms is not None or exposure_target is not None):
+        raise PlanningError("max_exposure_ms and exposure_target are for exposure 'auto', not a fixed exposure")
+    exposure_ms = DEFAULT_EXPOSURE_MS if exposure_ms is None else exposure_ms
     exposure_ms, readout_ms = float(exposure_ms), float(readout_ms)
     if not (math.isfinite(exposure_ms) and 0 < exposure_ms <= MAX_EXPOSURE_MS):
         raise PlanningError(f"exposure {exposure_ms!r} ms is not a number > 0 and at most {MAX_EXPOSURE_MS:g}")
@@ -206,6 +232,12 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
     planned_moves = move_seconds(rig, np.radians(poses_deg), home)
     random_moves = random_order_seconds(rig, cells, home, seed)
     per_reading = seconds_per_reading(exposure_ms, readout_ms)
+    auto = {}
+    if mode == AUTO:
+        budget = auto_budget_ms(planned_moves, cells.size, exposure_ms, readout_ms)
+        per_reading = budget / 1000.0
+        auto = {"exposure": AUTO, "exposure_budget_ms": budget, "max_exposure_ms": max_exposure_ms,
+                "exposure_target": exposure_target}
     saved = random_moves - planned_moves
     return Plan(
         rate=rate, seed=int(seed), block=block, rig=_rig_dict(rig), exposure_ms=exposure_ms, readout_ms=readout_ms,
@@ -217,4 +249,4 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=DEFAULT_E
                       "seconds": saved, "fraction": saved / random_moves if random_moves > 0 else 0.0},
         entry_ids=np.arange(cells.size, dtype=np.int64), cells=cells.astype(np.int64), poses_deg=poses_deg,
         created=datetime.now(UTC).isoformat(timespec="seconds"), ordering="nearest-neighbour",
-        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>")
+        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>", **auto)

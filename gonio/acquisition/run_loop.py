@@ -43,6 +43,7 @@ import logging
 from ..devices.base import DeviceError, Pose
 from ..devices.calibration import Calibration, CalibrationError, reflectance
 from ..devices.kinematics import cos_theta_i
+from .exposure import ExposurePolicy, ExposureSpec
 from .states import EventKind, RunState
 from .writer import ReadingWriter, reading_args
 
@@ -60,13 +61,25 @@ LINK_COUNTERS = ("retries", "damaged", "reconnects")
 
 @dataclasses.dataclass(frozen=True)
 class RunSettings:
-    """How a run measures: its exposure, how often a fresh reference, how many saturation retries."""
+    """How a run measures: its exposure, how often a fresh reference, how many saturation retries.
+
+    ``exposure_ms`` is the exposure of the lamp reference, and of every
+    reading unless ``exposure`` (an :class:`~gonio.acquisition.exposure.ExposureSpec`)
+    says otherwise (None: fixed at ``exposure_ms``).  ``move_seconds`` is
+    the plan's estimate of its moves, for the rig time a session reports.
+    """
 
     exposure_ms: float
     reference_every: int = DEFAULT_REFERENCE_EVERY
     saturation_retries: int = DEFAULT_SATURATION_RETRIES
     #: Take a lamp-off exposure at the first calibration and check it against the rig's dark level.
     dark_check: bool = True
+    exposure: ExposureSpec | None = None
+    move_seconds: float | None = None
+
+    def exposure_spec(self):
+        """The run's :class:`~gonio.acquisition.exposure.ExposureSpec` (fixed at ``exposure_ms`` when none)."""
+        return self.exposure if self.exposure is not None else ExposureSpec.fixed(self.exposure_ms)
 
 
 def _first_line(text):
@@ -103,6 +116,7 @@ class RunLoop:
         self.recalibrate = False  # the lamp may have drifted while paused
         self.since_reference = 0
         self.link = None
+        self.policy = None
 
     # ------------------------------------------------------------------ the session
 
@@ -131,7 +145,8 @@ class RunLoop:
         info = self.device.identify()
         self.recorder.event(live.run_id, EventKind.CONNECTED,
                             {"device": live.device_name, "identity": info,
-                             "exposure_ms": settings.exposure_ms, "resume_at": live.done})
+                             "exposure_ms": settings.exposure_ms, "resume_at": live.done,
+                             "policy": settings.exposure_spec().describe()})
         self.device.home()
         self.device.set_lamp(True)
 
@@ -139,6 +154,8 @@ class RunLoop:
         """Every entry not stored yet, in plan order; True when an abort stopped the walk."""
         live = self.live
         measured = self.store.measured_entries(live.run_id)
+        self.policy = live.exposure_policy = ExposurePolicy(
+            self.settings.exposure_spec(), sum(int(e["entry"]) not in measured for e in self.entries))
         self.link = self._link_trouble(None)
         for entry in self.entries:
             index = int(entry["entry"])
@@ -148,6 +165,7 @@ class RunLoop:
                 return True
             self._refresh_reference()
             pose = Pose.from_degrees(entry["pose_deg"])
+            self.policy.begin_entry(entry["pose_deg"])
             self.device.move_to(pose)
             if live.abort_requested:
                 return True
@@ -215,17 +233,38 @@ class RunLoop:
                                    time=ref.time)
         self.recorder.event(live.run_id, EventKind.CALIBRATION, record)
         live.calibrations += 1
+        if self.policy is not None:
+            self.policy.forget()  # after a reference the next entry starts with a pre-exposure
         return calibration
 
     def _measure(self):
-        """A reading at the run's exposure, taken again at a quarter of it while saturated."""
-        reading = self.device.measure(self.settings.exposure_ms)
+        """The entry's reading at the exposure the policy chooses; saturated, again at a quarter (bounded).
+
+        Fixed exposure: one reading at the run's exposure, again at a
+        quarter of it while saturated (at most ``saturation_retries`` times).
+        Auto: a pre-exposure first where nothing predicts the entry, a
+        longer re-measure when too dark, within the run's time budget
+        (:mod:`gonio.acquisition.exposure`).
+        """
+        policy, retries = self.policy, self.settings.saturation_retries
+        reading = self.device.measure(policy.first())
         tries = 0
-        while reading.saturated and tries < self.settings.saturation_retries:
-            tries += 1
-            self.live.saturation_retries += 1
-            reading = self.device.measure(reading.exposure_ms / 4.0)
+        while (exposure := policy.next(reading, tries < retries)) is not None:
+            if reading.saturated:
+                tries += 1
+                self.live.saturation_retries += 1
+            reading = self.device.measure(exposure)
+        policy.keep(reading)
         return reading
+
+    def _exposure_event(self):
+        """An event ``"exposure"`` with what the session's exposures were and the rig time they took."""
+        if self.policy is None:
+            return
+        record = dict(self.policy.counters(), policy=self.settings.exposure_spec().describe())
+        moves = self.settings.move_seconds
+        record["rig_seconds"] = None if moves is None else moves + record["exposure_seconds"]
+        self.recorder.event(self.live.run_id, EventKind.EXPOSURE, record)
 
     def _link_trouble(self, entry):
         """Record an event ``"link"`` when the entry's exchanges needed retries; returns the new counters.
@@ -294,6 +333,10 @@ class RunLoop:
             if end_state != RunState.FAILED:
                 end_state, reason = RunState.FAILED, f"internal error: {type(error).__name__}: {_first_line(error)}"
         self.writer.close()
+        try:
+            self._exposure_event()
+        except Exception:
+            log.exception("could not record the exposures of run %s", live.run_id)
         if self.device is not None:
             try:
                 self.device.set_lamp(False)

@@ -9,7 +9,9 @@ with the reason instead of being left running)::
     check_run_options({"exposure_ms": 50.0, "reference_every": 200})   # the options, checked
     check_run_options({"reference_every": "often"})                      # RunOptionError naming it
 
-Options not listed in :data:`RUN_OPTIONS` are kept and left alone.
+The exposure policy's options ``exposure`` (``"auto"`` or ms),
+``max_exposure_ms`` and ``exposure_target`` are checked by
+:mod:`gonio.acquisition.exposure`.  Options not listed are kept and left alone.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import math
 
 from ..errors import GonioError
+from .exposure import ExposureError, check_max_exposure, check_target, parse_exposure
 
 __all__ = ["MAX_COUNT", "MAX_SATURATION_RETRIES", "RUN_OPTIONS", "RunOptionError", "check_run_options"]
 
@@ -75,4 +78,11 @@ def check_run_options(options):
     for name in RUN_OPTIONS:
         if name in options and options[name] is not None:
             _check(name, options[name])
+    checks = (("exposure", parse_exposure), ("max_exposure_ms", check_max_exposure), ("exposure_target", check_target))
+    for name, check in checks:
+        if options.get(name) is not None:
+            try:
+                check(options[name], f"run option {name}")
+            except ExposureError as error:
+                raise RunOptionError(str(error)) from None
     return options

@@ -120,6 +120,9 @@ class AcquireSession:
         A run of the store to go on with (paused, failed or interrupted).
     exposure_ms : float, optional
         Exposure of a reading and of the lamp reference (default: the plan's); new runs only.
+    exposure_options : dict, optional
+        Run options of the exposure policy (``exposure`` ``"auto"``, ``max_exposure_ms``,
+        ``exposure_target``: :mod:`gonio.acquisition.exposure`); new runs only, checked by the store.
     every : int
         Reconstruct online every ``every`` readings.
     reference : str, optional
@@ -132,7 +135,7 @@ class AcquireSession:
     """
 
     def __init__(self, store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY,
-                 reference=None, output=None):
+                 reference=None, output=None, exposure_options=None):
         if (plan is None) == (run_id is None):
             raise SessionError("give either a plan (a new run) or a run id (go on with one)")
         if exposure_ms is not None and not (isinstance(exposure_ms, (int, float)) and not isinstance(exposure_ms, bool)
@@ -150,6 +153,7 @@ class AcquireSession:
         store.mark_interrupted()
         if run_id is None:
             options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
+            options.update(exposure_options or {})
             plan_id = store.add_plan(plan.to_dict())
             run_id = store.create_run(plan_id, device_url, reference=reference, options=options)
         else:

@@ -73,6 +73,9 @@ class EventKind(enum.StrEnum):
     LINK = "link"
     #: A device error that stopped the run (or was survived): ``{"error", "message", ...}``.
     FAULT = "fault"
+    #: What a session's exposures were: ``{"pre", "remeasured_dark", "remeasured_saturated", "exposures",
+    #: "exposure_seconds", "rig_seconds", "policy"}`` (at the end of each session).
+    EXPOSURE = "exposure"
     #: A held-out error estimate of the online reconstruction.
     ESTIMATE = "estimate"
     #: A new version of the online reconstruction's table.

@@ -72,9 +72,8 @@ def add_acquire(sub):
     p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
     p.add_argument("--run", type=options.positive_int, metavar="ID",
                    help="go on with this run of the store (paused, failed or interrupted) instead of a new one")
-    p.add_argument("--exposure", type=options.exposure, default=None, metavar="MS",
-                   help="exposure of a reading and of the lamp reference in ms (default: the plan's, "
-                        f"{DEFAULT_EXPOSURE_MS:g} unless the plan names another)")
+    options.add_exposure_options(p, None, "a fixed one is the lamp reference's too; default: the plan's, "
+                                          f"{DEFAULT_EXPOSURE_MS:g} ms for a plan that names none")
     p.add_argument("--every", type=options.positive_int, default=5000, metavar="K",
                    help="reconstruct online every K readings (default 5000)")
     p.add_argument("--reference", metavar="NAME|PATH.binary",
@@ -97,8 +96,15 @@ def cmd_acquire(args):
     if (args.plan is None) == (args.run is None):
         raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")
     plan = Plan.load(args.plan) if args.plan is not None else None
-    session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=args.exposure,
-                             every=args.every, reference=args.reference, output=args.output)
+    exposure = options.exposure_arguments(args)
+    fixed = exposure.pop("exposure") if exposure["exposure"] != "auto" else None
+    auto = {key: value for key, value in exposure.items() if value is not None}
+    if args.run is not None and auto:
+        raise UsageError("--exposure auto, --max-exposure-ms and --exposure-target are for a new run (--plan), "
+                         "not --run (a run keeps its exposure policy)")
+    session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=fixed,
+                             exposure_options=auto or None, every=args.every, reference=args.reference,
+                             output=args.output)
     run_id = session.run_id
     try:
         with RunBar(f"run {run_id}") as bar:
@@ -129,7 +135,6 @@ def cmd_acquire(args):
 
 
 def add_demo(sub):
-    from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 
     p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
                        description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
@@ -143,8 +148,7 @@ def add_demo(sub):
     p.add_argument("--rate", type=options.rate, default=0.05,
                    help="share of the valid cells to measure (default 0.05)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the plan's draw (default 0)")
-    p.add_argument("--exposure", type=options.exposure, default=None, metavar="MS",
-                   help=f"exposure of a reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
+    options.add_exposure_options(p, "auto", "default auto")
     p.add_argument("--every", type=options.positive_int, default=None, metavar="K",
                    help="reconstruct online every K readings (default: four times per run)")
     p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",
@@ -158,7 +162,7 @@ def cmd_demo(args):
     from ..acquisition.demo import material_name, run_demo
 
     with RunBar(f"demo {material_name(args.material)}") as bar:
-        result = run_demo(args.material, args.rate, args.seed, exposure_ms=args.exposure, every=args.every,
+        result = run_demo(args.material, args.rate, args.seed, every=args.every, **options.exposure_arguments(args),
                           out_dir=args.out, on_progress=bar, command=args.command)
     if args.json:
         print_json(result.as_dict())

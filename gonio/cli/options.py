@@ -122,6 +122,64 @@ def exposure(text):
     return value
 
 
+def exposure_setting(text):
+    """``"auto"`` (the automatic exposure policy) or an exposure in ms, as :func:`exposure` takes it."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return exposure(text)
+    except argparse.ArgumentTypeError as error:
+        raise argparse.ArgumentTypeError(f"{error}, or 'auto'") from None
+
+
+def max_exposure(text):
+    """The automatic policy's longest exposure in ms: > 0 and at most the rig protocol's 10000."""
+    from ..acquisition.exposure import MAX_AUTO_EXPOSURE_MS
+
+    value = _float(text)
+    if not (math.isfinite(value) and 0 < value <= MAX_AUTO_EXPOSURE_MS):
+        raise argparse.ArgumentTypeError(f"max exposure {_shown(text)} is not a number of ms > 0 and at most "
+                                         f"{MAX_AUTO_EXPOSURE_MS:g}")
+    return value
+
+
+def exposure_target(text):
+    """The automatic policy's target share of full well, in its accepted range (0.01 to 0.95)."""
+    from ..acquisition.exposure import TARGET_RANGE
+
+    low, high = TARGET_RANGE
+    value = _float(text)
+    if not (math.isfinite(value) and low <= value <= high):
+        raise argparse.ArgumentTypeError(f"exposure target {_shown(text)} is not a share of full well from "
+                                         f"{low:g} to {high:g}")
+    return value
+
+
+def add_exposure_options(p, default, what):
+    """``--exposure auto|MS`` (default ``default``), ``--max-exposure-ms``, ``--exposure-target`` on ``p``."""
+    p.add_argument("--exposure", type=exposure_setting, default=default, metavar="auto|MS",
+                   help=f"'auto': each reading's exposure chosen so its brightest channel nears the target share "
+                        f"of full well, within a time budget of 1.15x the plan at 10 ms; or a fixed exposure in "
+                        f"ms ({what})")
+    p.add_argument("--max-exposure-ms", type=max_exposure, default=None, metavar="MS",
+                   help="with --exposure auto: the longest exposure (default 1000)")
+    p.add_argument("--exposure-target", type=exposure_target, default=None, metavar="SHARE",
+                   help="with --exposure auto: the share of full well aimed at (default 0.5)")
+
+
+def exposure_arguments(args):
+    """``{"exposure", "max_exposure_ms", "exposure_target"}`` of parsed options (None where not given).
+
+    Raises :class:`UsageError` for an auto option with a fixed exposure.
+    """
+    picked = {"exposure": args.exposure, "max_exposure_ms": args.max_exposure_ms,
+              "exposure_target": args.exposure_target}
+    if args.exposure != "auto" and (args.max_exposure_ms is not None or args.exposure_target is not None):
+        shown = "no --exposure" if args.exposure is None else f"--exposure {args.exposure:g}"
+        raise UsageError(f"--max-exposure-ms and --exposure-target go with --exposure auto, not {shown}")
+    return picked
+
+
 def noise(text):
     """A relative standard deviation in 0..1."""
     from ..reconstruction.trial import MAX_NOISE

@@ -151,7 +151,7 @@ def cmd_rig(args):
 
 
 def add_plan(sub):
-    from ..acquisition.estimate import DEFAULT_EXPOSURE_MS, READOUT_MS
+    from ..acquisition.estimate import READOUT_MS
 
     p = sub.add_parser(
         "plan", help="plan a sparse measurement run: cells, order, arm angles, duration",
@@ -162,15 +162,15 @@ def add_plan(sub):
                     "measuring every reachable cell on the same rig, and the travel the ordering saves against "
                     "a random order.",
         epilog=f"Duration = moves from the home pose (rig model move times, settle included) + (exposure + "
-               f"{READOUT_MS:g} ms readout) per reading; homing and calibration not included.")
+               f"{READOUT_MS:g} ms readout) per reading; homing and calibration not included. With --exposure "
+               f"auto the readings' part is the policy's budget, a bound the run keeps.")
     p.add_argument("--rate", type=options.rate, required=True,
                    help="fraction of the valid cells to measure, in (0, 1] (e.g. 0.05 or 5%%)")
     p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
                    help="block shape of the per-block draw (default 10x10x10)")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the draw (default 0)")
-    p.add_argument("--exposure", type=options.exposure, default=DEFAULT_EXPOSURE_MS, metavar="MS",
-                   help=f"exposure of each reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
+    options.add_exposure_options(p, "auto", "default auto")
     p.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: the plan without its entries, and the file written")
@@ -179,6 +179,7 @@ def add_plan(sub):
 
 def cmd_plan(args):
     from ..acquisition.estimate import format_duration
+    from ..acquisition.exposure import BUDGET_RATIO
     from ..acquisition.planner import make_plan
     from ..reconstruction.sampling import DEFAULT_BLOCK
 
@@ -186,7 +187,7 @@ def cmd_plan(args):
     rig = _load_rig(args.rig)
     block = args.block or DEFAULT_BLOCK
     try:
-        plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, exposure_ms=args.exposure)
+        plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, **options.exposure_arguments(args))
     except ValueError as error:  # make_plan's own checks are plain ValueErrors
         raise UsageError(str(error)) from None
     plan.save(args.output)
@@ -202,9 +203,15 @@ def cmd_plan(args):
     print(f"cells planned      {c['planned']:,}")
     print(f"cells unreachable  {c['unreachable']:,} ({c['unreachable'] / c['sampled']:.1%} of the sampled; "
           "the reconstruction fills them in)")
-    print(f"estimated duration {format_duration(plan.estimated_seconds)} (moves {format_duration(moves)}, "
-          f"readings {format_duration(plan.estimated_seconds - moves)} at "
-          f"{plan.reading_seconds() * 1000:g} ms each)")
+    if plan.auto_exposure:
+        print(f"estimated duration at most {format_duration(plan.estimated_seconds)} (moves "
+              f"{format_duration(moves)}, readings at most {format_duration(plan.estimated_seconds - moves)}: "
+              f"auto exposure within a budget of {plan.exposure_budget_ms:g} ms of exposure + readout per "
+              f"entry, {BUDGET_RATIO:g}x the plan at {plan.exposure_ms:g} ms)")
+    else:
+        print(f"estimated duration {format_duration(plan.estimated_seconds)} (moves {format_duration(moves)}, "
+              f"readings {format_duration(plan.estimated_seconds - moves)} at "
+              f"{plan.reading_seconds() * 1000:g} ms each)")
     print(f"full-grid run      {format_duration(plan.full_grid_seconds)} (every reachable valid cell, serpentine "
           f"order, same rig; {plan.full_grid_seconds / plan.estimated_seconds:.0f}x the plan)")
     print(f"travel saved       {format_duration(t['seconds'])} of moves ({t['fraction']:.0%}) against a random "
