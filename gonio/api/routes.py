@@ -118,7 +118,8 @@ def create_plan(body: PlanCreate, service: ServiceDep):
         return service.create_plan(file=body.file)
     rig = body.rig.as_rig_dict() if body.rig is not None else None
     return service.create_plan(rate=body.rate, block=body.block, seed=body.seed, rig=rig,
-                               exposure_ms=body.exposure_ms, note=body.note)
+                               exposure_ms=body.exposure_ms, note=body.note, exposure=body.exposure,
+                               max_exposure_ms=body.max_exposure_ms, exposure_target=body.exposure_target)
 
 
 @router.get("/plans/{plan_id}", tags=["plans"], responses=errors(404, 422),
@@ -157,7 +158,9 @@ def list_runs(service: ServiceDep):
 def create_run(body: RunCreate, service: ServiceDep, materials_dir: MaterialsDir):
     reference = None if body.reference is None else resolve_material(body.reference, materials_dir, "reference")
     return service.create_run(body.plan_id, body.device_id, reference=reference,
-                              exposure_ms=body.exposure_ms, every=body.every)
+                              exposure_ms=body.exposure_ms, every=body.every,
+                              exposure={key: getattr(body, key) for key in ("exposure", "max_exposure_ms",
+                                                                             "exposure_target")})
 
 
 @router.get("/runs/{run_id}", tags=["runs"], response_model=RunOut, responses=errors(404, 422),

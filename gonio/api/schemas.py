@@ -23,6 +23,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
+from ..acquisition.exposure import MAX_AUTO_EXPOSURE_MS, TARGET_RANGE
 from ..devices.base import AXES
 from ..devices.urls import MAX_URL_LENGTH, check_device_url
 from ..reconstruction.grid import GRID_SHAPE
@@ -237,6 +238,25 @@ class RigIn(_Request):
         return self.model_dump(exclude_none=True)
 
 
+#: ``"auto"`` or a fixed exposure in ms (the exposure policy, :mod:`gonio.acquisition.exposure`).
+ExposureIn = Literal["auto"] | Annotated[float, Field(gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False)] | None
+MaxExposureIn = Annotated[float | None, Field(gt=0, le=MAX_AUTO_EXPOSURE_MS, allow_inf_nan=False)]
+TargetIn = Annotated[float | None, Field(ge=TARGET_RANGE[0], le=TARGET_RANGE[1], allow_inf_nan=False)]
+EXPOSURE_HELP = ("'auto': each reading's exposure chosen so its brightest channel nears the target share of full "
+                 "well, within the plan's time budget; or a fixed exposure in ms")
+MAX_EXPOSURE_HELP = "with exposure 'auto': the longest exposure in ms (default 1000)"
+TARGET_HELP = "with exposure 'auto': the share of full well aimed at (default 0.5)"
+
+
+def _check_auto_fields(body):
+    """``max_exposure_ms`` and ``exposure_target`` only with ``exposure`` ``"auto"``."""
+    if body.exposure != "auto" and (body.max_exposure_ms is not None or body.exposure_target is not None):
+        raise ValueError("max_exposure_ms and exposure_target go with exposure 'auto', not "
+                         + ("no exposure" if body.exposure is None else f"exposure {body.exposure:g}"))
+    if body.exposure is not None and body.exposure_ms is not None:
+        raise ValueError("give 'exposure' or 'exposure_ms', not both")
+
+
 class PlanCreate(_Request):
     """Make a plan (as ``gonio plan``) from a rate, or store a plan file (``file``, e.g. an edited one)."""
 
@@ -249,7 +269,13 @@ class PlanCreate(_Request):
     seed: int = Field(0, ge=0, le=MAX_INT, description="seed of the draw")
     rig: RigIn | None = Field(None, description="a rig geometry (RigModel.as_dict(), the TOML file's tables as "
                                                 "JSON); default the reference rig")
-    exposure_ms: float = Field(DEFAULT_EXPOSURE_MS, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False)
+    exposure_ms: float | None = Field(None, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False,
+                                      description=f"a fixed exposure of every reading in ms (a plan without "
+                                                  f"'exposure' either: auto, its lamp reference at "
+                                                  f"{DEFAULT_EXPOSURE_MS:g} ms)")
+    exposure: ExposureIn = Field(None, description=EXPOSURE_HELP)
+    max_exposure_ms: MaxExposureIn = Field(None, description=MAX_EXPOSURE_HELP)
+    exposure_target: TargetIn = Field(None, description=TARGET_HELP)
     note: str | None = Field(None, max_length=2000)
     file: dict[str, Any] | None = Field(None, description="a whole plan file (format gonio-plan, version 1) "
                                                           "instead of rate/block/seed/rig")
@@ -297,8 +323,10 @@ class PlanCreate(_Request):
     def _rate_or_file(self):
         if (self.rate is None) == (self.file is None):
             raise ValueError("give either 'rate' (make a plan) or 'file' (store a plan file), not both or neither")
-        if self.file is not None and self.model_fields_set & {"block", "seed", "rig", "exposure_ms", "note"}:
+        exposure_fields = {"exposure_ms", "exposure", "max_exposure_ms", "exposure_target"}
+        if self.file is not None and self.model_fields_set & ({"block", "seed", "rig", "note"} | exposure_fields):
             raise ValueError("with 'file', the plan file says block, seed, rig and exposure; give none of them")
+        _check_auto_fields(self)
         return self
 
 
@@ -330,7 +358,10 @@ class RunCreate(_Request):
                                   description="ground truth to score the final table against: a built-in "
                                               "material or NAME.binary in the service's materials folder")
     exposure_ms: float | None = Field(None, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False,
-                                      description="exposure of a reading (default the plan's)")
+                                      description="a fixed exposure of a reading (default the plan's policy)")
+    exposure: ExposureIn = Field(None, description=EXPOSURE_HELP + " (default the plan's)")
+    max_exposure_ms: MaxExposureIn = Field(None, description=MAX_EXPOSURE_HELP)
+    exposure_target: TargetIn = Field(None, description=TARGET_HELP)
     every: int | None = Field(None, ge=100, le=10**9, description="readings between two online reconstructions "
                                                                   "(default a fifth of the plan, at least 1000)")
 
@@ -338,6 +369,16 @@ class RunCreate(_Request):
     @classmethod
     def _reference(cls, value):
         return None if value is None else check_material(value, "reference")
+
+    @model_validator(mode="after")
+    def _exposure(self):
+        fixed = self.exposure_ms is not None or self.exposure not in (None, "auto")
+        if fixed and (self.max_exposure_ms is not None or self.exposure_target is not None):
+            raise ValueError("max_exposure_ms and exposure_target go with exposure 'auto' (or a plan's), "
+                             "not a fixed exposure")
+        if self.exposure is not None and self.exposure_ms is not None:
+            raise ValueError("give 'exposure' or 'exposure_ms', not both")
+        return self
 
 
 class AbortRequest(_Request):

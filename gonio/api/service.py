@@ -183,7 +183,8 @@ class Service:
 
     # ------------------------------------------------------------------ plans
 
-    def create_plan(self, rate=None, block=None, seed=0, rig=None, exposure_ms=None, note=None, file=None):
+    def create_plan(self, rate=None, block=None, seed=0, rig=None, exposure_ms=None, note=None, file=None,
+                    **exposure):
         """Make a plan from a rate (``gonio plan``'s work, seconds) or store a plan file; its summary."""
         if file is not None:
             plan_id = self.store.add_plan(file)  # validated: InvalidInput names the field
@@ -191,7 +192,8 @@ class Service:
         else:
             rig_model = self.rig if rig is None else RigModel.from_dict(rig, source="request rig")
             try:
-                plan = make_plan(rate, seed=seed, block=block, rig=rig_model, exposure_ms=exposure_ms, note=note)
+                plan = make_plan(rate, seed=seed, block=block, rig=rig_model, exposure_ms=exposure_ms, note=note,
+                                 **exposure)
             except ValueError as error:
                 raise ServiceError(422, str(error)) from None
             data = plan.to_dict()
@@ -293,7 +295,7 @@ class Service:
 
     # ------------------------------------------------------------------ run actions
 
-    def create_run(self, plan_id, device_id, reference=None, exposure_ms=None, every=None):
+    def create_run(self, plan_id, device_id, reference=None, exposure_ms=None, every=None, exposure=None):
         self.get_plan(plan_id)  # NotFound -> 404 naming the plan
         self.devices.get(device_id)
         options = {}
@@ -301,6 +303,7 @@ class Service:
             options["exposure_ms"] = float(exposure_ms)
         if every is not None:
             options["every"] = int(every)
+        options.update({key: value for key, value in (exposure or {}).items() if value is not None})
         run_id = self.store.create_run(plan_id, f"{DEVICE_PREFIX}{device_id}", reference=reference, options=options)
         return self.run_view(run_id)
 
