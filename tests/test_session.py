@@ -75,7 +75,8 @@ def test_the_demo_record_keeps_the_order_of_gonio_demo_json():
     assert list(record) == ["render_psnr", "paper_psnr", "log_rmse", "readings", "seconds", "table", "png",
                             "report", "db", "run", "state", "planned", "material", "rate", "seed", "device",
                             "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds",
-                            "exposure_ms", "saturation_retries", "error_estimate", "timings", "command"]
+                            "exposure_ms", "saturation_retries", "error_estimate", "timings", "command",
+                            "exposure", "exposures", "rig_seconds"]
 
 
 def test_the_demo_report():

@@ -77,14 +77,14 @@ class DemoResult:
     final_reconstruction_seconds: float
     exposure_ms: float
     saturation_retries: int
+    error_estimate: dict | None
+    timings: dict
+    command: str | None
     #: ``"auto"`` or the fixed exposure in ms; the policy's counters (pre-exposures, re-measures, exposures);
     #: the rig time the run used: the plan's move estimate + exposure and readout of every exposure taken.
     exposure: object = None
     exposures: dict | None = None
     rig_seconds: float | None = None
-    error_estimate: dict | None = None
-    timings: dict = field(default_factory=dict)
-    command: str | None = None
     #: The online reconstruction's held-out estimates, one per version (not in the record).
     history: list = field(default_factory=list)
 

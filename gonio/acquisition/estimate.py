@@ -5,7 +5,9 @@ A run's estimated duration is the sum of the move times
 (the rig's ``home_pose_deg``, where it parks after ``HOME``) through every
 entry, plus a fixed overhead per reading: ``exposure_ms + readout_ms``
 (:data:`READOUT_MS`, the sensor's readout and the serial round trips of
-``MEAS``).  Homing, calibration and retries are not included.
+``MEAS``).  Homing, calibration and retries are not included.  A plan
+with the automatic exposure counts its budget per entry instead
+(:func:`gonio.acquisition.exposure.auto_budget_ms`), which the run keeps.
 
 Examples
 --------

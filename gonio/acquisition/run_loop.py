@@ -12,14 +12,19 @@
    after every pause;
 3. for every plan entry **not** in ``store.measured_entries(run_id)``, in
    plan order: honour a pause (wait) or an abort (stop) asked for between
-   steps, ``move_to`` (returns once settled), ``measure`` -- when the
+   steps, ``move_to`` (returns once settled), ``measure`` at the exposure
+   the run's :class:`~gonio.acquisition.exposure.ExposurePolicy` chooses
+   (fixed, or auto: a pre-exposure where nothing predicts the entry, a
+   longer re-measure when dark, within the plan's time budget) -- when the
    reading is saturated, again at a quarter of the exposure, at most
    ``saturation_retries`` times -- and hand the raw counts with the
    calibrated reflectance (:func:`~gonio.devices.calibration.reflectance`,
    the reference rescaled to the reading's exposure) to the run's
    :class:`~gonio.acquisition.writer.ReadingWriter`; an entry whose
    exchanges needed retries is noted as an event ``link``;
-4. commit what is queued, then lamp off, close the device, and store the
+4. commit what is queued, record an event ``exposure`` (the session's
+   pre-exposures, re-measures, exposures and the rig time they took), then
+   lamp off, close the device, and store the
    end state: ``completed``; ``aborted`` (``interrupted`` when the abort was
    the service shutting down); ``failed`` on a device or calibration error
    (an event ``fault`` with the driver's transcript) or on an internal
