@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -20,7 +22,15 @@ from gonio.devices.base import Pose
 def test_time_estimate(reference_plan, reference_rig):
     plan, rig = reference_plan, reference_rig
     per_reading = (DEFAULT_EXPOSURE_MS + READOUT_MS) / 1000
-    assert plan.estimated_seconds == pytest.approx(plan.travel_saved["planned_seconds"] + len(plan) * per_reading)
+    fixed_seconds = plan.travel_saved["planned_seconds"] + len(plan) * per_reading
+    # auto exposure (the default): the budget per entry, at most 1.15x the same plan at a fixed 10 ms
+    assert plan.auto_exposure
+    assert plan.estimated_seconds == pytest.approx(plan.travel_saved["planned_seconds"]
+                                                   + len(plan) * plan.exposure_budget_ms / 1000)
+    assert fixed_seconds * 1.149 < plan.estimated_seconds <= fixed_seconds * 1.15
+    assert plan.estimate()["total_seconds"] == pytest.approx(plan.estimated_seconds)
+    fixed = replace(plan, exposure=None, exposure_budget_ms=None)
+    assert fixed.estimate()["total_seconds"] == pytest.approx(fixed_seconds)
     poses = np.vstack([np.radians(rig.home_pose_deg), plan.poses()])
     moves = sum(rig.move_time(Pose(*a), Pose(*b)) for a, b in zip(poses[:-1], poses[1:]))
     assert plan.travel_saved["planned_seconds"] == pytest.approx(moves)
@@ -41,7 +51,9 @@ def test_move_seconds_and_seconds_per_reading(reference_plan, reference_rig):
     expected = sum(rig.move_time(Pose(*a), Pose(*b)) for a, b in zip(path[:-1], path[1:]))
     assert move_seconds(rig, poses, home) == pytest.approx(expected)
     assert seconds_per_reading(DEFAULT_EXPOSURE_MS, READOUT_MS) == pytest.approx(0.06)
-    assert plan.reading_seconds() == seconds_per_reading(plan.exposure_ms, plan.readout_ms)
+    assert plan.reading_seconds() == plan.exposure_budget_ms / 1000  # auto: the budget per entry
+    fixed = replace(plan, exposure=None, exposure_budget_ms=None)
+    assert fixed.reading_seconds() == seconds_per_reading(plan.exposure_ms, plan.readout_ms)
 
 
 def test_format_duration():
