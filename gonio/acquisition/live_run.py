@@ -51,6 +51,8 @@ class LiveRun:
         #: Readings with a channel at or below dark (stored as measured: reflectance <= 0 there).
         self.dim_readings = 0
         self.calibrations = 0
+        #: The session's :class:`~gonio.acquisition.exposure.ExposurePolicy` (its counters), once measuring.
+        self.exposure_policy = None
         self.finished = threading.Event()
 
     def count_reading(self):
@@ -78,4 +80,5 @@ def live_progress(live):
             "eta_s": eta, "session_readings": live.session_readings,
             "saturation_retries": live.saturation_retries, "saturated_readings": live.saturated_readings,
             "dim_readings": live.dim_readings, "calibrations": live.calibrations,
-            "elapsed_s": time.time() - live.started}
+            "elapsed_s": time.time() - live.started,
+            "exposures": None if live.exposure_policy is None else live.exposure_policy.counters()}
