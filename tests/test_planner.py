@@ -68,3 +68,17 @@ def test_plan_on_another_rig_with_a_limit_on_a_grid_angle(monkeypatch):
     assert all(reason is None for reason in other.check_poses(poses))
     assert np.array_equal(other.cells_of_poses(poses), plan.cells)
     assert Plan.from_json(plan.to_json()).rig_model() == other
+
+
+def test_an_auto_plans_budget_ratio_sets_its_time_bound():
+    from gonio.acquisition.planner import PlanningError
+
+    fixed = make_plan(0.01, seed=3, exposure_ms=10.0)
+    for ratio in (1.0, 2.0):
+        auto = make_plan(0.01, seed=3, exposure_budget=ratio)
+        assert auto.to_dict()["exposure"] == "auto"
+        assert abs(auto.estimated_seconds / fixed.estimated_seconds - ratio) < 1e-3
+    with pytest.raises(PlanningError, match="exposure_budget .* out of range"):
+        make_plan(0.01, seed=3, exposure_budget=0.1)
+    with pytest.raises(PlanningError, match="for exposure 'auto'"):
+        make_plan(0.01, seed=3, exposure_ms=10.0, exposure_budget=2.0)

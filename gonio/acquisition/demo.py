@@ -183,7 +183,7 @@ def _prepare_out(out):
 
 def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=None, every=None,
              out_dir=DEFAULT_OUT, on_progress=None, command=None, *, exposure=None, max_exposure_ms=None,
-             exposure_target=None) -> DemoResult:
+             exposure_target=None, exposure_budget=None) -> DemoResult:
     """Measure ``material`` on a fresh simulator at ``rate`` and reconstruct it online into ``out_dir``.
 
     Parameters
@@ -196,7 +196,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         Seed of the plan's draw.
     exposure_ms : float, optional
         Exposure of a reading (default the plan's).
-    exposure, max_exposure_ms, exposure_target : optional
+    exposure, max_exposure_ms, exposure_target, exposure_budget : optional
         The plan's exposure policy (:func:`~gonio.acquisition.planner.make_plan`; default auto).
     every : int, optional
         Reconstruct online every ``every`` readings (default four times per run, at least 1000 apart).
@@ -223,7 +223,8 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
     work.start("sim", lambda: start_simulator(material, "--speed", "0"))
     rig = RigModel.default()
     plan_options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
-    plan_options.update(exposure=exposure, max_exposure_ms=max_exposure_ms, exposure_target=exposure_target)
+    plan_options.update(exposure=exposure, max_exposure_ms=max_exposure_ms, exposure_target=exposure_target,
+                        exposure_budget=exposure_budget)
     try:
         plan = make_plan(rate, seed, rig=rig, **plan_options)
     except BaseException:

@@ -53,7 +53,7 @@ from ..errors import GonioError
 
 __all__ = ["AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS", "DEFAULT_TARGET", "JUMP_DEG", "MAX_AUTO_EXPOSURE_MS",
            "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS", "ExposureError", "ExposurePolicy", "ExposureSpec",
-           "auto_budget_ms", "check_target", "exposure_options", "parse_exposure"]
+           "auto_budget_ms", "check_budget_ratio", "check_target", "exposure_options", "parse_exposure"]
 
 #: The word for the automatic policy (run option / plan field ``exposure``).
 AUTO = "auto"
@@ -73,6 +73,8 @@ PRE_EXPOSURE_MS = 2.0
 JUMP_DEG = 20.0
 #: An auto plan's time is at most this times the same plan's at the fixed default exposure.
 BUDGET_RATIO = 1.15
+#: Accepted budget ratios (an auto plan's time over the fixed default plan's), ends included.
+BUDGET_RATIO_RANGE = (0.5, 100.0)
 #: Bounds of ``target``.
 TARGET_RANGE = (0.01, 0.95)
 #: Entries over which unspent budget is shared out (the cap of one entry: allowance + bank / this).
@@ -127,6 +129,13 @@ def check_target(value, name="exposure_target"):
 def check_max_exposure(value, name="max_exposure_ms"):
     """A longest exposure in ms, > 0 and at most :data:`MAX_AUTO_EXPOSURE_MS`; :class:`ExposureError` else."""
     return _number(value, name, 0.0, MAX_AUTO_EXPOSURE_MS, f"a number of ms > 0 and at most {MAX_AUTO_EXPOSURE_MS:g}")
+
+
+def check_budget_ratio(value, name="exposure_budget"):
+    """A budget ratio in :data:`BUDGET_RATIO_RANGE`; :class:`ExposureError` else."""
+    low, high = BUDGET_RATIO_RANGE
+    return _number(value, name, low - 1e-12, high,
+                   f"a ratio of the fixed {10:g} ms plan's time from {low:g} to {high:g} (default {BUDGET_RATIO:g})")
 
 
 def auto_budget_ms(move_seconds, entries, base_exposure_ms, readout_ms, ratio=BUDGET_RATIO):

@@ -59,7 +59,16 @@ from .estimate import (
     move_seconds,
     seconds_per_reading,
 )
-from .exposure import AUTO, ExposureError, auto_budget_ms, check_max_exposure, check_target, parse_exposure
+from .exposure import (
+    AUTO,
+    BUDGET_RATIO,
+    ExposureError,
+    auto_budget_ms,
+    check_budget_ratio,
+    check_max_exposure,
+    check_target,
+    parse_exposure,
+)
 from .plan import Plan
 from .plan_file import MAX_EXPOSURE_MS
 from .tour import order_cells, random_order_seconds
@@ -161,7 +170,7 @@ def _checked_degrees(rig, cells, poses):
 
 def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
               readout_ms=READOUT_MS, note=None, *, exposure=None, max_exposure_ms=None,
-              exposure_target=None) -> Plan:
+              exposure_target=None, exposure_budget=None) -> Plan:
     """Plan a run measuring ``round(rate * valid cells)`` cells (module docstring for the steps).
 
     Parameters
@@ -184,6 +193,10 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         exposure chosen by the run within a time budget; a number: fixed.
     max_exposure_ms, exposure_target : float, optional
         The automatic policy's longest exposure and target share of full well.
+    exposure_budget : float, optional
+        The automatic policy's time budget: the plan's time at most this
+        times the same plan's at the fixed ``exposure_ms`` (default
+        :data:`~gonio.acquisition.exposure.BUDGET_RATIO`).
 
     Raises PlanningError (a ValueError) for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
@@ -204,13 +217,15 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         mode = parse_exposure(exposure if exposure is not None else (AUTO if exposure_ms is None else exposure_ms))
         if mode != AUTO:
             exposure_ms = mode
-        elif max_exposure_ms is not None or exposure_target is not None:
+        else:
             max_exposure_ms = None if max_exposure_ms is None else check_max_exposure(max_exposure_ms)
             exposure_target = None if exposure_target is None else check_target(exposure_target)
+            exposure_budget = BUDGET_RATIO if exposure_budget is None else check_budget_ratio(exposure_budget)
     except ExposureError as error:
         raise PlanningError(str(error)) from None
-    if mode != AUTO and (max_exposure_ms is not None or exposure_target is not None):
-        raise PlanningError("max_exposure_ms and exposure_target are for exposure 'auto', not a fixed exposure")
+    if mode != AUTO and (max_exposure_ms is not None or exposure_target is not None or exposure_budget is not None):
+        raise PlanningError("max_exposure_ms, exposure_target and exposure_budget are for exposure 'auto', not a "
+                            "fixed exposure")
     exposure_ms = DEFAULT_EXPOSURE_MS if exposure_ms is None else exposure_ms
     exposure_ms, readout_ms = float(exposure_ms), float(readout_ms)
     if not (math.isfinite(exposure_ms) and 0 < exposure_ms <= MAX_EXPOSURE_MS):
@@ -234,7 +249,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
     per_reading = seconds_per_reading(exposure_ms, readout_ms)
     auto = {}
     if mode == AUTO:
-        budget = auto_budget_ms(planned_moves, cells.size, exposure_ms, readout_ms)
+        budget = auto_budget_ms(planned_moves, cells.size, exposure_ms, readout_ms, ratio=exposure_budget)
         per_reading = budget / 1000.0
         auto = {"exposure": AUTO, "exposure_budget_ms": budget, "max_exposure_ms": max_exposure_ms,
                 "exposure_target": exposure_target}

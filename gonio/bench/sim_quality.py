@@ -51,10 +51,11 @@ TRADEOFF_MATERIAL = "maroon-plastic"
 #: ``(label, gonio demo / gonio plan options)`` of the exposure-policy study; the first is the baseline.
 POLICIES = (
     ("fixed 10 ms", ("--exposure", "10")),
-    ("auto, target 0.1", ("--exposure", "auto", "--exposure-target", "0.1")),
-    ("auto, target 0.25", ("--exposure", "auto", "--exposure-target", "0.25")),
+    ("auto, budget 1.0x", ("--exposure", "auto", "--exposure-budget", "1.0")),
     ("auto (default)", ()),
-    ("auto, target 0.75", ("--exposure", "auto", "--exposure-target", "0.75")),
+    ("auto, budget 1.5x", ("--exposure", "auto", "--exposure-budget", "1.5")),
+    ("auto, budget 3x", ("--exposure", "auto", "--exposure-budget", "3")),
+    ("auto, target 0.25", ("--exposure", "auto", "--exposure-target", "0.25")),
 )
 
 #: What a demo's JSON record keeps.

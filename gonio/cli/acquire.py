@@ -151,6 +151,7 @@ def add_demo(sub):
                    help="share of the valid cells to measure (default 0.05)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the plan's draw (default 0)")
     options.add_exposure_options(p, "auto", "default auto")
+    options.add_budget_option(p)
     p.add_argument("--every", type=options.positive_int, default=None, metavar="K",
                    help="reconstruct online every K readings (default: four times per run)")
     p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",

@@ -167,16 +167,40 @@ def add_exposure_options(p, default, what):
                    help="with --exposure auto: the share of full well aimed at (default 0.5)")
 
 
-def exposure_arguments(args):
-    """``{"exposure", "max_exposure_ms", "exposure_target"}`` of parsed options (None where not given).
+def exposure_budget(text):
+    """An auto plan's time budget, as a ratio of the fixed 10 ms plan's time."""
+    from ..acquisition.exposure import BUDGET_RATIO_RANGE
 
-    Raises :class:`UsageError` for an auto option with a fixed exposure.
+    low, high = BUDGET_RATIO_RANGE
+    value = _float(text)
+    if not (math.isfinite(value) and low <= value <= high):
+        raise argparse.ArgumentTypeError(f"exposure budget {_shown(text)} is not a ratio of the fixed 10 ms plan's "
+                                         f"time from {low:g} to {high:g}")
+    return value
+
+
+def add_budget_option(p):
+    """``--exposure-budget RATIO`` on ``p`` (a command that makes a plan)."""
+    p.add_argument("--exposure-budget", type=exposure_budget, default=None, metavar="RATIO",
+                   help="with --exposure auto: the plan's rig time at most RATIO x the same plan's at 10 ms "
+                        "(default 1.15)")
+
+
+def exposure_arguments(args):
+    """``{"exposure", "max_exposure_ms", "exposure_target"[, "exposure_budget"]}`` of parsed options (None: not given).
+
+    ``exposure_budget`` is there when the command has ``--exposure-budget``
+    (:func:`add_budget_option`).  Raises :class:`UsageError` for an auto
+    option with a fixed exposure.
     """
     picked = {"exposure": args.exposure, "max_exposure_ms": args.max_exposure_ms,
               "exposure_target": args.exposure_target}
-    if args.exposure != "auto" and (args.max_exposure_ms is not None or args.exposure_target is not None):
+    if hasattr(args, "exposure_budget"):
+        picked["exposure_budget"] = args.exposure_budget
+    if args.exposure != "auto" and any(picked[key] is not None for key in picked if key != "exposure"):
         shown = "no --exposure" if args.exposure is None else f"--exposure {args.exposure:g}"
-        raise UsageError(f"--max-exposure-ms and --exposure-target go with --exposure auto, not {shown}")
+        raise UsageError(f"--max-exposure-ms, --exposure-target and --exposure-budget go with --exposure auto, "
+                         f"not {shown}")
     return picked
 
 

@@ -171,6 +171,7 @@ def add_plan(sub):
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the draw (default 0)")
     options.add_exposure_options(p, "auto", "default auto")
+    options.add_budget_option(p)
     p.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: the plan without its entries, and the file written")
