@@ -45,6 +45,8 @@ from .store import Store
 DEFAULT_MATERIAL = "glossy-plastic"
 #: Share of the valid cells the demo plans unless told otherwise.
 DEFAULT_RATE = 0.05
+#: Largest simulated lamp drift per hour the demo accepts (either sign).
+MAX_DRIFT = 1.0
 #: The folder the demo writes to unless told otherwise.
 DEFAULT_OUT = Path("gonio-demo")
 
@@ -78,6 +80,8 @@ class DemoResult:
     exposure_ms: float
     saturation_retries: int
     error_estimate: dict | None
+    #: The online estimate of the final table's render PSNR against the truth (no truth used).
+    estimated_render_psnr: float | None
     timings: dict
     command: str | None
     #: The online reconstruction's held-out estimates, one per version (not in the record).
@@ -104,16 +108,23 @@ def demo_report(record, plan_summary, history) -> str:
               f"- exposure {record['exposure_ms']:g} ms; saturated readings taken again at a quarter of "
               f"the exposure: {record['saturation_retries']:,} retries",
               "", "## Online reconstruction", "",
-              "Held-out error estimate (5 % of the measured cells kept out of each intermediate "
-              "reconstruction; no ground truth used):", "",
-              "| version | readings | held-out log RMS | held-out render-like PSNR | seconds |",
-              "|---:|---:|---:|---:|---:|"]
+              "Held-out error estimate (5 % of the measured cells and blocks of the cells at the edge of "
+              "the reachable region kept out of each intermediate reconstruction; no ground truth used). "
+              "The estimated render PSNR predicts the table's Metric 1 against the truth: the held-out "
+              "residuals less the readings' own noise, extended to the unmeasured and unreachable cells "
+              "(`gonio.acquisition.error_model`):", "",
+              "| version | readings | held-out log RMS | held-out render-like PSNR | estimated render PSNR "
+              "| seconds |",
+              "|---:|---:|---:|---:|---:|---:|"]
     for h in history:
         psnr = "–" if h.get("psnr") is None else f"{h['psnr']:.2f} dB"
         err = "–" if h.get("log_rmse") is None else f"{h['log_rmse']:.4f}"
-        lines.append(f"| {h['version']} | {h['readings']:,} | {err} | {psnr} | {h['seconds']:.2f} |")
+        est = "–" if h.get("estimated_render_psnr") is None else f"{h['estimated_render_psnr']:.2f} dB"
+        lines.append(f"| {h['version']} | {h['readings']:,} | {err} | {psnr} | {est} | {h['seconds']:.2f} |")
+    estimated = record.get("estimated_render_psnr")
     lines += ["", f"Final table from all readings: {record['final_reconstruction_seconds']:.1f} s, "
-                  f"`{Path(record['table']).name}`.", "",
+                  f"`{Path(record['table']).name}`; estimated render PSNR (no truth used): "
+                  + ("–" if estimated is None else f"{estimated:.2f} dB") + ".", "",
               "## Against the truth (EVALUATION.md)", ""]
     lines += [f"- {line}" for line in metric_lines(record)]
     lines += ["", f"Total: {record['seconds']:.1f} s. Picture: `{Path(record['png']).name}`.", ""]
@@ -167,7 +178,7 @@ def _prepare_out(out):
 
 
 def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=None, every=None,
-             out_dir=DEFAULT_OUT, on_progress=None, command=None) -> DemoResult:
+             out_dir=DEFAULT_OUT, on_progress=None, command=None, drift=0.0) -> DemoResult:
     """Measure ``material`` on a fresh simulator at ``rate`` and reconstruct it online into ``out_dir``.
 
     Parameters
@@ -188,11 +199,17 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         Called with the run's progress, as :func:`~gonio.acquisition.session.acquire` does.
     command : str, optional
         The command line to name in the report.
+    drift : float
+        The simulated lamp's drift per rig hour (``gonio sim --drift``), in [-1, 1].
 
     Raises :class:`~gonio.acquisition.session.SessionError` for an unknown
     material, a simulator that does not start or a run that does not complete.
     """
     t_start = time.perf_counter()
+    drift = float(drift)
+    if not -MAX_DRIFT <= drift <= MAX_DRIFT:
+        raise SessionError(f"drift {drift!r} per hour is out of range: give a fraction in "
+                           f"[-{MAX_DRIFT:g}, {MAX_DRIFT:g}]")
     out = Path(out_dir)
     material = str(material)
     truth = _check_material(material)
@@ -202,7 +219,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
 
     # The simulator builds its table while we plan; the truth is built in the background of the run.
     work = _Background()
-    work.start("sim", lambda: start_simulator(material, "--speed", "0"))
+    work.start("sim", lambda: start_simulator(material, "--speed", "0", "--drift", repr(drift)))
     rig = RigModel.default()
     plan_options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
     try:
@@ -222,9 +239,9 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         planned = len(plan)
         every = every or max(1000, -(-planned // 4))
         engine = RunEngine(store, rig=rig)
-        # no last held-out estimate at the end (a preview's time more): the truth scores the final table
+        # a last held-out estimate at the final readings (a preview's time): the final table's estimate
         online = OnlineReconstruction(store, run_id, every=every, output=table_path,
-                                      reference=lambda: work.join("truth"), final_estimate=False)
+                                      reference=lambda: work.join("truth"))
         online.attach(engine).start()
         work.start("truth", lambda: material_table(material) if truth is None else truth, low_priority=True)
         t_acquire = time.perf_counter()
@@ -253,6 +270,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         readings_per_s=progress["session_readings"] / acquisition_seconds,
         final_reconstruction_seconds=online.final_seconds, exposure_ms=plan.exposure_ms,
         saturation_retries=progress["saturation_retries"], error_estimate=(online.history or [None])[-1],
+        estimated_render_psnr=online.estimated_render_psnr,
         timings=timings, command=command, history=online.history)
     plan_summary = plan.summary() if hasattr(plan, "summary") else {"entries": planned}
     report_path.write_text(demo_report(result.as_dict(), plan_summary, online.history), encoding="utf-8")

@@ -32,7 +32,8 @@ import numpy as np
 from ..reconstruction.geometry import incoming_cosine
 from ..reconstruction.transforms import from_log, to_log
 
-__all__ = ["EXPOSURE_PERCENTILE", "GAMMA", "held_out", "held_out_error", "unique_readings"]
+__all__ = ["EXPOSURE_PERCENTILE", "GAMMA", "held_out", "held_out_blocks", "held_out_error", "unique_readings",
+           "unique_sigma"]
 
 #: Display gamma and exposure percentile of the held-out render-like PSNR (as EVALUATION.md).
 GAMMA = 2.2
@@ -53,6 +54,46 @@ def held_out(cells, share, seed=0):
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z = z ^ (z >> np.uint64(31))
     return (z >> np.uint64(11)).astype(np.float64) / float(2**53) < share
+
+
+#: Edge of the grid blocks (theta_h, theta_d, phi_d steps) that :func:`held_out_blocks` holds out together.
+BLOCK = (6, 6, 12)
+
+
+def held_out_blocks(cells, share, seed=0, block=BLOCK):
+    """Bool mask over ``cells``: those in a fixed random ``share`` of grid blocks (whole blocks at a time).
+
+    Cells held out by block have no training neighbour inside their block,
+    so the fit must reach them from outside it (an extrapolation when the
+    cells lie at the edge of the reachable region).
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    i, rest = np.divmod(cells, 90 * 180)
+    j, k = np.divmod(rest, 180)
+    bj, bk = -(-90 // block[1]), -(-180 // block[2])
+    blocks = ((i // block[0]) * bj + j // block[1]) * bk + k // block[2]
+    return held_out(blocks, share, seed)
+
+
+def unique_sigma(cells, values, sigma):
+    """:func:`unique_readings` with the sd of each cell's mean: ``(cells, values, sigma)``.
+
+    ``sigma`` ``(n, 3)`` (NaN: unknown, counted as 0) or None (then None
+    out); a repeated cell's sd is ``sqrt(sum sigma**2) / count``.
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+    values = np.asarray(values, dtype=float).reshape(-1, 3)
+    unique, mean = unique_readings(cells, values)
+    if sigma is None:
+        return unique, mean, None
+    sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
+    keep = np.isfinite(values).all(axis=1)
+    kept_cells, variance = cells[keep], np.nan_to_num(sigma[keep], nan=0.0) ** 2
+    index = np.searchsorted(unique, kept_cells)
+    sums = np.zeros((unique.size, 3))
+    np.add.at(sums, index, variance)
+    counts = np.bincount(index, minlength=unique.size)[:, None]
+    return unique, mean, np.sqrt(sums) / np.maximum(counts, 1)
 
 
 def unique_readings(cells, values):

@@ -71,7 +71,9 @@ import numpy as np
 from ..jsonable import jsonable
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.reconstruct import reconstruct, table_from_log
-from .holdout import held_out, held_out_error, unique_readings
+from .drift import correct_drift, lamp_check
+from .error_model import edge_band, residual_variance, run_reach, table_psnr_estimate
+from .holdout import held_out, held_out_blocks, held_out_error, unique_sigma
 from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
 from .states import EventKind, RunState
 
@@ -86,6 +88,8 @@ DEFAULT_EVERY = 5000
 DEFAULT_HOLDOUT = 0.05
 #: No estimate before this many readings.
 MIN_READINGS = 100
+#: Share of the grid blocks whose cells at the edge of the reachable region are held out (extrapolation).
+DEFAULT_EDGE_SHARE = 0.4
 #: Seconds between looks at the store when nothing woke the worker.
 POLL_INTERVAL = 0.5
 #: A run in these states gets no more readings unless it is resumed: the worker ends without a final table.
@@ -157,6 +161,9 @@ class OnlineReconstruction:
         lazy = reference is None or callable(reference) or isinstance(reference, (str, Path))
         self._reference = None if lazy else np.asarray(reference)
         self._valid_mask = None  # computed when first needed: a failed run without readings never needs it
+        self._reach_mask = None
+        self._lamp_flagged = False
+        self.estimated_render_psnr = None
         self._condition = threading.Condition()
         self._woken = False
         self._stop = False
@@ -279,7 +286,8 @@ class OnlineReconstruction:
             return {"run_id": self.run_id, "version": self._version, "readings": self._readings_in_estimate,
                     "error_estimate": last, "final": self.final_table is not None,
                     "final_path": None if self.final_path is None else str(self.final_path),
-                    "metrics": self.metrics, "error": None if self.error is None else str(self.error)}
+                    "metrics": self.metrics, "estimated_render_psnr": self.estimated_render_psnr,
+                    "error": None if self.error is None else str(self.error)}
 
     # ------------------------------------------------------------------ the worker
 
@@ -346,11 +354,30 @@ class OnlineReconstruction:
         except Exception:
             log.exception("could not close the store connection of run %s's online reconstruction", self.run_id)
 
+    @property
+    def _reach(self):
+        if self._reach_mask is None:
+            self._reach_mask = run_reach(self.store, self.run_id)
+        return self._reach_mask
+
     def _load(self):
+        """``(cells, values, sigma or None, count)``: the run's readings, lamp drift corrected, once per cell."""
         arrays = self.store.reading_arrays(self.run_id)
-        cells, values = unique_readings(arrays["cells"], arrays["reflectance"])
+        calibrations = self.store.calibrations(self.run_id)
+        reflectance, sigma = correct_drift(arrays, calibrations)
+        problem = None if self._lamp_flagged else lamp_check(calibrations)
+        if problem is not None:
+            self._lamp_flagged = True
+            log.warning("run %s: %s", self.run_id, problem["message"])
+            self._record(EventKind.LAMP, problem)
+        cells, values, sigma = unique_sigma(arrays["cells"], reflectance, sigma)
         inside = self._valid.reshape(-1)[cells]
-        return cells[inside], values[inside], int(np.asarray(arrays["cells"]).size)
+        if sigma is not None:
+            sigma = sigma[inside]
+        return cells[inside], values[inside], sigma, int(np.asarray(arrays["cells"]).size)
+
+    def _predicted_psnr(self, table, cells, values, sigma, record):
+        return table_psnr_estimate(table, cells, values, sigma, self._reach, record)
 
     def _solve(self, cells, values):
         """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
@@ -377,23 +404,33 @@ class OnlineReconstruction:
     def update(self, one_core=False):
         """One intermediate reconstruction from the readings stored now (also callable directly)."""
         t0 = time.perf_counter()
-        cells, values, count = self._load()
+        cells, values, sigma, count = self._load()
         if cells.size < 2:
             return None
         out = held_out(cells, self.holdout, self.seed)
-        if out.all() or not out.any():
-            out = np.zeros_like(out)
-        train_cells, train_values = cells[~out], values[~out]
+        edge = np.zeros_like(out)
+        if self.holdout > 0:
+            edge = ~out & edge_band(self._reach).reshape(-1)[cells] & held_out_blocks(
+                cells, DEFAULT_EDGE_SHARE, self.seed + 1)
+        if (out | edge).all() or not out.any():
+            out = edge = np.zeros_like(out)
+        train = ~(out | edge)
+        train_cells, train_values = cells[train], values[train]
         if one_core:
             estimate, eps = solve_in_background(train_cells, train_values, PREVIEW_SETTINGS)
         else:
             estimate, eps = self._solve(train_cells, train_values)
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
+        def part(mask):
+            return residual_variance(estimate, eps, cells[mask], values[mask], None if sigma is None else sigma[mask])
+
         table = table_from_log(estimate, eps, self._valid, cells, values)
         table.setflags(write=False)
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
-                  "log_rmse": log_rmse, "psnr": psnr,
-                  "seconds": time.perf_counter() - t0, "time": time.time()}
+                  "edge_held_out": int(edge.sum()), "log_rmse": log_rmse, "psnr": psnr,
+                  "interpolation": part(out), "extrapolation": part(edge)}
+        record["estimated_render_psnr"] = self._predicted_psnr(table, cells, values, sigma, record)
+        record.update(seconds=time.perf_counter() - t0, time=time.time())
         if self.track_reference:
             reference = self._reference_table()
             if reference is not None:
@@ -411,7 +448,7 @@ class OnlineReconstruction:
 
     def finish(self):
         """The final table from all readings (after a last held-out estimate); writes and scores it."""
-        cells, values, count = self._load()
+        cells, values, sigma, count = self._load()
         if self.final_estimate and (count > self._readings_in_estimate or not self._history):
             if self.holdout > 0 and cells.size >= 2:
                 self.update()
@@ -419,6 +456,8 @@ class OnlineReconstruction:
         table = reconstruct(cells, values, method="fast", noise=self.noise)
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
+        last = self.history[-1] if self._history else {}
+        estimated = self._predicted_psnr(table, cells, values, sigma, last)
         metrics = None
         reference = self._reference_table()
         if reference is not None:
@@ -437,12 +476,14 @@ class OnlineReconstruction:
             self.final_table = table
             self.final_path = path
             self.metrics = metrics
+            self.estimated_render_psnr = estimated
             self._readings_in_estimate = count
             if self._history:
                 self._history[-1]["final_version"] = self._version
         self._record(EventKind.RECONSTRUCTION, {"version": self._version, "readings": count,
                                         "seconds": self.final_seconds,
-                                        "path": None if path is None else str(path), "metrics": metrics})
+                                        "path": None if path is None else str(path), "metrics": metrics,
+                                        "estimated_render_psnr": estimated})
         return table
 
     def _record(self, kind, data):

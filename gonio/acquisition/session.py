@@ -63,6 +63,8 @@ class AcquireResult:
     seconds: float
     readings_per_s: float | None
     error_estimate: dict | None
+    #: The online estimate of the final table's render PSNR against the truth (no truth used); None if not made.
+    estimated_render_psnr: float | None
     metrics: dict | None
     table: str | None
 
@@ -185,7 +187,8 @@ class AcquireSession:
             run=run_id, state=state, reason=run.get("reason"), readings=progress["done"],
             planned=progress["planned"], seconds=seconds,
             readings_per_s=progress["session_readings"] / seconds if seconds > 0 else None,
-            error_estimate=status["error_estimate"], metrics=status["metrics"], table=status["final_path"])
+            error_estimate=status["error_estimate"], estimated_render_psnr=status["estimated_render_psnr"],
+            metrics=status["metrics"], table=status["final_path"])
 
 
 def acquire(store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY, reference=None,

@@ -77,6 +77,8 @@ class EventKind(enum.StrEnum):
     ESTIMATE = "estimate"
     #: A new version of the online reconstruction's table.
     RECONSTRUCTION = "reconstruction"
+    #: The lamp references of a run drifted out of the range the drift correction trusts: ``{"message", ...}``.
+    LAMP = "lamp"
 
 
 #: ``state -> states it may change to`` (setting the present state again is allowed too).

@@ -367,7 +367,9 @@ class RunOut(_Response):
     options: dict
     progress: Progress
     estimate: dict | None = Field(description="the latest online estimate: version, readings, held-out error "
-                                              "estimate, final")
+                                              "estimate, final, estimated_render_psnr (the predicted Metric 1 of "
+                                              "the final table, else of the latest version; no truth used), "
+                                              "estimated_render_psnr_of, estimated_render_psnr_covers")
     metrics: dict | None = Field(description="the final table against the reference (EVALUATION.md)")
 
 

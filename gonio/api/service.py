@@ -67,6 +67,22 @@ def plan_summary(plan_id, data):
     }
 
 
+#: What the ``estimated_render_psnr`` of a run view covers, for a reader of the API.
+ESTIMATE_COVERS = ("predicted render PSNR (Metric 1) of the table against the truth, without the truth: held-out "
+                   "residuals less the readings' noise, extended to the unmeasured and unreachable cells")
+
+
+def _estimated_psnr(last, final):
+    """The run view's ``estimated_render_psnr`` (the final table's, else the latest version's) and its scope."""
+    value, of = final, "final table"
+    if value is None and last:
+        value, of = last.get("estimated_render_psnr"), f"version at {last.get('readings')} readings"
+    if value is None:
+        return {"estimated_render_psnr": None, "estimated_render_psnr_of": None, "estimated_render_psnr_covers": None}
+    return {"estimated_render_psnr": value, "estimated_render_psnr_of": of,
+            "estimated_render_psnr_covers": ESTIMATE_COVERS}
+
+
 class Service:
     """The store, engine, online reconstructions, devices and simulators of one ``gonio serve``.
 
@@ -217,13 +233,14 @@ class Service:
         """A run's store row plus the last estimate and metrics recorded (for runs no reconstruction follows)."""
         version = self._row_versions.get(run_id, 0)
         row = self.store.get_run(run_id)
-        estimate = metrics = None
+        estimate = metrics = final_psnr = None
         for event in self.store.events(run_id, limit=100_000):
             if event["kind"] == EventKind.ESTIMATE:
                 estimate = event["data"]
             elif event["kind"] == EventKind.RECONSTRUCTION:
                 metrics = (event["data"] or {}).get("metrics")
-        row["_estimate"], row["_metrics"] = estimate, metrics
+                final_psnr = (event["data"] or {}).get("estimated_render_psnr")
+        row["_estimate"], row["_metrics"], row["_estimated_psnr"] = estimate, metrics, final_psnr
         with self._rows_lock:
             if self._row_versions.get(run_id, 0) == version:  # no state change while we read it
                 self._rows[run_id] = row
@@ -245,14 +262,16 @@ class Service:
             status = online.status()
             estimate = {"version": status["version"], "readings": status["readings"],
                         "error_estimate": status["error_estimate"], "final": status["final"],
-                        "error": status["error"]}
+                        "error": status["error"],
+                        **_estimated_psnr(status["error_estimate"], status["estimated_render_psnr"])}
             metrics = status["metrics"]
             if estimate["version"] == 0 and row["_estimate"] is not None:
                 estimate["previous"] = row["_estimate"]
         else:
             estimate = None if row["_estimate"] is None else {
                 "version": None, "readings": row["_estimate"].get("readings"), "error_estimate": row["_estimate"],
-                "final": self.reconstructions.table_path(run_id).is_file(), "error": None}
+                "final": self.reconstructions.table_path(run_id).is_file(), "error": None,
+                **_estimated_psnr(row["_estimate"], row.get("_estimated_psnr"))}
             metrics = row["_metrics"]
         return jsonable({
             "id": run_id, "plan_id": row["plan_id"], "device": row["device"], "device_id": device_id_of(row["device"]),

@@ -38,9 +38,10 @@ class RunBar:
         if progress["readings_per_s"]:
             postfix["rate"] = f"{progress['readings_per_s']:.0f}/s"
         if last and last.get("log_rmse") is not None:
-            psnr = last.get("psnr")
+            psnr = last.get("estimated_render_psnr")
             postfix["held-out"] = (f"{last['log_rmse']:.3f} log"
-                                   + (f", {psnr:.1f} dB" if psnr is not None else "") + f" (v{last['version']})")
+                                   + (f", est. {psnr:.1f} dB render" if psnr is not None else "")
+                                   + f" (v{last['version']})")
         if postfix:
             self.bar.set_postfix(postfix, refresh=False)
 
@@ -117,6 +118,8 @@ def cmd_acquire(args):
         last = result.error_estimate
         if last and last.get("log_rmse") is not None:
             print(f"held-out log error {last['log_rmse']:.4f} at {last['readings']:,} readings")
+        if result.estimated_render_psnr is not None:
+            print(f"estimated render PSNR of the final table (no truth used): {result.estimated_render_psnr:.2f} dB")
         if result.metrics:
             print_metrics(result.metrics)
         if result.table:
@@ -147,6 +150,8 @@ def add_demo(sub):
                    help=f"exposure of a reading in ms (default {DEFAULT_EXPOSURE_MS:g})")
     p.add_argument("--every", type=options.positive_int, default=None, metavar="K",
                    help="reconstruct online every K readings (default: four times per run)")
+    p.add_argument("--drift", type=options.finite_float, default=0.0, metavar="FRACTION_PER_HOUR",
+                   help="the simulated lamp's drift per rig hour, in [-1, 1] (gonio sim --drift; default 0)")
     p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",
                    help="folder of the store, table, picture and report (default ./gonio-demo)")
     p.add_argument("--json", action="store_true",
@@ -159,12 +164,14 @@ def cmd_demo(args):
 
     with RunBar(f"demo {material_name(args.material)}") as bar:
         result = run_demo(args.material, args.rate, args.seed, exposure_ms=args.exposure, every=args.every,
-                          out_dir=args.out, on_progress=bar, command=args.command)
+                          out_dir=args.out, on_progress=bar, command=args.command, drift=args.drift)
     if args.json:
         print_json(result.as_dict())
         return
     print(f"{result.material}: {result.readings:,} readings ({percent(args.rate)} plan) in "
           f"{result.acquisition_seconds:.1f} s ({result.readings_per_s:.0f}/s), total {result.seconds:.1f} s")
     print_metrics(result.metrics)
+    if result.estimated_render_psnr is not None:
+        print(f"estimated render PSNR (online, no truth used): {result.estimated_render_psnr:.2f} dB")
     for path in (result.table, result.png, result.report):
         print(f"wrote {path}")

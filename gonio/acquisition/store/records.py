@@ -78,6 +78,14 @@ class CalibrationRecords:
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (run_id, time, exposure_ms, gain, *ref, dark))
             return cursor.lastrowid
 
+    def calibrations(self, run_id) -> list[dict]:
+        """Every calibration of run ``run_id`` in id (time) order, as :meth:`latest_calibration` gives one."""
+        run_id = self._check_run(run_id)
+        found = self._conn().execute(
+            f"SELECT {', '.join(rows.CALIBRATION_COLUMNS)} FROM calibrations WHERE run_id = ? ORDER BY id",
+            (run_id,)).fetchall()
+        return [rows.calibration_dict(row) for row in found]
+
     def latest_calibration(self, run_id) -> dict | None:
         """The last calibration of run ``run_id``, or None.
 

@@ -157,8 +157,9 @@ function deviceLabel(run) {
   return `#${device.id} ${device.url}`;
 }
 
+/** The predicted render PSNR of the run's table against the truth (no truth used): final table, else latest version. */
 function heldOut(run) {
-  return run.estimate?.error_estimate?.psnr;
+  return run.estimate?.estimated_render_psnr ?? run.estimate?.error_estimate?.estimated_render_psnr;
 }
 
 function rateText(run) {
@@ -428,7 +429,9 @@ function renderRunHead(run) {
   ref("estimate").textContent = !estimate ? "none yet"
     : estimate.final ? `final table, ${fmt(estimate.readings)} readings`
     : estimate.version ? `version ${estimate.version}, ${fmt(estimate.readings)} readings` : "none yet";
-  ref("heldout").textContent = db(heldOut(run));
+  ref("heldout").textContent = db(heldOut(run))
+    + (run.estimate?.estimated_render_psnr_of ? ` (${run.estimate.estimated_render_psnr_of})` : "");
+  ref("heldout").title = run.estimate?.estimated_render_psnr_covers ?? "";
   const metrics = run.metrics;
   ref("metrics-item").hidden = !metrics;
   if (metrics) {
@@ -510,11 +513,13 @@ function renderHistory() {
   ref("history-plot").replaceChildren(historyPlot(app.history, run?.progress.planned, app.final));
   ref("history-rows").replaceChildren(...app.history.map((r) => h("tr", {},
     h("td", { class: "num" }, r.version ?? "–"), h("td", { class: "num" }, fmt(r.readings)),
+    h("td", { class: "num" }, db(r.estimated_render_psnr)),
     h("td", { class: "num" }, db(r.psnr)), h("td", { class: "num" }, r.log_rmse?.toFixed(4) ?? "–"),
     h("td", { class: "num" }, db(r.reference?.render_psnr)), h("td", {}, clock(r.time)))));
   if (app.final) {
     ref("history-rows").append(h("tr", { class: "final-row" },
-      h("td", {}, "final"), h("td", { class: "num" }, fmt(app.final.readings)), h("td", {}, "–"), h("td", {}, "–"),
+      h("td", {}, "final"), h("td", { class: "num" }, fmt(app.final.readings)),
+      h("td", { class: "num" }, db(app.final.estimated_render_psnr)), h("td", {}, "–"), h("td", {}, "–"),
       h("td", { class: "num" }, db(app.final.metrics?.render_psnr)), h("td", {}, clock(app.final.time))));
   }
 }
@@ -542,10 +547,12 @@ function describeEvent(event) {
     case "state":
       return `${d.previous ? `${d.previous} → ` : ""}${d.state}${d.reason ? `: ${d.reason}` : ""}`;
     case "estimate":
-      return `estimate ${d.version ?? ""} from ${fmt(d.readings)} readings: held-out PSNR ${db(d.psnr)}, `
+      return `estimate ${d.version ?? ""} from ${fmt(d.readings)} readings: estimated render PSNR `
+        + `${db(d.estimated_render_psnr)}, held-out PSNR ${db(d.psnr)}, `
         + `log RMSE ${d.log_rmse?.toFixed(4) ?? "–"} (${d.seconds?.toFixed(1) ?? "?"} s)`;
     case "reconstruction":
       return `final table from ${fmt(d.readings)} readings in ${d.seconds?.toFixed(1) ?? "?"} s`
+        + (d.estimated_render_psnr != null ? `, estimated render PSNR ${db(d.estimated_render_psnr)}` : "")
         + (d.metrics ? `: render PSNR ${db(d.metrics.render_psnr)}` : "");
     case "fault":
       return `${d.error ?? "fault"}: ${d.message ?? ""}${d.while ? ` (${d.while})` : ""}`;

@@ -37,13 +37,16 @@ function compact(n) {
  */
 export function historyPlot(estimates, planned, final = null) {
   const W = 560, H = 250, L = 50, R = 14, T = 12, B = 42;
-  const heldOut = estimates.filter((e) => Number.isFinite(e.psnr)).map((e) => [e.readings, e.psnr]);
+  // the predicted render PSNR against the truth where the record has one, else the held-out PSNR
+  const value = (e) => e.estimated_render_psnr ?? e.psnr;
+  const heldOut = estimates.filter((e) => Number.isFinite(value(e))).map((e) => [e.readings, value(e)]);
+  if (Number.isFinite(final?.estimated_render_psnr)) heldOut.push([final.readings, final.estimated_render_psnr]);
   const truth = estimates.filter((e) => Number.isFinite(e.reference?.render_psnr))
     .map((e) => [e.readings, e.reference.render_psnr]);
   if (Number.isFinite(final?.metrics?.render_psnr)) truth.push([final.readings, final.metrics.render_psnr]);
   const root = svg("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", class: "history-svg" });
   const title = heldOut.length
-    ? `Held-out PSNR over ${heldOut.length} estimate${heldOut.length > 1 ? "s" : ""}, latest `
+    ? `Estimated render PSNR over ${heldOut.length} estimate${heldOut.length > 1 ? "s" : ""}, latest `
       + `${heldOut.at(-1)[1].toFixed(1)} dB at ${heldOut.at(-1)[0]} readings`
     : "No estimate yet";
   root.append(svg("title", {}, title));
@@ -90,7 +93,7 @@ export function historyPlot(estimates, planned, final = null) {
 
   const legend = svg("g", { class: "legend-svg", transform: `translate(${L + 10} ${T + 8})` });
   legend.append(svg("circle", { cx: 6, cy: 0, r: 4, class: "heldout-marker" }));
-  legend.append(svg("text", { x: 16, y: 4 }, "held-out estimate (circles, solid)"));
+  legend.append(svg("text", { x: 16, y: 4 }, "estimated render PSNR, no truth used (circles, solid)"));
   if (truth.length) {
     legend.append(svg("rect", { x: 2, y: 12, width: 8, height: 8, class: "truth-marker" }));
     legend.append(svg("text", { x: 16, y: 20 }, "render PSNR against the reference (squares, dashed)"));
