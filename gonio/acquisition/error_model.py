@@ -49,10 +49,19 @@ __all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", 
 
 #: Width (grid steps) of the band of reachable cells next to the unreachable ones held out as extrapolation.
 EDGE_WIDTH = 3.0
+#: Error of a measured cell of the table = this times its reading's log sd.
+MEASURED_GAIN = 1.0
 #: Error of an unmeasured reachable cell of the table = this times the interpolation residual's sd.
-INTERPOLATION_GAIN = 1.0
-#: Error of a cell out of reach = this times the extrapolation residual's sd.
+INTERPOLATION_GAIN = 0.55
+#: Error of a cell out of reach at :data:`EXTRAPOLATION_DISTANCE` grid steps from the reachable region =
+#: this times the extrapolation residual's sd ...
 EXTRAPOLATION_GAIN = 1.0
+EXTRAPOLATION_DISTANCE = 2.0
+#: ... and its mean square grows as the distance to this power.
+EXTRAPOLATION_POWER = 1.0
+#: The extrapolation's mean square log error at :data:`EXTRAPOLATION_DISTANCE` is taken as at least this:
+#: the reachable edge cannot show what a material does at the grazing angles out of reach.
+EXTRAPOLATION_FLOOR = 0.015
 #: Monte Carlo draws of the perturbed render.
 DRAWS = 2
 
@@ -73,6 +82,16 @@ def log_sigma(values, sigma, eps):
     sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
     out = sigma / (np.maximum(values, 0.0) + eps)
     return np.where(np.isfinite(out), out, 0.0)
+
+
+@functools.lru_cache(maxsize=4)
+def _distance_to_reach(reach_bytes):
+    from scipy.ndimage import distance_transform_edt
+
+    reach = np.frombuffer(reach_bytes, dtype=bool).reshape(geometric_valid_mask().shape)
+    distance = distance_transform_edt(~reach).reshape(-1) if reach.any() else np.zeros(reach.size)
+    distance.setflags(write=False)
+    return distance
 
 
 @functools.lru_cache(maxsize=4)
@@ -118,26 +137,36 @@ def residual_variance(estimate, eps, cells, values, sigma=None):
     return {"cells": int(cells.size), "raw": raw, "noise": noise, "model": max(raw - noise, 0.1 * raw)}
 
 
-def cell_sd(measured, measured_sd, reach, interpolation, extrapolation,
-            interpolation_gain=INTERPOLATION_GAIN, extrapolation_gain=EXTRAPOLATION_GAIN):
+def cell_sd(measured, measured_sd, reach, interpolation, extrapolation, *, measured_gain=None,
+            interpolation_gain=None, extrapolation_gain=None, extrapolation_power=None, extrapolation_floor=None):
     """Per cell (flat, ``N_CELLS``) the predicted sd of the table's log error against the truth.
 
     ``measured``: the flat cells holding a reading in the table, with
-    ``measured_sd`` their readings' log sd ``(n,)`` (at most the
-    interpolation error: a fit that smooths a noisy reading does no worse
-    than its neighbours); other reachable cells: ``interpolation`` (a mean
-    square) times the gain squared; the valid cells out of reach:
-    ``extrapolation``.  Cells outside the valid region: 0 (never rendered).
+    ``measured_sd`` their readings' log sd ``(n,)`` (times
+    :data:`MEASURED_GAIN`); other reachable cells: the sd of
+    ``interpolation`` (a mean square) times :data:`INTERPOLATION_GAIN`; a
+    valid cell out of reach at ``d`` grid steps from the reachable region:
+    the sd of ``extrapolation`` (at least :data:`EXTRAPOLATION_FLOOR`) times :data:`EXTRAPOLATION_GAIN` times
+    ``(d / EXTRAPOLATION_DISTANCE) ** (EXTRAPOLATION_POWER / 2)``.  Cells
+    outside the valid region: 0 (never rendered).  The keywords override the constants.
     """
+    measured_gain = MEASURED_GAIN if measured_gain is None else measured_gain
+    interpolation_gain = INTERPOLATION_GAIN if interpolation_gain is None else interpolation_gain
+    extrapolation_gain = EXTRAPOLATION_GAIN if extrapolation_gain is None else extrapolation_gain
+    power = EXTRAPOLATION_POWER if extrapolation_power is None else extrapolation_power
+    floor = EXTRAPOLATION_FLOOR if extrapolation_floor is None else extrapolation_floor
     valid = geometric_valid_mask().reshape(-1)
-    reach = np.asarray(reach, dtype=bool).reshape(-1)
+    reach = np.ascontiguousarray(reach, dtype=bool)
+    distance = _distance_to_reach(reach.tobytes())
+    reach = reach.reshape(-1)
     s_int = interpolation_gain * np.sqrt(max(float(interpolation), 0.0))
-    s_ext = extrapolation_gain * np.sqrt(max(float(extrapolation), 0.0))
+    s_ext = extrapolation_gain * np.sqrt(max(float(extrapolation), floor, 0.0))
     sd = np.zeros(valid.size)
     sd[valid & reach] = s_int
-    sd[valid & ~reach] = s_ext
+    out = valid & ~reach
+    sd[out] = s_ext * (distance[out] / EXTRAPOLATION_DISTANCE) ** (power / 2)
     measured = np.asarray(measured, dtype=np.int64).reshape(-1)
-    sd[measured] = np.minimum(np.asarray(measured_sd, dtype=float).reshape(-1), s_int)
+    sd[measured] = measured_gain * np.asarray(measured_sd, dtype=float).reshape(-1)
     return sd
 
 
