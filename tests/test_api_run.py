@@ -125,6 +125,8 @@ def test_a_run_through_the_api(server, tmp_path):
     # no bench has the case)
     assert final["progress"]["eta_s"] == 0 and final["metrics"]["render_psnr"] > 36.1
     assert final["estimate"]["error_estimate"]["log_rmse"] > 0
+    assert final["estimate"]["estimated_render_psnr"] > 20 and final["estimate"]["estimated_render_psnr_of"] == \
+        "final table" and "truth" in final["estimate"]["estimated_render_psnr_covers"]
 
     # 20 pollers while it acquired and reconstructed: every answer 200, readings done never decreasing
     latencies = sorted(t for p in pollers for t in p.latencies)

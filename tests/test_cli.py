@@ -109,6 +109,7 @@ USER_ERRORS = [
     ("unknown material", ["sim", "--material", "no-such", "--listen", "socket://127.0.0.1:0"],
      ["no-such", "unknown material"]),
     ("demo on a missing table", ["demo", "--material", "{f}/none.binary", "--out", "{f}/demo"], ["none.binary"]),
+    ("demo --drift out of range", ["demo", "--drift", "5", "--out", "{f}/demo"], ["drift 5.0", "[-1, 1]"]),
     ("bad --listen", ["sim", "--material", "fabric", "--listen", "bogus"], ["bogus", "socket://HOST:PORT"]),
     ("bad --rate", ["plan", "--rate", "abc", "-o", "{f}/p.json"], ["--rate", "(0, 1]"]),
     ("bad --block", ["plan", "--rate", "0.01", "--block", "0x1x1", "-o", "{f}/p.json"], ["--block"]),

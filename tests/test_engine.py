@@ -447,8 +447,10 @@ def test_demo_json_on_glossy_plastic(tmp_path):
     # case, is also benchmarks/results/service.json's final table, 40.51 dB)
     assert record["render_psnr"] > 38.2
     assert record["readings"] == record["planned"] > 40_000
-    for key in ("paper_psnr", "log_rmse", "seconds"):
+    for key in ("paper_psnr", "log_rmse", "seconds", "estimated_render_psnr"):
         assert isinstance(record[key], float)
+    # the online estimate of the final table, made without the truth, predicts its Metric 1
+    assert abs(record["estimated_render_psnr"] - record["render_psnr"]) < 4.0
     for key in ("table", "png", "report", "db"):
         assert os.path.isfile(record[key]), key
     assert "render PSNR" in open(record["report"], encoding="utf-8").read()

@@ -99,7 +99,10 @@ def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_ta
     history = online.history
     assert [h["readings"] for h in history] == [350, 700]
     assert [h["version"] for h in history] == [1, 2]
-    assert all(h["held_out"] > 0 and h["training"] + h["held_out"] == h["readings"] for h in history)
+    assert all(h["held_out"] > 0 and h["training"] + h["held_out"] + h["edge_held_out"] == h["readings"]
+               for h in history)
+    # the noise-aware figures: residuals at both held-out sets and a predicted render PSNR of the version
+    assert all(h["interpolation"]["cells"] == h["held_out"] and h["estimated_render_psnr"] > 20 for h in history)
     assert online.current()["table"].shape == (90, 90, 180, 3) and not online.current()["final"]
     # every version is an "estimate" event with the figures of the history
     estimates = estimates_of(store, run_id)
@@ -121,6 +124,7 @@ def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_ta
     assert final["version"] == 3 and final["readings"] == 700 and final["path"] == str(output)
     status = online.status()
     assert status["final"] and status["final_path"] == str(output) and status["error"] is None
+    assert status["estimated_render_psnr"] == final["estimated_render_psnr"] > 20
 
 
 def test_held_out_cells_are_kept_out_of_the_fit(store, plan, truth):
@@ -132,7 +136,7 @@ def test_held_out_cells_are_kept_out_of_the_fit(store, plan, truth):
     add_readings(store, run_id, plan, truth, 0, 600, scale=lambda cell: 100.0 if cell in bright else 1.0)
     online = OnlineReconstruction(store, run_id, holdout=0.05, seed=7, record_events=False)
     record = online.update()
-    assert record["held_out"] == out.sum() > 0 and record["training"] == (~out).sum()
+    assert record["held_out"] == out.sum() > 0 and record["training"] == (~out).sum() - record["edge_held_out"]
     # scored against readings it did not fit, the estimate is off by about log(100) = 4.6
     assert record["log_rmse"] > 3.0
     # the published table still carries every reading, held-out ones included

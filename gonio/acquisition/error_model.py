@@ -200,7 +200,7 @@ def predicted_render_psnr(table, sd, eps, seed=0, draws=DRAWS):
         mse = 0.0
         for _ in range(draws):
             z = rng.standard_normal(rho.shape) * sd[unique][:, None]
-            perturbed = np.maximum((rho + eps) * np.exp(z) - eps, 0.0)
+            perturbed = np.where(z == 0, rho, np.maximum((rho + eps) * np.exp(z) - eps, 0.0))
             t_hat = np.clip(perturbed[inverse] * cosines[:, None] / e, 0, 1) ** (1 / GAMMA)
             mse += float(np.sum((t - t_hat) ** 2)) / (3 * n_sphere) / draws
         values.append(float("inf") if mse == 0 else 10 * np.log10(1.0 / mse))

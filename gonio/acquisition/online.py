@@ -32,9 +32,16 @@ every start and resume.
 (``holdout``, 5 %) of the cells, the same in every version whatever the
 order of the readings, is kept out of the intermediate reconstructions, and
 the estimate is scored at those cells against their readings (held-out log
-RMS and a render-like PSNR, :mod:`gonio.acquisition.holdout`); each version
-is stored as an event ``estimate``, the final table as an event
-``reconstruction``.
+RMS and a render-like PSNR, :mod:`gonio.acquisition.holdout`).  Blocks of
+the cells at the edge of the reachable region are held out too, and both
+sets' residuals, less the readings' own noise (their ``sigma`` when the
+store has it), give ``estimated_render_psnr``: the predicted Metric 1 of
+the version's table against the truth, unmeasured and unreachable cells
+included (:mod:`gonio.acquisition.error_model`); the final table gets one
+from the last version's residuals.  Each version is stored as an event
+``estimate``, the final table as an event ``reconstruction``.  Readings
+are corrected for lamp drift (:mod:`gonio.acquisition.drift`) before every
+reconstruction; a lamp out of range is an event ``lamp``, once.
 
 Held-out readings still go into every published table (written over the
 estimate at their cells); the **final** table is a fresh cold ``fast``
@@ -54,9 +61,9 @@ the whole GIL to the acquisition and the service (why previews are cold
 solves: docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an
-early version is scored on the part of the table measured so far; cells the
-rig cannot reach (grazing angles) are never scored, so the estimate says
-nothing about how well they are filled in.
+early version is scored on the part of the table measured so far; how well
+the cells the rig cannot reach are filled in is extrapolated from the edge
+blocks (and a floor calibrated on tuning materials), never measured.
 """
 
 from __future__ import annotations
@@ -376,9 +383,6 @@ class OnlineReconstruction:
             sigma = sigma[inside]
         return cells[inside], values[inside], sigma, int(np.asarray(arrays["cells"]).size)
 
-    def _predicted_psnr(self, table, cells, values, sigma, record):
-        return table_psnr_estimate(table, cells, values, sigma, self._reach, record)
-
     def _solve(self, cells, values):
         """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
         return solve_preview(cells, values, PREVIEW_SETTINGS)
@@ -429,7 +433,7 @@ class OnlineReconstruction:
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
                   "edge_held_out": int(edge.sum()), "log_rmse": log_rmse, "psnr": psnr,
                   "interpolation": part(out), "extrapolation": part(edge)}
-        record["estimated_render_psnr"] = self._predicted_psnr(table, cells, values, sigma, record)
+        record["estimated_render_psnr"] = table_psnr_estimate(table, cells, values, sigma, self._reach, record)
         record.update(seconds=time.perf_counter() - t0, time=time.time())
         if self.track_reference:
             reference = self._reference_table()
@@ -457,7 +461,7 @@ class OnlineReconstruction:
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}
-        estimated = self._predicted_psnr(table, cells, values, sigma, last)
+        estimated = table_psnr_estimate(table, cells, values, sigma, self._reach, last)
         metrics = None
         reference = self._reference_table()
         if reference is not None:
