@@ -215,7 +215,10 @@ def run_reach(store, run_id):
     run = store.get_run(run_id)
     if run is not None and run.get("plan_id") is not None:
         rig = store.get_plan(run["plan_id"]).get("rig")
-    model = RigModel.from_dict(rig) if rig else RigModel.default()
+    default = RigModel.default()
+    model = RigModel.from_dict(rig) if rig else default
+    if model == default:
+        model = default  # its reach is computed once per process (about a second)
     return model.reachable_mask() & geometric_valid_mask()
 
 
