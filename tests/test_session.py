@@ -35,7 +35,9 @@ def test_acquire_reports_progress_and_collects_the_record(store, tmp_path):
     assert done == sorted(done) and done[-1] == len(plan)
     assert store.get_run(result.run)["readings"] == len(plan)
     assert list(result.as_dict()) == ["run", "state", "reason", "readings", "planned", "seconds",
-                                      "readings_per_s", "error_estimate", "metrics", "table"]
+                                      "readings_per_s", "error_estimate", "estimated_render_psnr", "metrics",
+                                      "table"]
+    assert result.estimated_render_psnr > 20  # the final table's, from the last held-out version
 
 
 def test_acquire_on_a_dead_port_returns_a_failed_run(store):
@@ -66,7 +68,8 @@ def _demo_result():
         table="out/fabric.binary", png="out/comparison.png", report="out/report.md", db="out/demo.sqlite", run=1,
         state="completed", planned=100, material="fabric", rate=0.05, seed=0, device="socket://127.0.0.1:9",
         acquisition_seconds=3.0, readings_per_s=30.0, final_reconstruction_seconds=4.0, exposure_ms=20.0,
-        saturation_retries=2, error_estimate=None, timings={"setup": 1.0}, command="gonio demo",
+        saturation_retries=2, error_estimate=None, estimated_render_psnr=41.25, timings={"setup": 1.0},
+        command="gonio demo",
         history=[{"version": 1, "readings": 50, "log_rmse": 0.5, "psnr": None, "seconds": 1.0}])
 
 
@@ -75,7 +78,8 @@ def test_the_demo_record_keeps_the_order_of_gonio_demo_json():
     assert list(record) == ["render_psnr", "paper_psnr", "log_rmse", "readings", "seconds", "table", "png",
                             "report", "db", "run", "state", "planned", "material", "rate", "seed", "device",
                             "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds",
-                            "exposure_ms", "saturation_retries", "error_estimate", "timings", "command"]
+                            "exposure_ms", "saturation_retries", "error_estimate", "estimated_render_psnr",
+                            "timings", "command"]
 
 
 def test_the_demo_report():
@@ -83,6 +87,7 @@ def test_the_demo_report():
     text = demo_report(result.as_dict(), {"rate": 0.05, "entries": 100}, result.history)
     assert text.startswith("# gonio demo: fabric\n\nCommand: `gonio demo`\n")
     assert "- run 1: completed, 90 readings of 100 planned, stored in `demo.sqlite`" in text
-    assert "| 1 | 50 | 0.5000 | – | 1.00 |" in text
+    assert "| 1 | 50 | 0.5000 | – | – | 1.00 |" in text
+    assert "estimated render PSNR (no truth used): 41.25 dB." in text
     assert "- render PSNR (metric 1)  40.50 dB" in text and "- log RMSE (metric 3)     0.3500" in text
     assert text.endswith("Total: 12.0 s. Picture: `comparison.png`.\n")
