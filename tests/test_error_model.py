@@ -8,7 +8,7 @@ import pytest
 from scipy.ndimage import distance_transform_edt
 
 from gonio.acquisition import error_model as em
-from gonio.acquisition.holdout import held_out_blocks, unique_sigma
+from gonio.acquisition.holdout import held_out_blocks
 from gonio.devices.rig_model import RigModel
 from gonio.reconstruction.geometry import geometric_valid_mask
 from gonio.reconstruction.materials import builtin_table
@@ -72,17 +72,6 @@ def test_block_hold_outs_take_whole_blocks():
     for block in np.unique(key)[:200]:
         assert len(set(out[key == block])) == 1
     np.testing.assert_array_equal(out, held_out_blocks(cells[::-1], 0.4, seed=1)[::-1])  # order free
-
-
-def test_repeated_cells_combine_their_sigma():
-    cells = np.array([5, 3, 5, 5, 9])
-    values = np.array([[1.0] * 3, [2.0] * 3, [3.0] * 3, [np.nan] * 3, [4.0] * 3])
-    sigma = np.array([[0.3] * 3, [0.1] * 3, [0.4] * 3, [9.0] * 3, [np.nan] * 3])
-    unique, mean, sd = unique_sigma(cells, values, sigma)
-    np.testing.assert_array_equal(unique, [3, 5, 9])
-    np.testing.assert_allclose(mean[:, 0], [2.0, 2.0, 4.0])
-    np.testing.assert_allclose(sd[:, 0], [0.1, 0.25, 0.0])  # sqrt(0.09 + 0.16) / 2; unknown -> 0
-    assert unique_sigma(cells, values, None)[2] is None
 
 
 def test_cell_errors_by_region(reach):

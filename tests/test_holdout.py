@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gonio.acquisition.holdout import held_out, held_out_error, unique_readings
+from gonio.acquisition.holdout import held_out, held_out_error
 from gonio.reconstruction.geometry import geometric_valid_mask
+from gonio.reconstruction.readings import combine_readings
 from gonio.reconstruction.transforms import to_log
 
 
@@ -29,14 +30,14 @@ def test_held_out_choice_of_a_cell_ignores_the_other_cells_and_share_zero_holds_
     assert mask[held_out(cells, 0.05, seed=0)].all()  # a smaller share holds out a subset
 
 
-def test_unique_readings_averages_repeats_drops_missing_and_sorts():
+def test_combined_readings_average_repeats_drop_missing_and_sort():
     cells = [5, 2, 5, 9, 2, 7]
     values = [[1, 1, 1], [2, 2, 2], [3, 3, 3], [4, 4, 4], [np.nan, 0, 0], [6, 6, 6]]
-    unique, mean = unique_readings(cells, values)
+    unique, mean, _ = combine_readings(cells, values)
     np.testing.assert_array_equal(unique, [2, 5, 7, 9])
     np.testing.assert_array_equal(mean, [[2, 2, 2], [2, 2, 2], [6, 6, 6], [4, 4, 4]])
     # each cell once already: only sorted (stable), values with them
-    unique, same = unique_readings([3, 1, 2], [[3, 3, 3], [1, 1, 1], [2, 2, 2]])
+    unique, same, _ = combine_readings([3, 1, 2], [[3, 3, 3], [1, 1, 1], [2, 2, 2]])
     np.testing.assert_array_equal(unique, [1, 2, 3])
     np.testing.assert_array_equal(same[:, 0], [1, 2, 3])
 

@@ -3,17 +3,18 @@
 import numpy as np
 import pytest
 
-from gonio.acquisition.holdout import unique_readings
 from gonio.reconstruction.readings import combine_readings
 
 
-def test_without_sigma_it_is_the_plain_mean_holdout_takes():
+def test_without_sigma_it_is_the_plain_mean():
     rng = np.random.default_rng(0)
     cells = rng.integers(0, 50, 200)
     values = rng.random((200, 3))
     values[7, 1] = np.nan
     got_cells, got_values, got_sigma = combine_readings(cells, values)
-    want_cells, want_values = unique_readings(cells, values)
+    keep = np.isfinite(values).all(axis=1)
+    want_cells = np.unique(cells[keep])
+    want_values = np.array([values[keep][cells[keep] == c].mean(axis=0) for c in want_cells])
     assert got_sigma is None
     np.testing.assert_array_equal(got_cells, want_cells)
     np.testing.assert_allclose(got_values, want_values)

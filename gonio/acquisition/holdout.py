@@ -17,7 +17,7 @@ against their readings (:func:`held_out_error`):
 
 ::
 
-    cells, values = unique_readings(arrays["cells"], arrays["reflectance"])
+    cells, values, _ = combine_readings(arrays["cells"], arrays["reflectance"])   # gonio.reconstruction.readings
     out = held_out(cells, 0.05, seed=0)                  # bool mask over cells
     estimate, eps = solve(cells[~out], values[~out])     # a log estimate (3, *GRID)
     log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
@@ -32,8 +32,7 @@ import numpy as np
 from ..reconstruction.geometry import incoming_cosine
 from ..reconstruction.transforms import from_log, to_log
 
-__all__ = ["EXPOSURE_PERCENTILE", "GAMMA", "held_out", "held_out_blocks", "held_out_error", "unique_readings",
-           "unique_sigma"]
+__all__ = ["EXPOSURE_PERCENTILE", "GAMMA", "held_out", "held_out_blocks", "held_out_error"]
 
 #: Display gamma and exposure percentile of the held-out render-like PSNR (as EVALUATION.md).
 GAMMA = 2.2
@@ -73,42 +72,6 @@ def held_out_blocks(cells, share, seed=0, block=BLOCK):
     bj, bk = -(-90 // block[1]), -(-180 // block[2])
     blocks = ((i // block[0]) * bj + j // block[1]) * bk + k // block[2]
     return held_out(blocks, share, seed)
-
-
-def unique_sigma(cells, values, sigma):
-    """:func:`unique_readings` with the sd of each cell's mean: ``(cells, values, sigma)``.
-
-    ``sigma`` ``(n, 3)`` (NaN: unknown, counted as 0) or None (then None
-    out); a repeated cell's sd is ``sqrt(sum sigma**2) / count``.
-    """
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-    values = np.asarray(values, dtype=float).reshape(-1, 3)
-    unique, mean = unique_readings(cells, values)
-    if sigma is None:
-        return unique, mean, None
-    sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
-    keep = np.isfinite(values).all(axis=1)
-    kept_cells, variance = cells[keep], np.nan_to_num(sigma[keep], nan=0.0) ** 2
-    index = np.searchsorted(unique, kept_cells)
-    sums = np.zeros((unique.size, 3))
-    np.add.at(sums, index, variance)
-    counts = np.bincount(index, minlength=unique.size)[:, None]
-    return unique, mean, np.sqrt(sums) / np.maximum(counts, 1)
-
-
-def unique_readings(cells, values):
-    """Cells once each, repeated readings of a cell averaged; rows with a missing value dropped."""
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-    values = np.asarray(values, dtype=float).reshape(-1, 3)
-    keep = np.isfinite(values).all(axis=1)
-    cells, values = cells[keep], values[keep]
-    unique, inverse, counts = np.unique(cells, return_inverse=True, return_counts=True)
-    if unique.size == cells.size:
-        order = np.argsort(cells, kind="stable")
-        return cells[order], values[order]
-    sums = np.zeros((unique.size, 3))
-    np.add.at(sums, inverse, values)
-    return unique, sums / counts[:, None]
 
 
 @functools.cache

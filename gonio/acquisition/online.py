@@ -45,13 +45,11 @@ reconstruction; a lamp out of range is an event ``lamp``, once.
 
 Held-out readings still go into every published table (written over the
 estimate at their cells); the **final** table is a fresh cold ``fast``
-reconstruction from all readings (exactly
-:func:`gonio.reconstruction.reconstruct.reconstruct`), preceded by a last
-held-out estimate at the final number of readings, written as MERL
-``.binary`` when ``output`` is given and scored with
-:func:`gonio.reconstruction.metrics.evaluate` when a reference table is known
-(``reference=`` or the run's ``reference``: a built-in material name or a
-``.binary`` path).
+reconstruction from all readings, each weighed by its ``sigma``
+(:func:`gonio.reconstruction.reconstruct.reconstruct`), after a last
+held-out estimate, written as MERL ``.binary`` when ``output`` is given and
+scored with :func:`gonio.reconstruction.metrics.evaluate` when a reference
+is known (``reference=`` or the run's: a built-in name or a ``.binary``).
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
 solve cut to :data:`PREVIEW_SETTINGS` (fewer iterations), and while the run is still measuring it runs on
@@ -77,10 +75,11 @@ import numpy as np
 
 from ..jsonable import jsonable
 from ..reconstruction.geometry import geometric_valid_mask
+from ..reconstruction.readings import combine_readings
 from ..reconstruction.reconstruct import reconstruct, table_from_log
 from .drift import correct_drift, lamp_check
 from .error_model import edge_band, residual_variance, run_reach, table_psnr_estimate
-from .holdout import held_out, held_out_blocks, held_out_error, unique_sigma
+from .holdout import held_out, held_out_blocks, held_out_error
 from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
 from .states import EventKind, RunState
 
@@ -377,15 +376,15 @@ class OnlineReconstruction:
             self._lamp_flagged = True
             log.warning("run %s: %s", self.run_id, problem["message"])
             self._record(EventKind.LAMP, problem)
-        cells, values, sigma = unique_sigma(arrays["cells"], reflectance, sigma)
+        cells, values, sigma = combine_readings(arrays["cells"], reflectance, sigma)
         inside = self._valid.reshape(-1)[cells]
         if sigma is not None:
             sigma = sigma[inside]
         return cells[inside], values[inside], sigma, int(np.asarray(arrays["cells"]).size)
 
-    def _solve(self, cells, values):
+    def _solve(self, cells, values, sigma=None):
         """``(log estimate (3, *GRID), eps)`` of a preview fast reconstruction from these readings."""
-        return solve_preview(cells, values, PREVIEW_SETTINGS)
+        return solve_preview(cells, values, PREVIEW_SETTINGS, sigma=sigma)
 
     def _reference_table(self):
         if self._reference is not None:
@@ -420,10 +419,11 @@ class OnlineReconstruction:
             out = edge = np.zeros_like(out)
         train = ~(out | edge)
         train_cells, train_values = cells[train], values[train]
+        train_sigma = None if sigma is None else sigma[train]
         if one_core:
-            estimate, eps = solve_in_background(train_cells, train_values, PREVIEW_SETTINGS)
+            estimate, eps = solve_in_background(train_cells, train_values, PREVIEW_SETTINGS, sigma=train_sigma)
         else:
-            estimate, eps = self._solve(train_cells, train_values)
+            estimate, eps = self._solve(train_cells, train_values, train_sigma)
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
         def part(mask):
             return residual_variance(estimate, eps, cells[mask], values[mask], None if sigma is None else sigma[mask])
@@ -457,7 +457,7 @@ class OnlineReconstruction:
             if self.holdout > 0 and cells.size >= 2:
                 self.update()
         t0 = time.perf_counter()
-        table = reconstruct(cells, values, method="fast", noise=self.noise)
+        table = reconstruct(cells, values, method="fast", noise=self.noise, sigma=sigma)
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}
