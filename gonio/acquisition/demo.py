@@ -22,12 +22,15 @@ plan, readings and table; only the timings differ from one run to the next.
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from ..devices.affinity import companion_cpu, pin
 from ..devices.rig_model import RigModel
+from ..devices.serial_rig import SerialRig
 from ..errors import one_line
 from ..reconstruction.materials import BUILTIN, UnknownMaterial, check_material, material_table
 from ..reconstruction.metrics import metric_lines
@@ -192,6 +195,12 @@ def _prepare_out(out):
     return db
 
 
+def _colocated_rig(device, *, rig, cpu):
+    """The run's device factory (called in the run's thread): that thread goes on the simulator's CPU."""
+    pin(0, cpu)
+    return SerialRig(device, rig=rig)
+
+
 def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=None, every=None,
              out_dir=DEFAULT_OUT, on_progress=None, command=None, drift=0.0, *, exposure=None,
              max_exposure_ms=None, exposure_target=None, exposure_budget=None) -> DemoResult:
@@ -237,7 +246,8 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
 
     # The simulator builds its table while we plan; the truth is built in the background of the run.
     work = _Background()
-    work.start("sim", lambda: start_simulator(material, "--speed", "0", "--drift", repr(drift)))
+    cpu = companion_cpu()  # the simulator and the run thread that talks to it share a CPU (devices/affinity.py)
+    work.start("sim", lambda: start_simulator(material, "--speed", "0", "--drift", repr(drift), cpu=cpu))
     rig = RigModel.default()
     plan_options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
     plan_options.update(exposure=exposure, max_exposure_ms=max_exposure_ms, exposure_target=exposure_target,
@@ -258,7 +268,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         run_id = store.create_run(plan_id, url, reference=material)
         planned = len(plan)
         every = every or max(1000, -(-planned // 4))
-        engine = RunEngine(store, rig=rig)
+        engine = RunEngine(store, rig=rig, device_factory=functools.partial(_colocated_rig, rig=rig, cpu=cpu))
         # a last held-out estimate at the final readings (a preview's time): the final table's estimate
         online = OnlineReconstruction(store, run_id, every=every, output=table_path,
                                       reference=lambda: work.join("truth"))

@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..devices.affinity import companion_cpu, pin
 from ..devices.base import DeviceConnectionError
 from ..files import write_atomic
 from .errors import ServiceError, UnknownDevice
@@ -89,6 +90,8 @@ class DeviceRegistry:
         self.store = None
         self._devices: dict[int, DeviceState] = {}
         self._lock = threading.Lock()
+        #: Simulators run here, and a run thread opening one moves here too (gonio/devices/affinity.py).
+        self.simulator_cpu = companion_cpu()
 
     # ------------------------------------------------------------------ life cycle
 
@@ -164,7 +167,8 @@ class DeviceRegistry:
             state.ready.clear()
             state.status, state.error = "starting", None
             try:
-                proc, url = start_simulator(state.spec["material"], *self._simulator_command(state.spec))
+                proc, url = start_simulator(state.spec["material"], *self._simulator_command(state.spec),
+                                            cpu=self.simulator_cpu)
             except (SimulatorStartError, OSError) as error:
                 state.status, state.error, state.url, state.proc = "failed", str(error), None, None
                 log.error("simulator of device %s did not start: %s", state.id, error)
@@ -208,7 +212,10 @@ class DeviceRegistry:
         return state.url
 
     def open_device(self, device):
-        """The engine's device factory: ``device:ID`` -> the device's port, else the port URL itself."""
+        """The engine's device factory: ``device:ID`` -> the device's port, else the port URL itself.
+
+        Called in the run's thread; for a simulator it pins that thread to the simulator's CPU.
+        """
         from ..devices.serial_rig import SerialRig
 
         device_id = device_id_of(device)
@@ -217,7 +224,10 @@ class DeviceRegistry:
         state = self._devices.get(device_id)
         if state is None:
             raise DeviceConnectionError(f"device {device_id} is not registered with this service")
-        return SerialRig(self._url_of(state), rig=self.rig)
+        url = self._url_of(state)
+        if state.kind != "port":
+            pin(0, self.simulator_cpu)  # called in the run's thread: it goes next to its simulator
+        return SerialRig(url, rig=self.rig)
 
     # ------------------------------------------------------------------ registering and views
 

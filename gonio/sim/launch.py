@@ -32,6 +32,7 @@ import subprocess
 import tempfile
 import time
 
+from ..devices.affinity import pin
 from ..errors import GonioError
 from ..self_command import gonio_command
 
@@ -96,8 +97,11 @@ def _read_line(proc, timeout):
     return data.split(b"\n", 1)[0].decode("utf-8", errors="replace").strip()
 
 
-def start_simulator(material="glossy-plastic", *extra_args, pty=False, timeout=START_TIMEOUT, env=None):
+def start_simulator(material="glossy-plastic", *extra_args, pty=False, timeout=START_TIMEOUT, env=None, cpu=None):
     """Start ``gonio sim``; ``(Popen, address)`` once it listens.
+
+    ``cpu``: run the simulator on that CPU only (:func:`gonio.devices.affinity.pin`;
+    pin the thread that talks to it there too).
 
     ``address`` is ``socket://127.0.0.1:PORT`` (the real port) or the pty's
     device path.  ``extra_args`` are further ``gonio sim`` options (strings
@@ -111,6 +115,7 @@ def start_simulator(material="glossy-plastic", *extra_args, pty=False, timeout=S
     proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env)
     proc.stderr_log = log
     _RUNNING.add(proc)
+    pin(proc.pid, cpu)
     try:
         line = _read_line(proc, timeout)
     except BaseException:
@@ -153,9 +158,9 @@ def stop_simulator(proc, timeout=5.0):
 
 
 @contextlib.contextmanager
-def simulator(material="glossy-plastic", *extra_args, pty=False, timeout=START_TIMEOUT, env=None):
+def simulator(material="glossy-plastic", *extra_args, pty=False, timeout=START_TIMEOUT, env=None, cpu=None):
     """Context manager around :func:`start_simulator`: yields ``(Popen, address)``, always stops it."""
-    proc, address = start_simulator(material, *extra_args, pty=pty, timeout=timeout, env=env)
+    proc, address = start_simulator(material, *extra_args, pty=pty, timeout=timeout, env=env, cpu=cpu)
     try:
         yield proc, address
     finally:
