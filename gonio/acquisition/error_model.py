@@ -49,19 +49,23 @@ __all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", 
 
 #: Width (grid steps) of the band of reachable cells next to the unreachable ones held out as extrapolation.
 EDGE_WIDTH = 3.0
+# The gains are calibrated on four tuning materials no target scores (alum-bronze, blue-acrylic,
+# beige-fabric, cherry-235: gonio demo at 5 %, auto exposure, readings weighed by their sigma), choosing
+# the smallest worst error over them (-1.8, -0.9, +1.4, -2.1 dB); the seeds are scored with them.
 #: Error of a measured cell of the table = this times its reading's log sd.
 MEASURED_GAIN = 1.0
-#: Error of an unmeasured reachable cell of the table = this times the interpolation residual's sd.
-INTERPOLATION_GAIN = 0.55
+#: Error of an unmeasured reachable cell of the table = this times the interpolation residual's sd (the
+#: final solve, with every iteration and every reading, interpolates far better than the preview scored).
+INTERPOLATION_GAIN = 0.1
 #: Error of a cell out of reach at :data:`EXTRAPOLATION_DISTANCE` grid steps from the reachable region =
 #: this times the extrapolation residual's sd ...
-EXTRAPOLATION_GAIN = 1.0
+EXTRAPOLATION_GAIN = 0.7
 EXTRAPOLATION_DISTANCE = 2.0
 #: ... and its mean square grows as the distance to this power.
 EXTRAPOLATION_POWER = 1.0
 #: The extrapolation's mean square log error at :data:`EXTRAPOLATION_DISTANCE` is taken as at least this:
 #: the reachable edge cannot show what a material does at the grazing angles out of reach.
-EXTRAPOLATION_FLOOR = 0.015
+EXTRAPOLATION_FLOOR = 0.03
 #: Monte Carlo draws of the perturbed render.
 DRAWS = 2
 
