@@ -43,3 +43,23 @@ def test_a_simulator_started_with_a_cpu_runs_there_only():
 def test_no_cpu_or_a_gone_process_is_not_an_error():
     assert pin(0, None) is False
     assert pin(2**22 + 12345, 0) is False  # no such process
+
+
+@needs_two_cpus
+def test_a_server_thread_leaves_the_companion_cpu_to_run_threads_and_simulators():
+    from gonio.devices.affinity import leave_companion_cpu
+
+    cpu, seen = companion_cpu(), {}
+
+    def server():
+        seen["left"] = leave_companion_cpu()
+        child = threading.Thread(target=lambda: seen.update(child=os.sched_getaffinity(0)))
+        child.start()
+        child.join()
+        seen["self"] = os.sched_getaffinity(0)
+
+    thread = threading.Thread(target=server)
+    thread.start()
+    thread.join()
+    assert seen["left"] is True and cpu not in seen["self"] and seen["self"]
+    assert seen["child"] == seen["self"]  # what it starts keeps off that CPU too

@@ -49,7 +49,7 @@ SOURCES = {
     "rig-report": ("gonio rig", "gonio rig --json", "gonio plan --rate 0.05"),
     "rig-bench": ("rig",),
     "service-bench": ("service", "service_before"),
-    "sim-quality": ("sim_quality", "gonio rig", "gonio rig --json"),
+    "sim-quality": ("sim_quality", "sim_quality_before", "gonio rig", "gonio rig --json"),
 }
 
 MARKER = re.compile(r"<!-- (/?)([\w-]+) -->")

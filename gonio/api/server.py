@@ -26,6 +26,7 @@ import threading
 import uvicorn
 
 from ..acquisition.engine import favour_run_threads
+from ..devices.affinity import leave_companion_cpu
 from .app import create_app
 
 #: Printed (and flushed) once the service accepts requests; tests and the bench wait for it.
@@ -137,6 +138,7 @@ def serve(db_path, host="127.0.0.1", port=8000, token=None, log_level="warning",
 
     Store(db_path).close()  # a file that is not a store fails here, before a token file is written beside it
     sock = bind(host, port)
+    leave_companion_cpu()  # this thread and all it starts keep off the CPU the run threads share with simulators
     app = create_app(db_path, token=token, **app_options)
     if app.state.token_generated:
         token_file = app.state.token_source

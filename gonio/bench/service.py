@@ -1,15 +1,15 @@
 """``gonio bench service``: readings per second end to end through the REST API, unloaded and under load.
 
 A real ``gonio serve`` process (uvicorn on a free loopback port, a fresh
-store in a temporary folder) and a simulator process (``gonio sim --speed
-0`` on a socket, so the rig takes no simulated time and what is timed is the
-serial link, the engine, the store and the service) are started.  Through
-the HTTP API the bench registers the simulator's port as a device, plans a
-run at ``rate`` (5 %: about 44,000 readings), creates it with the material
-as its reference and starts it; the service reconstructs online (every
-fifth of the plan) while it measures.
+store in a temporary folder) is started.  Through the HTTP API the bench
+registers a simulator device (the service launches ``gonio sim --speed 0``
+on a socket, so the rig takes no simulated time and what is timed is the
+serial link, the engine, the store and the service), plans a run at
+``rate`` (5 %: about 44,000 readings), creates it with the material as its
+reference and starts it; the service reconstructs online (every fifth of
+the plan) while it measures.
 
-It does that twice, one after the other, each with a fresh service and
+It does that in pairs, one after the other, each with a fresh service and
 simulator: **unloaded** (one poller) and **loaded** (``pollers`` pollers
 polling ``GET /runs/{id}`` every ``interval`` seconds each, and ``streams``
 server-sent-event streams, half following ``/runs/{id}/events/stream`` and
@@ -220,11 +220,12 @@ class _Load(threading.Thread):
         self.join(30)
 
 
-def _start_server(db, token):
+def _start_server(db, token, materials_dir=None):
     from ..api.server import LISTENING
 
     env = dict(os.environ, GONIO_TOKEN=token)
-    proc = subprocess.Popen(gonio_command("serve", "--db", db, "--port", 0),
+    folder = () if materials_dir is None else ("--materials", materials_dir)
+    proc = subprocess.Popen(gonio_command("serve", "--db", db, "--port", 0, *folder),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True)
     lines = []
     deadline = time.monotonic() + START_TIMEOUT
@@ -238,6 +239,15 @@ def _start_server(db, token):
             return proc, line[len(LISTENING):].split()[0]
     proc.kill()
     raise common.BenchError("gonio serve did not start: " + "".join(lines[-5:]).strip())
+
+
+class _SimulatorProcess:
+    """The pid of the simulator the service launched for the bench (``GET /devices`` shows it with the token)."""
+
+    def __init__(self, pid):
+        if not isinstance(pid, int):
+            raise common.BenchError(f"the service's simulator device has no pid ({pid!r}): did it start?")
+        self.pid = pid
 
 
 def _checked(response, what):
@@ -286,29 +296,25 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
     """One run under ``pollers`` pollers and ``streams`` event streams; its figures (module docstring)."""
     import httpx
 
-    from ..sim.launch import start_simulator, stop_simulator
 
     folder = Path(tempfile.mkdtemp(prefix="gonio-bench-service-"))
     token = secrets.token_urlsafe(24)
-    sim = server = load = None
+    server = load = None
     load_average = _load_average()
+    # a table is served from its folder (gonio serve --materials), named by its file name
+    table = Path(material) if str(material).endswith(".binary") else None
+    name = material if table is None else table.name
     try:
-        holder = {}
-        sim_thread = threading.Thread(target=lambda: holder.update(sim=start_simulator(material, "--speed", "0")),
-                                      daemon=True)
-        sim_thread.start()
-        server, url = _start_server(folder / "bench.sqlite", token)
-        sim_thread.join(START_TIMEOUT)
-        if "sim" not in holder:
-            raise common.BenchError("the simulator did not start")
-        sim, sim_url = holder["sim"]
+        server, url = _start_server(folder / "bench.sqlite", token, None if table is None else table.parent)
         with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=300.0) as http:
             t = time.monotonic()
             plan = _checked(http.post("/plans", json={"rate": rate, "seed": seed}), "POST /plans")
             plan_seconds = time.monotonic() - t
-            device = _checked(http.post("/devices", json={"url": sim_url}), "POST /devices")
+            device = _checked(http.post("/devices", json={"simulator": {"material": name, "noise": True,
+                                                                        "speed": 0}}), "POST /devices")
+            sim = _SimulatorProcess(device["pid"])
             run = _checked(http.post("/runs", json={"plan_id": plan["id"], "device_id": device["id"],
-                                                    "reference": material}), "POST /runs")
+                                                    "reference": name}), "POST /runs")
             run_id = run["id"]
             load = _Load(url, run_id, pollers, interval, streams)
             load.start()
@@ -378,9 +384,7 @@ def measure(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, pollers=DEFAULT_POLLER
                 server.wait(60)
             except subprocess.TimeoutExpired:
                 server.kill()
-        if sim is not None:
-            stop_simulator(sim)
-        shutil.rmtree(folder, ignore_errors=True)
+        shutil.rmtree(folder, ignore_errors=True)  # the service stopped its simulator as it ended
 
 
 def verdicts(unloaded, loaded) -> dict:

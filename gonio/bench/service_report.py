@@ -63,10 +63,10 @@ def render_markdown(data) -> str:
         "",
         common.header_markdown(data["runs"][-1], data["runs"]),
         "",
-        f"Pairs of runs, one after the other, each with a fresh `gonio serve` process and `gonio sim --material "
-        f"{data['material']} --speed 0` process on a socket: through the HTTP API a {percent(data['rate'])} plan "
-        f"({lo['planned']:,} entries), the simulator's port as the device, a run with the material as its "
-        f"reference, started; the service reconstructs online while it measures ({lo['online_reconstructions']} "
+        f"Pairs of runs, one after the other, each with a fresh `gonio serve` process: through the HTTP API a "
+        f"simulator device (the service launches `gonio sim --material {data['material']} --speed 0` on a socket, "
+        f"on the CPU its run thread then joins), a {percent(data['rate'])} plan ({lo['planned']:,} entries), a "
+        f"run on that device with the material as its reference, started; the service reconstructs online while it measures ({lo['online_reconstructions']} "
         f"online reconstructions, {lo['online_reconstruction_seconds']:.1f} s in all, in the loaded run). "
         f"**Unloaded**: {u['pollers']} poller polling `GET /runs/{{id}}` every {data['interval_s'] * 1000:g} ms "
         f"(load average {u['load_average_at_start']} at its start). **Loaded**: {lo['pollers']} pollers, "

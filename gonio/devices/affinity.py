@@ -18,14 +18,16 @@ and is never pinned.
     pin(0, cpu)                           # the calling thread (Linux: 0 is the calling thread)
 
 The other threads of the process (the reading writer, reconstructions, an
-HTTP server) stay free to run on every CPU.
+HTTP server) stay free to run on every CPU; a server calls
+:func:`leave_companion_cpu` first, so that they all keep off the CPU the
+run threads and simulators share.
 """
 
 from __future__ import annotations
 
 import os
 
-__all__ = ["companion_cpu", "pin"]
+__all__ = ["companion_cpu", "leave_companion_cpu", "pin"]
 
 
 def companion_cpu():
@@ -47,6 +49,25 @@ def pin(pid, cpu):
         return False
     try:
         os.sched_setaffinity(pid, {int(cpu)})
+    except (AttributeError, OSError, ValueError):
+        return False
+    return True
+
+
+def leave_companion_cpu():
+    """Keep the calling thread, and the threads and processes it starts from now on, off :func:`companion_cpu`.
+
+    For a process that serves while its run threads talk to local
+    simulators (``gonio serve``): the HTTP event loop, the reading writers
+    and the reconstructions then leave the companion CPU to the run threads
+    and their simulators, which pin themselves there.  False (nothing done)
+    with fewer than two usable CPUs.
+    """
+    cpu = companion_cpu()
+    if cpu is None:
+        return False
+    try:
+        os.sched_setaffinity(0, set(os.sched_getaffinity(0)) - {cpu})
     except (AttributeError, OSError, ValueError):
         return False
     return True
