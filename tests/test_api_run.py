@@ -93,8 +93,9 @@ def test_a_run_through_the_api(server, tmp_path):
             with client(url, token=None, timeout=TIMEOUT) as watcher:
                 with watcher.stream("GET", f"/runs/{run_id}/events/stream") as response:
                     assert response.headers["content-type"].startswith("text/event-stream")
-                    for event in read_sse(response, lambda e: e.get("event") == "state"
-                                          and json.loads(e["data"])["data"]["state"] == "completed"):
+                    # until the final table: a fast run may complete before its first online estimate,
+                    # whose last held-out estimate then comes just before the final table
+                    for event in read_sse(response, lambda e: e.get("event") == "reconstruction"):
                         streamed.append(event)
 
         follower = threading.Thread(target=follow, daemon=True)

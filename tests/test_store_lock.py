@@ -237,7 +237,7 @@ def test_a_forked_child_does_not_keep_the_lock_nor_write(tmp_path):
 #: Store's methods that only read; every other public method writes (checked below, so a new one is not missed).
 READS = {"get_plan", "list_plans", "get_device", "list_devices", "get_run", "list_runs", "measured_entries",
          "reading_count", "readings", "reading_arrays", "reading_rows", "export_csv", "export_npz",
-         "latest_calibration", "last_event_id", "events", "schema_version", "journal_mode", "close",
+         "latest_calibration", "calibrations", "last_event_id", "events", "schema_version", "journal_mode", "close",
          "release_thread"}
 
 
