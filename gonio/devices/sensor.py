@@ -43,7 +43,12 @@ import numpy as np
 from ..errors import GonioError
 
 # the documented sensor's figures have one home, below the devices (offline trials use them too)
-from ..reconstruction.sensor_noise import DEFAULT_ELECTRONS_PER_COUNT, DEFAULT_READ_NOISE
+from ..reconstruction.sensor_noise import (
+    DEFAULT_ELECTRONS_PER_COUNT,
+    DEFAULT_READ_NOISE,
+    reading_sigma,
+    signal_variance,
+)
 from .calibration import reflectance
 
 __all__ = ["ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS",
@@ -116,8 +121,7 @@ class SensorModel:
 
 def counts_variance(counts, dark, gain, sensor: SensorModel) -> np.ndarray:
     """Variance (counts squared) of raw ``counts`` (array-like) above a reported ``dark``, at ``gain``."""
-    signal = np.maximum(np.asarray(counts, dtype=float) - float(dark), 0.0)
-    return gain * signal / sensor.electrons_per_count + sensor.read_noise ** 2
+    return signal_variance(np.asarray(counts, dtype=float) - float(dark), gain, sensor)
 
 
 def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, rescale=True) -> np.ndarray:
@@ -133,8 +137,6 @@ def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, re
     rho = reflectance(reading, calibration, cos_theta_i, rescale=rescale)  # checks the arguments
     ref = calibration.reference
     scale = (reading.gain * reading.exposure_ms) / (ref.gain * ref.exposure_ms)
-    ref_signal = calibration.signal
-    var_reading = counts_variance(reading.counts, reading.dark, reading.gain, sensor)
-    var_ref = counts_variance(ref.counts, ref.dark, ref.gain, sensor)
-    denominator = ref_signal * scale * float(cos_theta_i)
-    return np.sqrt(var_reading / denominator ** 2 + rho ** 2 * var_ref / ref_signal ** 2)
+    signal = np.asarray(reading.counts, dtype=float) - reading.dark
+    return reading_sigma(rho, signal, calibration.signal, scale, float(cos_theta_i), sensor, reading.gain,
+                         reference_gain=ref.gain)

@@ -36,7 +36,7 @@ import numpy as np
 from ..errors import GonioError
 from .geometry import incoming_cosine
 
-__all__ = ["SensorFigures", "SensorNoiseError", "sensor_readings", "reading_sigma", "check_exposure",
+__all__ = ["SensorFigures", "SensorNoiseError", "sensor_readings", "reading_sigma", "signal_variance", "check_exposure",
            "DEFAULT_LAMP", "DEFAULT_DARK", "DEFAULT_FULL_WELL", "DEFAULT_READ_NOISE",
            "DEFAULT_ELECTRONS_PER_COUNT", "AUTO_TARGET", "DEFAULT_MAX_EXPOSURE_MS",
            "DEFAULT_REFERENCE_EXPOSURE_MS", "MAX_EXPOSURE_MS"]
@@ -100,22 +100,23 @@ def check_exposure(exposure, max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS):
     return value
 
 
-def _variance(signal, gain, sensor):
-    """Variance (counts^2) of a reading whose true signal above dark is ``signal`` counts."""
+def signal_variance(signal, gain, sensor):
+    """Variance (counts^2) of a reading whose signal above dark is ``signal`` counts (shot term clamped at 0)."""
     return gain * np.maximum(signal, 0.0) / float(sensor.electrons_per_count) + float(sensor.read_noise) ** 2
 
 
-def reading_sigma(rho, signal, reference_signal, scale, cos_theta_i, sensor, gain=1.0):
+def reading_sigma(rho, signal, reference_signal, scale, cos_theta_i, sensor, gain=1.0, reference_gain=None):
     """Standard deviation of ``rho = signal / (reference_signal * scale * cos)``, from the measured counts.
 
     ``signal`` and ``reference_signal`` are dark-subtracted counts of the
-    reading and of the lamp reference, ``scale`` the reading's exposure over
-    the reference's; the shot variance is taken at the measured counts
-    (clamped at 0), as a rig can.
+    reading (at ``gain``) and of the lamp reference (at ``reference_gain``,
+    default ``gain``), ``scale`` the reading's gain x exposure over the
+    reference's; the shot variance is taken at the measured counts (clamped
+    at 0), as a rig can.  First order: the relative variances add.
     """
     denominator = reference_signal * scale * cos_theta_i
-    var_signal = _variance(signal, gain, sensor)
-    var_reference = _variance(reference_signal, gain, sensor)
+    var_signal = signal_variance(signal, gain, sensor)
+    var_reference = signal_variance(reference_signal, gain if reference_gain is None else reference_gain, sensor)
     return np.sqrt(var_signal / denominator ** 2 + (rho * rho) * var_reference / reference_signal ** 2)
 
 
@@ -152,7 +153,7 @@ def sensor_readings(truth, cells, sensor, exposure, rng, *, max_exposure_ms=DEFA
     # One lamp reference for the whole trial (a run's first calibration):
     # its noise is common to every reading.
     ref_true = gain * reference_exposure_ms * lamp
-    ref_signal = ref_true + np.sqrt(_variance(ref_true, gain, sensor)) * rng.standard_normal(3)
+    ref_signal = ref_true + np.sqrt(signal_variance(ref_true, gain, sensor)) * rng.standard_normal(3)
     rate = gain * lamp * truth * cos[:, None]                       # counts per ms above dark
     if exposure == "auto":
         brightest = np.maximum(rate.max(axis=1), 1e-300)
@@ -161,7 +162,7 @@ def sensor_readings(truth, cells, sensor, exposure, rng, *, max_exposure_ms=DEFA
         ms = np.full(cells.size, exposure)
     noise = rng.standard_normal(truth.shape)
     for _ in range(SATURATION_RETRIES):
-        counts = dark + rate * ms[:, None] + np.sqrt(_variance(rate * ms[:, None], gain, sensor)) * noise
+        counts = dark + rate * ms[:, None] + np.sqrt(signal_variance(rate * ms[:, None], gain, sensor)) * noise
         saturated = (counts >= full_well).any(axis=1)
         if not saturated.any():
             break
