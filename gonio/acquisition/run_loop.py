@@ -195,8 +195,10 @@ class RunLoop:
         rho = sigma = None
         if not reading.saturated:
             cos = cos_theta_i(pose)
-            rho = [float(x) for x in reflectance(reading, self.calibration, cos, rescale=True)]
-            sigma = [float(x) for x in reflectance_sigma(reading, self.calibration, cos, self.settings.sensor)]
+            values = reflectance(reading, self.calibration, cos, rescale=True)
+            sigma = [float(x) for x in reflectance_sigma(reading, self.calibration, cos, self.settings.sensor,
+                                                         rho=values)]
+            rho = [float(x) for x in values]
             if min(rho) <= 0.0:
                 self.live.dim_readings += 1
         else:

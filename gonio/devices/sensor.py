@@ -124,7 +124,7 @@ def counts_variance(counts, dark, gain, sensor: SensorModel) -> np.ndarray:
     return signal_variance(np.asarray(counts, dtype=float) - float(dark), gain, sensor)
 
 
-def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, rescale=True) -> np.ndarray:
+def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, rescale=True, rho=None) -> np.ndarray:
     """Standard deviation (3,) of :func:`~gonio.devices.calibration.reflectance` of ``reading``, per channel.
 
     Shot and read noise of the reading and of ``calibration``'s lamp
@@ -132,9 +132,12 @@ def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, re
     normalisation (first order; see the module docstring).  Raises
     :class:`~gonio.devices.calibration.CalibrationError` where
     ``reflectance`` does (saturated, mismatched exposure without
-    ``rescale``, ``cos_theta_i <= 0``).
+    ``rescale``, ``cos_theta_i <= 0``).  ``rho``: that reflectance when the
+    caller has just computed it (then not computed, nor checked, again).
     """
-    rho = reflectance(reading, calibration, cos_theta_i, rescale=rescale)  # checks the arguments
+    if rho is None:  # the caller may pass the reflectance it has just computed (it checked the arguments)
+        rho = reflectance(reading, calibration, cos_theta_i, rescale=rescale)
+    rho = np.asarray(rho, dtype=float)
     ref = calibration.reference
     scale = (reading.gain * reading.exposure_ms) / (ref.gain * ref.exposure_ms)
     signal = np.asarray(reading.counts, dtype=float) - reading.dark
