@@ -18,7 +18,9 @@ from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
 from .paper import DEFAULT_PAPER_BLOCK, block_count, reconstruct_paper_log
 from .transforms import from_log, log_offsets, to_log
 
-METHODS = ("fast", "paper")
+METHODS = ("fast", "paper", "pca", "prior")
+#: Methods that need a learned prior (:mod:`.prior`).
+PRIOR_METHODS = ("pca", "prior")
 DEFAULT_METHOD = "fast"
 #: Default declared noise: exact samples, kept as measured.
 DEFAULT_NOISE = 0.0
@@ -38,8 +40,8 @@ def _check_sigma(sigma, shape, method):
         raise ValueError("sigma must be finite standard deviations >= 0 (0 or NaN: an exact reading)")
     if not np.any(sigma > 0):
         return None
-    if method != "fast":
-        raise ValueError(f"per-reading sigma is supported by method 'fast' only, not {method!r}; "
+    if method not in ("fast", "prior"):
+        raise ValueError(f"per-reading sigma is supported by methods 'fast' and 'prior', not {method!r}; "
                          "declare a single relative noise instead")
     return sigma
 
@@ -71,7 +73,7 @@ def _check(cells, values, valid, method, noise):
 
 
 def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, valid=None,
-                progress=None, sigma=None, **options):
+                progress=None, sigma=None, prior=None, **options):
     """Full table ``(90, 90, 180, 3)`` from readings of some of its cells.
 
     Parameters
@@ -81,9 +83,13 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         measured cells, each once.
     values : float array ``(m, 3)``
         Their RGB reflectance.
-    method : {"fast", "paper"}
+    method : {"fast", "paper", "pca", "prior"}
         ``fast`` (default) is gonio's global weighted-l1 FISTA solver;
-        ``paper`` is the seed paper's block-wise SPGL1, our baseline.
+        ``paper`` is the seed paper's block-wise SPGL1, our baseline;
+        ``pca`` is Nielsen et al.'s ridge fit of a learned prior's
+        components, and ``prior`` the prior's fit with ``fast``'s l1 solve
+        of the material's own detail on top (:mod:`.prior_fit`).  Both
+        need ``prior``.
     noise : float
         Relative standard deviation of a reading (0.01 = 1 %).  With 0 (the
         default) measured cells keep their readings exactly; otherwise they
@@ -100,13 +106,18 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         readings far outside their uncertainty; noisy readings get the
         reconstruction's value, exact ones keep theirs.  None, or all exact:
         the same table as without it.
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        The learned prior of ``pca`` and ``prior``.
     **options
-        For ``paper``: ``block``.  For ``fast``: ``settings`` (a
+        For ``paper``: ``block``.  For ``pca`` and ``prior``: ``prior_settings``
+        (a :class:`~gonio.reconstruction.prior_fit.PriorSettings`).  For ``fast``: ``settings`` (a
         :class:`~gonio.reconstruction.fast.FastSettings`) or its fields.
     """
     cells, values, valid = _check(cells, values, valid, method, noise)
     sigma = _check_sigma(sigma, values.shape, method)
-    measured, logs, eps = log_table(cells, values, robust=(method == "fast"))
+    if method in PRIOR_METHODS and prior is None:
+        raise ValueError(f"method {method!r} needs a learned prior (prior=...); see gonio prior train")
+    measured, logs, eps = log_table(cells, values, robust=(method != "paper"))
     # A reading with relative error s moves log(rho + eps) by at most about s.
     log_noise = float(noise)
     if method == "fast":
@@ -114,12 +125,37 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         report = None if progress is None else (lambda n: progress(n / settings.iterations))
         estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
                                         progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
+    elif method in PRIOR_METHODS:
+        return _reconstruct_with_prior(method, prior, cells, values, measured, logs, eps, valid, noise, sigma,
+                                       progress, options)
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
         report = None if progress is None else (lambda n: progress(n / total))
         estimate = reconstruct_paper_log(measured, logs, noise=log_noise, block=block,
                                          progress=report, **options)
+    if noise != 0:
+        return table_from_log(estimate, eps, valid)
+    keep = None if sigma is None else ~(sigma > 0)
+    return table_from_log(estimate, eps, valid, cells, values, keep)
+
+
+def _reconstruct_with_prior(method, prior, cells, values, measured, logs, eps, valid, noise, sigma, progress,
+                            options):
+    from .prior_fit import PriorSettings, pca_coefficients, prior_log_table, reconstruct_prior_log
+
+    settings = options.pop("prior_settings", None) or PriorSettings()
+    if options:
+        raise ValueError(f"method {method!r} takes no option {', '.join(sorted(options))}")
+    if method == "pca":
+        estimate = prior_log_table(prior, pca_coefficients(prior, cells, values, settings.ridge, eps), eps)
+        if progress is not None:
+            progress(1.0)
+    else:
+        report = None if progress is None else (lambda n: progress(n / FastSettings().iterations))
+        estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
+                                         sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
+                                         settings=settings, progress=report)
     if noise != 0:
         return table_from_log(estimate, eps, valid)
     keep = None if sigma is None else ~(sigma > 0)

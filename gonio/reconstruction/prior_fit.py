@@ -1,0 +1,173 @@
+"""Reconstructions that use a learned prior (:mod:`.prior`): Nielsen's ``pca`` and gonio's combined ``prior``.
+
+``pca`` is the baseline of Nielsen, Jensen and Ramamoorthi (2015): map the
+readings, solve ridge-regularised least squares for the coefficients of the
+prior's components, and map the whole table back.  It needs very few
+readings, but it can only say what the database can say.
+
+``prior`` combines the two worlds.  ``fast`` solves the readings as it
+always does, and keeps every cell it can see from nearby readings; the
+prior's fit, moved onto the readings by a smooth offset, fills what lies
+far from every reading (a rig's blind region, the gaps of a tiny budget).
+So it cannot lose to ``fast`` where readings are dense, and it knows how
+real materials behave where they are missing.  The prior's coefficients
+are a Bayesian (MAP) estimate: each component is weighted by its variance
+over the training materials and each reading by what the components cannot
+explain at its cell plus its own noise, so no ridge constant needs
+choosing.  With a prior trained in the ``log`` mapping (the default of
+:func:`~.prior.train_prior`) the fit lives in ``fast``'s own log domain::
+
+    from gonio.reconstruction.prior import Prior
+    from gonio.reconstruction.reconstruct import reconstruct
+
+    prior = Prior.load("prior.npz")
+    table = reconstruct(cells, values, method="prior", prior=prior)
+    table = reconstruct(cells, values, method="pca", prior=prior)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fast import FastSettings, reconstruct_fast_log
+from .grid import GRID_SHAPE
+from .prior import Prior, PriorError, valid_position
+from .transforms import to_log
+
+__all__ = ["PriorSettings", "fit_coefficients", "pca_coefficients", "predict_mapped", "prior_log_table",
+           "reconstruct_prior_log"]
+
+
+@dataclass(frozen=True)
+class PriorSettings:
+    """Knobs of the prior fits; the defaults are what every benchmark uses.
+
+    Chosen on MERL materials outside the six seeds and outside the
+    benchmark's folds' test materials (docs/prior.md says which).
+    """
+
+    #: ``pca``: the ridge ``eta`` relative to the mean diagonal of ``Q_S^T Q_S``.
+    ridge: float = 0.05
+    #: ``prior``: a reading's model error variance is this times the training residual at its cell ...
+    residual_gain: float = 4.0
+    #: ... and at least this (mapped log units squared).
+    residual_floor: float = 1e-3
+    #: ``prior``: the prior's fit takes over beyond this distance (grid steps) to the nearest reading ...
+    near: float = 3.0
+    #: ... blending in over this many more steps,
+    ramp: float = 3.0
+    #: with its offset to the readings spread by a Gaussian of this width (grid steps)
+    offset_width: float = 3.0
+    #: and fading with this length beyond ``near`` (0: kept whole).
+    decay: float = 0.0
+
+
+def _design(prior, cells):
+    position = valid_position(cells)
+    if np.any(position < 0):
+        raise PriorError("a measured cell lies below the horizon")
+    return position, prior.components[:, position].T.astype(np.float64)
+
+
+def pca_coefficients(prior, cells, values, ridge=PriorSettings.ridge, eps=None):
+    """Coefficients ``(3, k)`` by Nielsen's ridge: ``min ||Q_S c - (y - mu_S)||^2 + eta ||c||^2`` per channel."""
+    position, q = _design(prior, cells)
+    target = prior.map_values(cells, values, eps) - prior.mean[position, None]
+    normal = q.T @ q
+    eta = ridge * float(np.trace(normal)) / normal.shape[0]
+    return np.linalg.solve(normal + eta * np.eye(normal.shape[0]), q.T @ target).T
+
+
+def fit_coefficients(prior, cells, values, sigma=None, settings=PriorSettings(), eps=None):
+    """MAP coefficients ``(3, k)``: Gaussian components of the prior's variances, readings of their error.
+
+    A reading's variance in the mapped domain is what the components leave
+    at its cell (the training residual, times
+    :attr:`PriorSettings.residual_gain`, at least
+    :attr:`PriorSettings.residual_floor`) plus its own noise (``sigma``
+    mapped to first order).
+    """
+    position, q = _design(prior, cells)
+    target = prior.map_values(cells, values, eps) - prior.mean[position, None]
+    model = np.maximum(settings.residual_gain * prior.residual[position].astype(np.float64), settings.residual_floor)
+    noise = 0.0 if sigma is None else prior.map_sigma(cells, values, sigma, eps) ** 2
+    weight = np.broadcast_to(1.0 / (model[:, None] + noise), target.shape)
+    inverse_prior = np.diag(1.0 / prior.variances)
+    out = np.empty((3, q.shape[1]))
+    for c in range(3):
+        qw = q * weight[:, c, None]
+        out[c] = np.linalg.solve(qw.T @ q + inverse_prior, qw.T @ target[:, c])
+    return out
+
+
+def predict_mapped(prior, coefficients):
+    """Mapped values ``(D, 3)`` of every valid cell for coefficients ``(3, k)``."""
+    mapped = coefficients.astype(np.float32) @ prior.components
+    mapped += prior.mean
+    return mapped.T.astype(np.float64)
+
+
+def prior_log_table(prior, coefficients, eps):
+    """``fast``'s log table ``(3, *GRID_SHAPE)`` of the prior's fit: ``log(rho + eps)``, smooth below the horizon.
+
+    Cells below the horizon are free in the solve; they get the log of eps
+    (the solve's residual there is free too).
+    """
+    from .prior import _valid_flat
+
+    mapped = predict_mapped(prior, coefficients)
+    logs = np.empty((3,) + GRID_SHAPE, dtype=np.float32)
+    flat = logs.reshape(3, -1)
+    if prior.mapping == "log":
+        for c in range(3):
+            flat[c] = np.log(eps[c])
+            flat[c, _valid_flat()] = np.maximum(mapped[:, c], np.log(eps[c]))
+        return logs
+    rho = prior.unmap(mapped)
+    for c in range(3):
+        flat[c] = np.log(eps[c])
+        flat[c, _valid_flat()] = to_log(rho[:, c], eps[c])
+    return logs
+
+
+def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, noise=0.0, sigma_log=None,
+                          sigma=None, settings=PriorSettings(), fast_settings=None, progress=None):
+    """``fast``'s log table ``(3, *GRID_SHAPE)`` by the combined method.
+
+    ``measured``, ``logs`` (the readings in ``fast``'s log domain) and
+    ``eps`` are what :func:`~.reconstruct.log_table` made of ``cells`` and
+    ``values``; ``sigma`` the readings' sd (reflectance units) and
+    ``sigma_log`` their log-domain table, as ``fast`` takes it.
+
+    How: ``fast`` solves the readings as always; the prior's fit, moved
+    onto the readings by a smooth offset (the fit's residual at the
+    readings, spread by normalised convolution and carried outwards from
+    the nearest reading), takes over where the nearest reading is far:
+    beyond :attr:`PriorSettings.near` grid steps it blends in over
+    :attr:`PriorSettings.ramp` more.
+    """
+    from scipy import ndimage
+
+    from .fast import warm_start
+
+    fast_settings = fast_settings or FastSettings()
+    estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
+                                    sigma=sigma_log)
+    coefficients = fit_coefficients(prior, cells, values, sigma, settings, eps)
+    base = prior_log_table(prior, coefficients, eps)
+    residual = np.zeros(logs.shape, dtype=np.float32)
+    flat_cells = np.asarray(cells, dtype=np.int64)
+    residual.reshape(3, -1)[:, flat_cells] = (logs.reshape(3, -1)[:, flat_cells]
+                                              - base.reshape(3, -1)[:, flat_cells])
+    offset = warm_start(measured, residual, settings.offset_width)
+    distance = ndimage.distance_transform_edt(~measured).astype(np.float32)
+    share = np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
+    if settings.decay > 0:
+        offset *= np.exp(-np.maximum(distance - settings.near, 0.0) / settings.decay)
+    base += offset
+    base -= estimate
+    base *= share
+    estimate += base
+    return estimate
