@@ -7,8 +7,9 @@ them, ``log((rho * w + eps) / (rho_ref * w + eps))`` with ``w = cos theta_i
 * cos theta_o`` and ``rho_ref`` the median table of the database (the
 ``pca`` baseline's), and ``"log"`` (the default), ``log(rho + eps)`` with
 ``eps`` 1 % of each sample's median: ``fast``'s own domain, which does not
-discount the grazing cells a rig cannot reach, where the prior matters most.  :class:`Prior` holds that subspace over the valid
-cells of the MERL grid (the mean, the leading components and their
+discount the grazing cells a rig cannot reach, where the prior matters most.
+
+:class:`Prior` holds that subspace over the valid cells of the MERL grid (the mean, the leading components and their
 variances, and what the components leave unexplained per cell), and
 :func:`train_prior` builds it from a stream of tables::
 

@@ -56,7 +56,7 @@ def format_block(block) -> str:
     return "x".join(str(int(b)) for b in block)
 
 
-def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT_NOISE):
+def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT_NOISE, cells=None):
     """The cells a trial measures and their (optionally noisy) readings.
 
     Parameters
@@ -69,6 +69,9 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
         Block shape of the per-block draw.
     noise : float
         Relative standard deviation of a reading; 0 reads the table exactly.
+    cells : int array, optional
+        The flat cells to measure (e.g. an optimal design), instead of a
+        random draw at ``rate``; each must be a valid cell of the reference.
 
     Returns
     -------
@@ -79,7 +82,8 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
     reference = np.asarray(reference)
     if reference.shape != TABLE_SHAPE:
         raise ValueError(f"reference has shape {reference.shape}, expected {TABLE_SHAPE}")
-    rate = check_rate(rate)
+    if cells is None:
+        rate = check_rate(rate)
     if not np.isfinite(noise) or noise < 0:
         raise ValueError(f"noise {noise} must be a finite relative standard deviation >= 0")
     if not np.isfinite(noise) or noise > MAX_NOISE:
@@ -89,7 +93,12 @@ def sample_reference(reference, rate, seed=0, block=DEFAULT_BLOCK, noise=DEFAULT
     if not valid.any():
         raise ValueError("the reference has no measured cell (every value is negative, MERL's mark of an "
                          "unmeasured cell): nothing to sample")
-    cells = sample_cells(valid, rate, seed=seed, block=block)
+    if cells is not None:
+        cells = np.unique(np.asarray(cells, dtype=np.int64).reshape(-1))
+        if cells.size == 0 or cells.min() < 0 or cells.max() >= valid.size or not valid.ravel()[cells].all():
+            raise ValueError("the cells to measure must be flat indices of valid cells of the reference")
+    else:
+        cells = sample_cells(valid, rate, seed=seed, block=block)
     if cells.size == 0:
         raise ValueError(f"rate {rate:g} samples no cell of the reference's {int(valid.sum()):,} valid cells; "
                          "give a higher rate")
@@ -113,7 +122,7 @@ def _sensor_noise(cells, values, seed, sensor, exposure, max_exposure_ms):
 
 def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOISE,
               block=None, progress=None, *, sensor=None, exposure=DEFAULT_TRIAL_EXPOSURE_MS,
-              max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS, weigh=True, measurable=None, **options):
+              max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS, weigh=True, measurable=None, cells=None, **options):
     """Sample, reconstruct and score one table.
 
     Parameters
@@ -121,7 +130,8 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
     reference : array ``(90, 90, 180, 3)``
         The ground truth, e.g. :func:`merl.read_merl` of a file.
     rate : float in (0, 1]
-        Fraction of the reference's valid cells that are measured.
+        Fraction of the reference's valid cells that are measured (ignored
+        with ``cells``: the record's rate is then their share).
     seed : int
         Seed of the cell draw and of the noise.
     method : {"fast", "paper"}
@@ -147,6 +157,9 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         (True) or treat the readings as exact (False).
     measurable : bool array ``(90, 90, 180)``, optional
         Only sampled cells inside it are measured (e.g. a rig's reach).
+    cells : int array, optional
+        Measure these flat cells instead of a random draw (an optimal
+        design, :func:`~gonio.reconstruction.optimal.optimal_cells`).
     **options
         Passed on to :func:`reconstruct.reconstruct`.
 
@@ -172,7 +185,10 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
     if sensor is not None:
         exposure = check_exposure(exposure, max_exposure_ms)
     block = DEFAULT_BLOCK if block is None else tuple(int(b) for b in block)
-    valid, cells, values = sample_reference(reference, rate, seed=seed, block=block, noise=noise)
+    explicit = cells is not None
+    valid, cells, values = sample_reference(reference, rate, seed=seed, block=block, noise=noise, cells=cells)
+    if explicit:
+        rate = cells.size / int(valid.sum())
     if measurable is not None:
         measurable = np.asarray(measurable, dtype=bool)
         if measurable.shape != TABLE_SHAPE[:-1]:
