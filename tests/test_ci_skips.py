@@ -25,6 +25,9 @@ def _session(pytester, monkeypatch, ci):
             pass
     """)
     monkeypatch.delenv("GONIO_MERL_DIR", raising=False)
+    blocker = pytester.path / "not-a-folder"  # a cache "folder" that is a file: no table can be written
+    blocker.write_text("")
+    monkeypatch.setenv("GONIO_CACHE_DIR", str(blocker))
     if ci:
         monkeypatch.setenv("CI", "true")
     else:
@@ -32,7 +35,7 @@ def _session(pytester, monkeypatch, ci):
     return pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
 
 
-def test_outside_ci_a_missing_table_or_browser_skips(pytester, monkeypatch):
+def test_outside_ci_an_unwritable_table_cache_or_a_missing_browser_skips(pytester, monkeypatch):
     result = _session(pytester, monkeypatch, ci=False)
     result.assert_outcomes(passed=1, skipped=2)
 
@@ -41,4 +44,4 @@ def test_under_ci_every_skip_fails_with_its_reason(pytester, monkeypatch):
     result = _session(pytester, monkeypatch, ci=True)
     result.assert_outcomes(passed=1, failed=1, errors=1)
     result.stdout.fnmatch_lines(["*skipped under CI, where no test may skip*no browser here*",
-                                 "*skipped under CI, where no test may skip*GONIO_MERL_DIR is not set*"])
+                                 "*skipped under CI, where no test may skip*table cache cannot be written*"])

@@ -219,10 +219,6 @@ def test_paper_blocks_refuses_blocks_too_large_for_memory():
 
 
 def test_bench_unknown_material_is_a_one_line_error(tmp_path):
-    try:
-        common.find_tool()
-    except common.BenchError:
-        pytest.skip("nbrdf_to_merl.py not found")
     result = run_gonio("bench", "paper-table", "--materials", "no-such-material", "--merl-dir", tmp_path,
                        "--out", tmp_path / "out")
     assert_one_line_error(result, "no-such-material")
@@ -233,10 +229,6 @@ def test_bench_unknown_material_is_a_one_line_error(tmp_path):
 
 
 def test_generalisation_smoke(tmp_path):
-    try:
-        common.find_tool()
-    except common.BenchError:
-        pytest.skip("nbrdf_to_merl.py not found")
     result = run_gonio("bench", "generalisation", "--db", "nielsen", "--limit", "1", "--cache", tmp_path / "cache",
                        "--out", tmp_path / "out")
     assert result.returncode == 0, result.stderr

@@ -46,7 +46,9 @@ def test_the_page_and_its_files(server):
             text = http.get("/" if name == "index.html" else f"/static/{name}",
                             headers={"Accept": "text/html"}).text
             assert "http://" not in text.replace('"http://www.w3.org/2000/svg"', "") and "https://" not in text, name
-        assert http.get("/materials").json() == {"materials": ["glossy-plastic", "rough-metal", "fabric"]}
+        materials = http.get("/materials").json()["materials"]  # the built-ins, then the 159 shipped ones
+        assert materials[:3] == ["glossy-plastic", "rough-metal", "fabric"] and len(materials) == 3 + 159
+        assert "merl/dark-red-paint" in materials and "nielsen/bluebook" in materials
 
 
 def test_history_and_coverage_of_a_run(server):

@@ -32,7 +32,7 @@ from ..devices.affinity import companion_cpu, pin
 from ..devices.rig_model import RigModel
 from ..devices.serial_rig import SerialRig
 from ..errors import one_line
-from ..reconstruction.materials import BUILTIN, UnknownMaterial, check_material, material_table
+from ..reconstruction.materials import UnknownMaterial, check_material, is_builtin, material_table, shipped
 from ..reconstruction.metrics import metric_lines
 from ..reconstruction.pictures import comparison_png
 from ..reconstruction.sampling import percent
@@ -176,10 +176,11 @@ class _Background:
 
 
 def _check_material(material):
-    """The table of a material file, read and checked whole before anything starts; None for a built-in."""
-    if material in BUILTIN and not Path(material).exists():
+    """The table of a material file or shipped material, read and checked whole before anything starts (a shipped
+    one is written into the cache, where the simulator reads it); None for a built-in."""
+    if is_builtin(material):
         return None
-    if not material.endswith(".binary"):
+    if shipped(material) is None and not material.endswith(".binary"):
         raise UnknownMaterial(material)
     return check_material(material)
 
@@ -209,7 +210,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
     Parameters
     ----------
     material : str
-        A built-in material or a MERL ``.binary`` file.
+        A built-in material, a shipped measured material (``merl/dark-red-paint``) or a MERL ``.binary`` file.
     rate : float
         Share of the valid cells to plan, in (0, 1].
     seed : int

@@ -123,8 +123,8 @@ class OnlineReconstruction:
     seed : int
         Seed of the held-out choice.
     reference : table ``(90, 90, 180, 3)``, str, Path or callable, optional
-        Ground truth to score the final table against (a built-in material
-        name, a MERL file, or a function returning the table, called when
+        Ground truth to score the final table against (a built-in or shipped
+        material's name, a MERL file, or a function returning the table, called when
         the final table is scored); default the run's ``reference``, if any.
     output : path, optional
         Where the final table is written (MERL ``.binary``).

@@ -128,7 +128,7 @@ class AcquireSession:
     every : int
         Reconstruct online every ``every`` readings.
     reference : str, optional
-        Ground truth to score the final table against (a built-in material or a table file),
+        Ground truth to score the final table against (a built-in or shipped material, or a table file),
         checked whole before anything is stored or measured (the run's own reference too, when
         going on with a run): a bad one is a :class:`~gonio.reconstruction.merl.MerlFormatError`
         or :class:`~gonio.reconstruction.materials.UnknownMaterial` now, not after the run.

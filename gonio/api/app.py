@@ -67,9 +67,10 @@ the token is `$GONIO_TOKEN`, else the file `DB.token` next to the store (created
 no secret (the store's path and the simulators' pids are shown only with the token).
 Missing token: 401; wrong token: 403.
 
-**Materials** (a simulator's, a run's reference): a built-in name, or `NAME.binary`, a
-MERL table in the folder `gonio serve --materials DIR` (or `$GONIO_MATERIALS_DIR`) names;
-without one, only the built-in materials.  **Device URLs**: `socket://HOST:PORT`,
+**Materials** (a simulator's, a run's reference): a built-in name, a shipped measured
+material `DB/NAME` (`merl/dark-red-paint`, or a bare name only one database has; `GET
+/materials` lists them), or `NAME.binary`, a MERL table in the folder `gonio serve
+--materials DIR` (or `$GONIO_MATERIALS_DIR`) names; without one, no table files.  **Device URLs**: `socket://HOST:PORT`,
 `rfc2217://HOST:PORT` or the path of a serial terminal device; nothing else.
 
 **Errors** are JSON `{"detail": "..."}`: 404 for an unknown id (named), 409 for an
@@ -112,7 +113,7 @@ def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_a
     ``heartbeat_s``: seconds between heartbeats of an idle event stream.
     ``every``, ``simulator_args``, ``rig``: see :class:`gonio.api.service.Service`.
     ``materials_dir``: the folder whose MERL tables requests may name
-    (default ``$GONIO_MATERIALS_DIR``; unset: built-in materials only).
+    (default ``$GONIO_MATERIALS_DIR``; unset: built-in and shipped materials only).
     The store is opened (and runs left running marked interrupted) when the
     app starts, and everything is stopped when it shuts down.
     """

@@ -9,8 +9,8 @@ nothing fetched from elsewhere, because labs run the service offline.
 Three small GET endpoints serve what the existing API does not say in one
 answer (:func:`install` adds them and the static files to the app):
 
-* ``GET /materials``: the built-in materials a simulator device can replay
-  (for the new-run form).
+* ``GET /materials``: the materials a simulator device can replay, built-in
+  then shipped (``merl/dark-red-paint``), for the new-run form.
 * ``GET /runs/{id}/history``: the held-out error estimate of every online
   estimate version, from the run's stored ``estimate`` events (so it
   survives a restart of the service), and the final reconstruction's record.
@@ -206,11 +206,14 @@ def coverage_of(request: Request) -> Coverage:
     return request.app.state.coverage
 
 
-@router.get("/materials", tags=["devices"], summary="the built-in materials a simulator device can replay")
+@router.get("/materials", tags=["devices"],
+            summary="the materials a simulator device can replay: the built-in ones, then the shipped measured "
+                    "ones as DB/NAME")
 def list_materials():
     from ..reconstruction.materials import BUILTIN
+    from ..reconstruction.measured import describe
 
-    return {"materials": list(BUILTIN)}
+    return {"materials": list(BUILTIN) + [record["qualified"] for record in describe()]}
 
 
 @router.get("/runs/{run_id}/history", tags=["runs"],

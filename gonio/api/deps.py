@@ -62,7 +62,7 @@ ServiceDep = Annotated[Service, Depends(service_of)]
 
 
 def materials_dir_of(request: Request):
-    """The folder the API may read material tables from (None: built-in materials only)."""
+    """The folder the API may read material tables from (None: built-in and shipped materials only)."""
     return request.app.state.materials_dir
 
 

@@ -129,7 +129,7 @@ class Outputs:
         run = self.store.get_run(run_id)
         if not run["reference"]:
             raise ServiceError(404, f"run {run_id} has no reference table to compare with; create the run with "
-                                    "\"reference\": a built-in material or a MERL .binary path")
+                                    "\"reference\": a built-in or shipped material or a MERL .binary path")
         key, table, path, info = self._estimate(run_id)
         online = self.reconstructions.get(run_id)
         metrics = online.metrics if online is not None and info["final"] else None

@@ -87,8 +87,24 @@ def check_json_bounds(value, what="file", max_depth=MAX_FILE_DEPTH, max_values=M
     return value
 
 
+def shipped_name(value):
+    """``DB/NAME`` of the shipped measured material ``value`` names (``merl/dark-red-paint`` or a unique bare
+    name), else None; a bare name more than one database has is a ValueError listing the choices.  Never a path:
+    no file is looked at."""
+    from ..reconstruction.measured import resolve
+
+    found = resolve(value)
+    return None if found is None else "/".join(found)
+
+
+def _named():
+    return (f"a built-in material ({', '.join(BUILTIN)}), a shipped measured material DB/NAME "
+            "(merl/dark-red-paint; gonio materials lists them)")
+
+
 def check_material(value: str, what: str = "material") -> str:
-    """The form of a material from a request: a built-in name, or a ``.binary`` table name (ValueError otherwise).
+    """The form of a material from a request: a built-in name, a shipped material (given as ``DB/NAME``), or a
+    ``.binary`` table name (ValueError otherwise).
 
     Only the form: whether the table exists under the service's materials
     folder is :func:`resolve_material`'s check, when the request is served.
@@ -96,16 +112,22 @@ def check_material(value: str, what: str = "material") -> str:
     if value in BUILTIN:
         return value
     if "\0" in value or any(ord(ch) < 32 for ch in value):
-        raise ValueError(f"{what} has control characters; give a built-in material ({', '.join(BUILTIN)}) "
+        raise ValueError(f"{what} has control characters; give {_named()} "
                          "or NAME.binary, a table in the service's materials folder")
+    shipped = shipped_name(value)
+    if shipped is not None:
+        return shipped
     if not value.endswith(".binary"):
-        raise ValueError(f"{what} {value!r} is neither a built-in material ({', '.join(BUILTIN)}) "
+        from ..reconstruction.measured import unknown_hint
+
+        raise ValueError(f"{what} {value!r}{unknown_hint(value)} is neither {_named()} "
                          "nor NAME.binary, a MERL table in the service's materials folder")
     return value
 
 
 def resolve_material(value, materials_dir, what="material") -> str:
-    """A built-in name as it is, or the real path of a MERL table inside ``materials_dir``.
+    """A built-in or shipped name as it is (a shipped one as ``DB/NAME``), or the real path of a MERL table inside
+    ``materials_dir``.
 
     ``value`` is a name relative to the folder (``gold.binary``,
     ``metals/gold.binary``) or an absolute path inside it; symlinks are
@@ -113,14 +135,20 @@ def resolve_material(value, materials_dir, what="material") -> str:
     regular file of a MERL table's size, and nothing is opened or read here
     (a table that is malformed inside fails when it is read, naming what is
     wrong, never quoting it).  With no folder (``materials_dir`` None) only
-    the built-in names are accepted.  A refusal is a
+    the built-in and shipped names are accepted.  A refusal is a
     :class:`~gonio.api.errors.ServiceError` (422) naming ``value``.
     """
     from .errors import ServiceError
 
     if value in BUILTIN:
         return value
-    builtin = f"a built-in material ({', '.join(BUILTIN)})"
+    try:
+        shipped = shipped_name(value)
+    except ValueError as error:
+        raise ServiceError(422, f"{what}: {error}") from None
+    if shipped is not None:
+        return shipped
+    builtin = _named()
     if materials_dir is None:
         raise ServiceError(422, f"{what} {value!r}: this service reads no table files (gonio serve --materials "
                                 f"DIR or ${MATERIALS_ENV} allows tables in DIR); give {builtin}")
@@ -151,7 +179,9 @@ class SimulatorSpec(_Request):
     """A simulated rig the service launches (``gonio sim``) and owns."""
 
     material: str = Field(min_length=1, max_length=MAX_MATERIAL_LENGTH,
-                          description="a built-in material (" + ", ".join(BUILTIN) + ") or NAME.binary, a MERL "
+                          description="a built-in material (" + ", ".join(BUILTIN) + "), a shipped measured "
+                                      "material DB/NAME (merl/dark-red-paint: GET /materials lists them) or "
+                                      "NAME.binary, a MERL "
                                       "table in the service's materials folder (gonio serve --materials DIR)")
     noise: bool = Field(True, description="shot and read noise on the readings (false: exact readings)")
     speed: float = Field(0.0, ge=0, le=1000, allow_inf_nan=False,
@@ -371,7 +401,8 @@ class RunCreate(_Request):
     device_id: int = Field(ge=1, le=MAX_INT)
     reference: str | None = Field(None, min_length=1, max_length=MAX_MATERIAL_LENGTH,
                                   description="ground truth to score the final table against: a built-in "
-                                              "material or NAME.binary in the service's materials folder")
+                                              "or shipped measured material (merl/dark-red-paint) or NAME.binary "
+                                              "in the service's materials folder")
     exposure_ms: float | None = Field(None, gt=0, le=MAX_EXPOSURE_MS, allow_inf_nan=False,
                                       description="a fixed exposure of a reading (default the plan's policy)")
     exposure: ExposureIn = Field(None, description=EXPOSURE_HELP + " (default the plan's)")

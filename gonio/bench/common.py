@@ -23,6 +23,7 @@ from tqdm import tqdm
 from ..errors import GonioError
 from ..files import write_atomic
 from ..jsonable import jsonable
+from ..reconstruction import measured
 from ..reconstruction.merl import read_merl
 
 #: The seed paper's six materials, in the order of its table.
@@ -38,33 +39,32 @@ SEED_MATERIALS = (
 #: The sampling rates of the protocol (EVALUATION.md).
 PROTOCOL_RATES = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5)
 
-#: Databases of ``nbrdf_to_merl.py``.
-DATABASES = ("merl", "rgl", "nielsen")
+#: The shipped databases of measured materials (:mod:`gonio.reconstruction.measured`).
+DATABASES = measured.DATABASES
 
 #: Where results go, relative to the current directory.
 DEFAULT_OUT = Path("benchmarks") / "results"
 
-#: Environment variable naming the folder of the seed materials' tables.
-MERL_DIR_VAR = "GONIO_MERL_DIR"
-#: Environment variable naming the ``shared`` folder (with ``tools/nbrdf_to_merl.py``).
-SHARED_DIR_VAR = "GONIO_SHARED_DIR"
-TOOL_NAME = "nbrdf_to_merl.py"
-
-#: The cache of generated tables; never inside the repository.
-CACHE_ROOT = Path("~/.cache/gonio/merl")
+#: Environment variable naming a folder of the seed materials' tables used instead of the cache.
+MERL_DIR_VAR = measured.MERL_DIR_VAR
 
 
 class BenchError(GonioError, ValueError):
-    """A benchmark cannot run as asked (missing tool or table, unknown material...)."""
+    """A benchmark cannot run as asked (missing table, unknown material...)."""
 
 
 # --------------------------------------------------------------------------- tables
 
 
+def cache_root() -> Path:
+    """The cache of the shipped materials' tables, one folder per database: ``cache_dir()/tables``."""
+    return measured.cache_dir() / "tables"
+
+
 def default_merl_dir() -> Path:
-    """Folder of the seed materials' tables: ``$GONIO_MERL_DIR`` or ``~/.cache/gonio/merl``."""
+    """Folder of the seed materials' tables: ``$GONIO_MERL_DIR``, else the cache's ``merl`` folder."""
     value = os.environ.get(MERL_DIR_VAR)
-    return Path(value).expanduser() if value else CACHE_ROOT.expanduser()
+    return Path(value).expanduser() if value else cache_root() / "merl"
 
 
 def _repository_root() -> Path:
@@ -72,68 +72,40 @@ def _repository_root() -> Path:
     return Path(__file__).resolve().parents[2]
 
 
-def find_tool(tools_dir=None) -> Path:
-    """The ``nbrdf_to_merl.py`` script that generates tables.
-
-    Looked for in ``tools_dir`` (the folder of the script, or the ``shared``
-    folder holding ``tools/``), else in ``$GONIO_SHARED_DIR/tools``, else in
-    the ``shared`` folder next to the repository checkout
-    (``../shared/tools``, the layout of EVALUATION.md).
-    """
-    if tools_dir is not None:
-        candidates = [Path(tools_dir).expanduser()]
-        where = f"--tools-dir {tools_dir}"
-    elif os.environ.get(SHARED_DIR_VAR):
-        candidates = [Path(os.environ[SHARED_DIR_VAR]).expanduser()]
-        where = f"{SHARED_DIR_VAR}={os.environ[SHARED_DIR_VAR]}"
-    else:
-        candidates = [_repository_root().parent / "shared"]
-        where = str(candidates[0])
-    for folder in candidates:
-        for path in (folder / TOOL_NAME, folder / "tools" / TOOL_NAME):
-            if path.is_file():
-                return path
-    raise BenchError(
-        f"cannot find {TOOL_NAME} in {where}; pass --tools-dir (the folder holding it) "
-        f"or set {SHARED_DIR_VAR} to the shared folder"
-    )
-
-
-def _run_tool(tool, args):
-    result = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True)
-    if result.returncode != 0:
-        detail = (result.stderr or result.stdout).strip().splitlines()
-        raise BenchError(f"{tool.name} {' '.join(args)} failed: {detail[-1] if detail else 'no output'}")
-    return result.stdout
-
-
-def list_materials(db, tools_dir=None) -> list[str]:
-    """Names of every material of a database, as ``nbrdf_to_merl.py --list`` prints them."""
+def list_materials(db) -> list[str]:
+    """Names of every shipped material of a database, in its order."""
     if db not in DATABASES:
         raise BenchError(f"database {db!r} is unknown; choose from {', '.join(DATABASES)}")
-    return _run_tool(find_tool(tools_dir), ["--db", db, "--list"]).split()
+    return measured.names(db)
 
 
-def table_path(name, folder, db="merl", tools_dir=None) -> Path:
-    """``folder/<name>.binary``, generated with ``nbrdf_to_merl.py`` first if missing."""
+def table_path(name, folder=None, db="merl") -> Path:
+    """``folder/<name>.binary``, written there from the shipped material first if missing.
+
+    With no ``folder``, the material's file in the cache
+    (:func:`gonio.reconstruction.measured.table_path`).  A file already in
+    the folder is used as it is, whatever made it.
+    """
+    if folder is None:
+        try:
+            return measured.table_path(db, name)
+        except measured.MeasuredError as error:
+            raise BenchError(f"{name}: {error}") from None
     folder = Path(folder).expanduser()
     path = folder / f"{name}.binary"
     if path.is_file():
         return path
     try:
-        tool = find_tool(tools_dir)
-    except BenchError as error:
+        measured.names(db)
+        measured.write_table(path, db, name)
+    except measured.MeasuredError as error:
         raise BenchError(f"{path} not found, and it cannot be generated: {error}") from None
-    folder.mkdir(parents=True, exist_ok=True)
-    _run_tool(tool, ["--db", db, name, "-o", str(folder)])
-    if not path.is_file():
-        raise BenchError(f"{tool.name} did not write {path}")
     return path
 
 
-def load_table(name, folder, db="merl", tools_dir=None):
+def load_table(name, folder=None, db="merl"):
     """The table of a material (see :func:`table_path`), read by ``read_merl``."""
-    return read_merl(table_path(name, folder, db=db, tools_dir=tools_dir))
+    return read_merl(table_path(name, folder, db=db))
 
 
 # --------------------------------------------------------------------------- machine header

@@ -47,7 +47,7 @@ def check_block(block):
 
 
 def run(*, merl_dir, materials=DEFAULT_MATERIALS, rate=DEFAULT_RATE, blocks=DEFAULT_BLOCKS, seeds=1,
-        out=common.DEFAULT_OUT, command="gonio bench paper-blocks", resume=False, tools_dir=None,
+        out=common.DEFAULT_OUT, command="gonio bench paper-blocks", resume=False,
         trial=None, load=None) -> dict:
     """Run ``paper`` at each block shape on each material and write the report.
 
@@ -61,10 +61,10 @@ def run(*, merl_dir, materials=DEFAULT_MATERIALS, rate=DEFAULT_RATE, blocks=DEFA
         raise common.BenchError(f"--seeds {seeds}: need at least 1 seed")
     if load is None:
         for name in dict.fromkeys(materials):  # every table first: a bad name fails now
-            common.table_path(name, merl_dir, tools_dir=tools_dir)
+            common.table_path(name, merl_dir)
 
         def load(name):
-            return common.load_table(name, merl_dir, tools_dir=tools_dir)
+            return common.load_table(name, merl_dir)
 
     files = common.ResultFiles(out, NAME)
     header = common.machine_header(command, rate=percent(rate), seeds=seeds)

@@ -105,15 +105,15 @@ def _new_data(header, materials, rates, seeds):
 
 
 def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED_MATERIALS,
-        out=common.DEFAULT_OUT, command="gonio bench paper-table", resume=False, tools_dir=None,
+        out=common.DEFAULT_OUT, command="gonio bench paper-table", resume=False,
         remeasure_speed=False, trial=None, load=None, memory_probe=None) -> dict:
     """Run the benchmark (or what is left of it with ``resume``) and write the report.
 
     Parameters
     ----------
     merl_dir : path
-        Folder of ``<material>.binary`` tables; missing ones are generated
-        there with ``nbrdf_to_merl.py``.
+        Folder of ``<material>.binary`` tables; missing ones are written
+        there from the shipped materials (:func:`common.table_path`).
     rates, seeds, materials
         The grid of trials; seeds ``0 .. seeds - 1``.
     out : path
@@ -122,8 +122,6 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
         The command line, for the header.
     resume : bool
         Keep the trials (and speed and memory checks) already in the JSON.
-    tools_dir : path, optional
-        Where ``nbrdf_to_merl.py`` is (see :func:`common.find_tool`).
     remeasure_speed : bool
         With ``resume``: time the speed check again, ``paper`` included, on
         an otherwise idle machine, instead of reusing the table's trials
@@ -146,13 +144,13 @@ def run(*, merl_dir, rates=common.PROTOCOL_RATES, seeds=1, materials=common.SEED
     if load is None:
         # Every table first (generating missing ones), so a bad name fails now, not hours in.
         for name in dict.fromkeys([*materials, SPEED_MATERIAL]):
-            common.table_path(name, merl_dir, tools_dir=tools_dir)
+            common.table_path(name, merl_dir)
 
         def load(name):
-            return common.load_table(name, merl_dir, tools_dir=tools_dir)
+            return common.load_table(name, merl_dir)
     if memory_probe is None:
         def memory_probe():
-            return measure_peak_memory(common.table_path(SPEED_MATERIAL, merl_dir, tools_dir=tools_dir))
+            return measure_peak_memory(common.table_path(SPEED_MATERIAL, merl_dir))
 
     files = common.ResultFiles(out, NAME)
     header = common.machine_header(command, seeds=seeds)

@@ -111,13 +111,13 @@ def reachable_only(material, rate, seed=0) -> dict:
             "reachable_share": float(keep.mean())}
 
 
-def _source(name, merl_dir, tools_dir):
+def _source(name, merl_dir):
     """What ``gonio demo --material`` gets for ``name``: a built-in's name, else its table's path."""
-    return name if name in BUILT_IN_MATERIALS else common.table_path(name, merl_dir, tools_dir=tools_dir)
+    return name if name in BUILT_IN_MATERIALS else common.table_path(name, merl_dir)
 
 
 def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.DEFAULT_OUT,
-        command="gonio bench sim-quality", resume=False, tools_dir=None, runner=demo_run,
+        command="gonio bench sim-quality", resume=False, runner=demo_run,
         reach=reachable_only, planner=plan_seconds, demo_runs=DEFAULT_DEMO_RUNS, drift_materials=DRIFT_MATERIALS,
         tradeoff_material=TRADEOFF_MATERIAL, policies=POLICIES) -> dict:
     """Every part of the bench (module docstring) in order; returns the data written."""
@@ -148,7 +148,7 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.
     with common.progress_bar(total=len(materials), initial=len(materials) - len(todo), desc="sim-quality",
                              unit="run") as bar:
         for name in todo:
-            source = _source(name, merl_dir, tools_dir)
+            source = _source(name, merl_dir)
             record = dict(runner(source, rate), **reach(source, rate), material=name, rate=rate)
             data["results"].append(common.restore_trial(record))
             common.log(f"{name}: metric 1 {common.fmt(record['render_psnr'])} dB (estimated "
@@ -156,14 +156,14 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.
             save()
             bar.update()
     for name in missing("drift", "material", drift_materials):
-        record = runner(_source(name, merl_dir, tools_dir), rate, options=("--drift", DRIFT))
+        record = runner(_source(name, merl_dir), rate, options=("--drift", DRIFT))
         data["drift"].append(common.restore_trial(dict(record, material=name, rate=rate, drift=DRIFT)))
         common.log(f"{name} with lamp drift {DRIFT:g}/h: metric 1 {common.fmt(record['render_psnr'])} dB")
         save()
     options_of = dict(policies)
     for label in missing("policies", "policy", [label for label, _ in policies]):
         options = options_of[label]
-        record = runner(_source(tradeoff_material, merl_dir, tools_dir), rate, options=options)
+        record = runner(_source(tradeoff_material, merl_dir), rate, options=options)
         data["policies"].append(common.restore_trial(dict(
             record, policy=label, options=list(options), material=tradeoff_material, rate=rate,
             plan_seconds=planner(rate, options))))

@@ -1,7 +1,7 @@
 """The ``gonio`` command: a thin layer over the library.
 
 Each command group is one module: :mod:`~gonio.cli.tables` (``render``,
-``eval``, ``trial``), :mod:`~gonio.cli.bench`, :mod:`~gonio.cli.rig`
+``eval``, ``trial``), :mod:`~gonio.cli.materials`, :mod:`~gonio.cli.bench`, :mod:`~gonio.cli.rig`
 (``sim``, ``rig``, ``plan``), :mod:`~gonio.cli.acquire` (``acquire``,
 ``demo``) and :mod:`~gonio.cli.serve`.  Each subcommand is one ``add_<name>``
 function that registers its parser and one ``cmd_<name>`` function that
@@ -31,6 +31,7 @@ from .. import __version__
 from ..errors import GonioError, one_line
 from .acquire import add_acquire, add_demo
 from .bench import add_bench
+from .materials import add_materials
 from .options import PROG, Parser, UsageError
 from .rig import add_plan, add_rig, add_sim
 from .serve import add_serve
@@ -52,8 +53,8 @@ ERROR_STATUS = (
 )
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
-COMMANDS = (add_render, add_eval, add_trial, add_bench, add_sim, add_rig, add_plan, add_acquire, add_demo,
-            add_serve)
+COMMANDS = (add_render, add_eval, add_trial, add_materials, add_bench, add_sim, add_rig, add_plan, add_acquire,
+            add_demo, add_serve)
 
 
 def build_parser() -> argparse.ArgumentParser:

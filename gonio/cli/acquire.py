@@ -78,7 +78,8 @@ def add_acquire(sub):
     p.add_argument("--every", type=options.positive_int, default=5000, metavar="K",
                    help="reconstruct online every K readings (default 5000)")
     p.add_argument("--reference", metavar="NAME|PATH.binary",
-                   help="ground truth to score the final table against (a built-in material or a table)")
+                   help="ground truth to score the final table against (a built-in or shipped material, e.g. "
+                        "merl/dark-red-paint, or a table)")
     p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
@@ -148,7 +149,8 @@ def add_demo(sub):
                                    "truth and a report to --out; print the metrics against the truth.",
                        epilog=JSON_NOTE)
     p.add_argument("--material", default="glossy-plastic", metavar="NAME|PATH",
-                   help="a built-in material (" + ", ".join(options.builtin_names()) + ") or a MERL .binary table "
+                   help="a built-in material (" + ", ".join(options.builtin_names()) + "), a shipped measured "
+                        "material (merl/dark-red-paint; gonio materials lists them) or a MERL .binary table "
                         "(default glossy-plastic)")
     p.add_argument("--rate", type=options.rate, default=0.05,
                    help="share of the valid cells to measure (default 0.05)")

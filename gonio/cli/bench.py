@@ -30,14 +30,11 @@ def add_bench(sub):
 def _common_bench_options(p, tables=True):
     if tables:
         p.add_argument("--merl-dir", type=Path, default=None, metavar="DIR",
-                       help="folder of <material>.binary tables; missing ones are generated there "
-                            f"(default ${common.MERL_DIR_VAR} or {common.CACHE_ROOT})")
+                       help="folder of <material>.binary tables; missing ones are written there from the "
+                            f"shipped materials (default ${common.MERL_DIR_VAR}, else {common.cache_root()}/merl)")
     p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
                    help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
     p.add_argument("--resume", action="store_true", help="keep the trials already in the JSON file")
-    p.add_argument("--tools-dir", type=Path, default=None, metavar="DIR",
-                   help=f"folder of {common.TOOL_NAME} (default ${common.SHARED_DIR_VAR}/tools, else "
-                        "../shared/tools next to the gonio checkout)")
 
 
 def _print_outputs(out, name):
@@ -70,7 +67,7 @@ def cmd_bench_paper_table(args):
 
     data = paper_table.run(merl_dir=args.merl_dir or common.default_merl_dir(), rates=args.rates,
                            seeds=args.seeds, materials=args.materials, out=args.out, command=args.command,
-                           resume=args.resume, tools_dir=args.tools_dir,
+                           resume=args.resume,
                            remeasure_speed=args.remeasure_speed)
     for t in data["targets"]:
         print(f"({t['id']}) {paper_table._status(t['passed'], t['complete'])}: {t['target']}: {t['detail']}")
@@ -81,13 +78,13 @@ def add_bench_generalisation(benches):
     p = benches.add_parser(
         "generalisation", help="fast on every material of the MERL, RGL and Nielsen sets",
         description="Run fast at one rate (seed 0) on every material of each database, generating missing "
-                    "tables with nbrdf_to_merl.py into the cache; report min / median / max of metric 1, "
+                    "tables of the shipped fits into the cache; report min / median / max of metric 1, "
                     "the worst materials, how many fall under 40 dB, and the time per material.")
     p.add_argument("--db", nargs="+", choices=common.DATABASES, default=list(common.DATABASES),
                    help="databases (default all three)")
     p.add_argument("--rate", type=options.rate, default=0.05, help="sampling rate (default 0.05)")
     p.add_argument("--cache", type=Path, default=None, metavar="DIR",
-                   help=f"root of the table cache; tables go to DIR/<db> (default {common.CACHE_ROOT})")
+                   help=f"root of the table cache; tables go to DIR/<db> (default {common.cache_root()})")
     p.add_argument("--limit", type=options.positive_int, default=None, metavar="N",
                    help="only the first N materials of each database")
     _common_bench_options(p, tables=False)
@@ -98,7 +95,7 @@ def cmd_bench_generalisation(args):
     from ..bench import generalisation
 
     data = generalisation.run(dbs=args.db, rate=args.rate, cache=args.cache, limit=args.limit, out=args.out,
-                              command=args.command, resume=args.resume, tools_dir=args.tools_dir)
+                              command=args.command, resume=args.resume)
     for db, s in data["summary"].items():
         print(f"{db}: {s['materials']} materials, metric 1 min {common.fmt(s['render_psnr_min'])} / median "
               f"{common.fmt(s['render_psnr_median'])} / max {common.fmt(s['render_psnr_max'])} dB, "
@@ -130,7 +127,7 @@ def cmd_bench_paper_blocks(args):
 
     paper_blocks.run(merl_dir=args.merl_dir or common.default_merl_dir(), materials=args.materials,
                      rate=args.rate, blocks=args.blocks, seeds=args.seeds, out=args.out, command=args.command,
-                     resume=args.resume, tools_dir=args.tools_dir)
+                     resume=args.resume)
     _print_outputs(args.out, paper_blocks.NAME)
 
 
@@ -168,7 +165,7 @@ def cmd_bench_sim_quality(args):
 
     data = sim_quality.run(merl_dir=args.merl_dir or common.default_merl_dir(), rate=args.rate,
                            materials=args.materials, out=args.out, command=args.command, resume=args.resume,
-                           tools_dir=args.tools_dir, demo_runs=args.demo_runs)
+                           demo_runs=args.demo_runs)
     for r in data["results"]:
         print(f"{r['material']}: metric 1 {common.fmt(r['render_psnr'])} dB (estimated "
               f"{common.fmt(r.get('estimated_render_psnr'))}), metric 2 {common.fmt(r['paper_psnr'])} dB, "

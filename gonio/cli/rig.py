@@ -39,7 +39,8 @@ def add_sim(sub):
                f"wall seconds (0: instant, on a virtual clock that still counts the nominal durations for "
                f"the lamp drift). All randomness (noise, faults) comes from --seed.")
     p.add_argument("--material", required=True, metavar="NAME|PATH.binary",
-                   help="a built-in material (" + ", ".join(options.builtin_names()) + ") or a MERL .binary table")
+                   help="a built-in material (" + ", ".join(options.builtin_names()) + "), a shipped measured "
+                        "material (merl/dark-red-paint; gonio materials lists them) or a MERL .binary table")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--listen", metavar="socket://HOST:PORT",
                        help="serve on a TCP socket (PORT 0: any free port)")

@@ -29,7 +29,7 @@ def add_serve(sub):
     p.add_argument("--access-log", action="store_true", help="log every request")
     p.add_argument("--materials", type=Path, metavar="DIR",
                    help="folder of MERL .binary tables requests may name as a material or reference "
-                        "(default $GONIO_MATERIALS_DIR; unset: built-in materials only)")
+                        "(default $GONIO_MATERIALS_DIR; unset: built-in and shipped materials only)")
     p.set_defaults(func=cmd_serve)
 
 

@@ -1,5 +1,10 @@
 """``gonio render``, ``gonio eval`` and ``gonio trial``: the commands that work on MERL tables.
 
+Each table they take is a MERL ``.binary`` file or a material by name: a
+built-in one or a shipped measured one (``merl/dark-red-paint``, see
+``gonio materials``), as :func:`gonio.reconstruction.materials.check_material`
+reads them.
+
 ``render`` draws a table's three protocol spheres, ``eval`` scores a
 candidate table against a reference with the three metrics of EVALUATION.md,
 and ``trial`` samples a reference, reconstructs it
@@ -9,12 +14,18 @@ and ``trial`` samples a reference, reconstructs it
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from ..bench import common
 from ..reconstruction.sampling import percent
 from . import options
 from .options import JSON_NOTE, UsageError, check_output, print_json, print_metrics
+
+
+def named():
+    """How a table may be named instead of a file, for help texts."""
+    return ("(a built-in, " + ", ".join(options.builtin_names()) + ", or a shipped measured material such as "
+            "merl/dark-red-paint: gonio materials lists them)")
+
 
 # --------------------------------------------------------------------------- render
 
@@ -23,17 +34,17 @@ def add_render(sub):
     p = sub.add_parser("render", help="render a table's three protocol spheres to a PNG",
                        description="Render the three spheres of the evaluation protocol (lights L1, L2, L3) "
                                    "of a MERL table side by side, each with its own exposure.")
-    p.add_argument("table", metavar="TABLE.binary", help="MERL .binary table")
+    p.add_argument("table", metavar="TABLE.binary", help="MERL .binary table, or a material by name " + named())
     p.add_argument("-o", "--output", metavar="OUT.png", required=True, help="PNG file to write")
     p.set_defaults(func=cmd_render)
 
 
 def cmd_render(args):
-    from ..reconstruction.merl import read_merl
+    from ..reconstruction.materials import check_material
     from ..reconstruction.pictures import render_png
 
     check_output(args.output)
-    render_png(read_merl(args.table), args.output)
+    render_png(check_material(args.table, "table"), args.output)
     print(f"wrote {args.output}")
 
 
@@ -46,18 +57,18 @@ def add_eval(sub):
                                    "headline), paper-style 8-bit PSNR (metric 2) and cosine-weighted log "
                                    "RMSE (metric 3). The exposure comes from the reference.",
                        epilog=JSON_NOTE)
-    p.add_argument("reference", metavar="REFERENCE.binary")
-    p.add_argument("candidate", metavar="CANDIDATE.binary")
+    p.add_argument("reference", metavar="REFERENCE.binary", help="MERL .binary table, or a material by name " + named())
+    p.add_argument("candidate", metavar="CANDIDATE.binary", help="MERL .binary table (or a material by name)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object {render_psnr, paper_psnr, log_rmse} (inf as null)")
     p.set_defaults(func=cmd_eval)
 
 
 def cmd_eval(args):
-    from ..reconstruction.merl import read_merl
+    from ..reconstruction.materials import check_material
     from ..reconstruction.metrics import evaluate
 
-    values = evaluate(read_merl(args.reference), read_merl(args.candidate))
+    values = evaluate(check_material(args.reference, "reference"), check_material(args.candidate, "candidate"))
     if args.json:
         print_json(values)
     else:
@@ -109,7 +120,7 @@ def add_trial(sub):
                "--reachable-only keeps the sampled cells the default rig can reach, as gonio demo measures. "
                "The score is always against the clean reference. " + JSON_NOTE)
     p.add_argument("reference", metavar="REFERENCE.binary", nargs="?",
-                   help="MERL .binary table to sample (or the name of a built-in material)")
+                   help="MERL .binary table to sample, or a material by name " + named())
     p.add_argument("--builtin", metavar="NAME", choices=options.builtin_names(),
                    help="use a built-in analytic material instead of a file: " + ", ".join(options.builtin_names()))
     p.add_argument("--rate", type=options.rate, required=True,
@@ -141,9 +152,8 @@ def add_trial(sub):
 
 
 def _reference(args):
-    """``(table, material name)`` of ``REFERENCE.binary`` or ``--builtin NAME``."""
-    from ..reconstruction.materials import builtin_table, is_builtin
-    from ..reconstruction.merl import read_merl
+    """``(table, material name)`` of ``REFERENCE.binary`` (or a material's name) or ``--builtin NAME``."""
+    from ..reconstruction.materials import builtin_table, check_material, is_builtin, material_name
 
     if (args.reference is None) == (args.builtin is None):
         raise UsageError("give either REFERENCE.binary or --builtin NAME (see 'gonio trial --help')")
@@ -152,7 +162,7 @@ def _reference(args):
         name = args.reference
     if name is not None:
         return builtin_table(name), name
-    return read_merl(args.reference), Path(args.reference).name.removesuffix(".binary")
+    return check_material(args.reference, "reference"), material_name(args.reference)
 
 
 def _sensor_options(args):

@@ -1,4 +1,4 @@
-"""Built-in analytic materials, evaluated on the MERL grid.
+"""Built-in analytic materials, evaluated on the MERL grid, and how a user names any material.
 
 They let gonio run with no data file (the simulator, ``gonio demo``,
 ``gonio trial glossy-plastic``) and give tests tables with known physics.
@@ -13,6 +13,18 @@ horizon:
 ``fabric``
     Oren-Nayar diffuse (sigma 0.6) plus an inverted-Gaussian sheen that
     brightens grazing angles, as velvet-like cloth does.
+
+A material a user gives (a command's material, reference or table) means,
+in this order: the file of that name when one exists; a built-in name; a
+shipped measured material (:mod:`gonio.reconstruction.measured`:
+``merl/dark-red-paint``, or a bare name only one database has); else a MERL
+``.binary`` path.  :func:`load_material`, :func:`check_material` (checks a
+file whole, for a check before a long run) and :func:`material_table`
+follow that rule; :class:`UnknownMaterial` says what is accepted::
+
+    from gonio.reconstruction.materials import check_material
+
+    table = check_material("merl/dark-red-paint")   # or "fabric", or "gold.binary"
 """
 
 from __future__ import annotations
@@ -115,26 +127,71 @@ def is_builtin(name) -> bool:
     return name in BUILTIN and not Path(name).exists()
 
 
+def shipped(name):
+    """``(db, name)`` of the shipped measured material ``name`` means (:mod:`.measured`), else None.
+
+    ``merl/dark-red-paint``, or a bare name only one database has; a file of
+    that name, or a built-in material's name, wins (None).  Raises
+    :class:`~gonio.reconstruction.measured.MeasuredError` for a bare name
+    more than one database has.
+    """
+    name = str(name)
+    if name in BUILTIN or os.path.lexists(name):
+        return None
+    from .measured import resolve
+
+    return resolve(name)
+
+
+def is_named(name) -> bool:
+    """Whether ``name`` means a material by name (a built-in or a shipped one) rather than a file."""
+    return is_builtin(name) or shipped(name) is not None
+
+
+def material_name(material) -> str:
+    """The name a material goes by in files and lines: ``dark-red-paint`` for ``merl/dark-red-paint`` or
+    ``x/dark-red-paint.binary``."""
+    return Path(str(material)).name.removesuffix(".binary")
+
+
 def load_material(name_or_path):
-    """The table of a built-in material by name (:func:`is_builtin`), else of the MERL file at that path."""
+    """The table of a material by name (a built-in, :func:`is_builtin`, or a shipped one, :func:`shipped`),
+    else of the MERL file at that path."""
     if is_builtin(name_or_path):
         return builtin_table(name_or_path)
+    found = shipped(name_or_path)
+    if found is not None:
+        from .measured import load
+
+        return load(*found)
     from .merl import read_merl
 
     return read_merl(name_or_path)
 
 
+#: How a material may be given, for messages.
+ACCEPTED = ("a built-in ({builtin}), a shipped measured material DB/NAME such as merl/dark-red-paint "
+            "('gonio materials' lists them) or a MERL file NAME.binary")
+
+
+def accepted() -> str:
+    """What a material may be, in words for a message."""
+    return ACCEPTED.format(builtin=", ".join(BUILTIN))
+
+
 class UnknownMaterial(GonioError, ValueError):
-    """A material that is neither a built-in name nor a MERL ``.binary`` file."""
+    """A material that is neither a built-in name, a shipped measured material nor a MERL ``.binary`` file."""
 
     def __init__(self, name, what="material"):
+        from .measured import unknown_hint
+
         shown = repr(str(name)) if len(str(name)) <= 80 else repr(str(name)[:77] + "...")
-        super().__init__(f"unknown {what} {shown}: give a built-in ({', '.join(BUILTIN)}) "
-                         "or a MERL file NAME.binary")
+        super().__init__(f"unknown {what} {shown}{unknown_hint(str(name))}: give {accepted()}")
 
 
 def check_material(name, what="material"):
-    """The table of ``name`` if it is a usable material: a built-in, or a valid MERL table (read, checked whole).
+    """The table of ``name`` if it is a usable material: a built-in, a shipped one, or a valid MERL table
+    (read, checked whole).
 
     For a check *before* a long run, so that a bad reference or material
     fails in a second, not after the run: the table is read
@@ -142,9 +199,10 @@ def check_material(name, what="material"):
     values and that it has a measured cell) and dropped.  A path that is
     not a regular file (a folder, a FIFO, a device, a symlink loop, a
     ``~user`` that does not exist) is refused before anything is opened.
-    Raises :class:`UnknownMaterial` for a name that is neither a built-in
-    nor a file, :class:`~gonio.reconstruction.merl.MerlFormatError` for a
-    file that is not a usable table; returns the table.
+    Raises :class:`UnknownMaterial` for a name that is neither a built-in,
+    a shipped material nor a file,
+    :class:`~gonio.reconstruction.merl.MerlFormatError` for a file that is
+    not a usable table; returns the table.
     """
     from ..files import check_path
     from .merl import MerlFormatError, read_merl
@@ -152,6 +210,11 @@ def check_material(name, what="material"):
     name = str(name)
     if is_builtin(name):
         return builtin_table(name)
+    found = shipped(name)
+    if found is not None:
+        from .measured import load
+
+        return load(*found)
     if not name.endswith(".binary") and not os.path.lexists(name):
         raise UnknownMaterial(name, what)
 
@@ -165,11 +228,11 @@ def check_material(name, what="material"):
 
 
 def material_table(name):
-    """The table of a material given by a user: a built-in name (:func:`is_builtin`) or a ``.binary`` file.
+    """The table of a material given by a user: a built-in or shipped name (:func:`is_named`) or a ``.binary`` file.
 
     Anything else is an :class:`UnknownMaterial`; a missing or malformed file
     fails as :func:`~gonio.reconstruction.merl.read_merl` does.
     """
-    if is_builtin(name) or name.endswith(".binary"):
+    if is_named(name) or name.endswith(".binary"):
         return load_material(name)
     raise UnknownMaterial(name)

@@ -51,7 +51,7 @@ from .grid import CHANNEL_SCALE, GRID_SHAPE, TABLE_SHAPE, cell_angles
 from .merl import FILE_BYTES, MERL_DIMENSIONS, MerlFormatError, read_merl
 
 __all__ = ["DATABASES", "MeasuredError", "cache_dir", "describe", "evaluate", "load", "names", "resolve",
-           "table_path"]
+           "table_path", "unknown_hint", "write_table"]
 
 #: The shipped databases, in the order they are listed.
 DATABASES = ("merl", "rgl", "nielsen")
@@ -191,7 +191,13 @@ def _cached(db, name, cache):
     return Path(cache if cache is not None else cache_dir() / "tables").expanduser() / db / f"{name}.binary"
 
 
-def _write_table(path, db, name):
+def write_table(path, db, name) -> None:
+    """Write the material as a MERL ``.binary`` file at ``path`` (its folder created), atomically.
+
+    The file holds the values :func:`evaluate` scales (reflectance over the
+    channel scale, -1 below the horizon), byte for byte what
+    ``nbrdf_to_merl.py`` writes for it.
+    """
     stored = _stored_values(db, name)
     path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -238,7 +244,7 @@ def table_path(db, name, cache=None) -> Path:
     except OSError:
         fresh = False
     if not fresh:
-        _write_table(path, db, name)
+        write_table(path, db, name)
     return path
 
 
@@ -257,7 +263,7 @@ def load(db, name, cache=None) -> np.ndarray:
     except MerlFormatError:
         if cache is None and path == _override(db, name):
             raise  # the user's own file: say what is wrong with it
-    _write_table(path, db, name)
+    write_table(path, db, name)
     return read_merl(path)
 
 
@@ -298,7 +304,7 @@ def unknown_hint(text) -> str:
     if slash and db in catalogue:
         pool, prefix = catalogue[db], f"{db}/"
     elif slash:
-        return f"; the shipped databases are {', '.join(DATABASES)}"
+        return ""
     else:
         pool, prefix = [n for listed in catalogue.values() for n in listed], ""
     close = difflib.get_close_matches(name if slash else text, pool, n=3)

@@ -231,7 +231,7 @@ function renderDeviceOptions() {
   const select = ref("device-select");
   if (!select) return;
   const chosen = select.value;
-  const options = [h("option", { value: "new" }, "New simulator on a built-in material")];
+  const options = [h("option", { value: "new" }, "New simulator")];
   for (const device of [...app.devices.values()].sort((a, b) => a.id - b.id)) {
     const label = device.kind === "simulator"
       ? `#${device.id}: simulator, ${basename(device.simulator?.material ?? "?")} (${device.status})`
@@ -780,7 +780,7 @@ async function main() {
   try {
     app.materials = (await api("GET", "materials")).materials;
   } catch (error) {
-    showError("Loading the built-in materials", error);
+    showError("Loading the materials", error);
   }
   window.addEventListener("hashchange", route);
   route();
