@@ -257,7 +257,7 @@ def test_wrong_shape_is_refused():
 def test_reference_figures_dark_red_paint(merl_table):
     """EVALUATION.md: dark-red-paint against itself x2 (reference = the original).
 
-    Needs the generated table (GONIO_MERL_DIR; skipped with a hint otherwise).
+    Uses the shipped material's table (written into the cache on first use).
     These figures pin the protocol's reading: the exposure is the 99th
     percentile over *all* sphere pixels, unlit ones included (lit pixels only
     would give 21.59 dB, the whole image with background 21.51 dB).

@@ -83,24 +83,22 @@ def table_path(name, folder=None, db="merl") -> Path:
     """``folder/<name>.binary``, written there from the shipped material first if missing.
 
     With no ``folder``, the material's file in the cache
-    (:func:`gonio.reconstruction.measured.table_path`).  A file already in
-    the folder is used as it is, whatever made it.
+    (:func:`gonio.reconstruction.measured.table_path`, where a damaged file
+    is written again).  A file already in another folder is used as it is,
+    whatever made it.
     """
-    if folder is None:
-        try:
-            return measured.table_path(db, name)
-        except measured.MeasuredError as error:
-            raise BenchError(f"{name}: {error}") from None
-    folder = Path(folder).expanduser()
-    path = folder / f"{name}.binary"
-    if path.is_file():
-        return path
     try:
-        measured.names(db)
-        measured.write_table(path, db, name)
+        if folder is None:
+            return measured.table_path(db, name)
+        folder = Path(folder).expanduser()
+        if folder == cache_root() / db:
+            return measured.table_path(db, name, cache=cache_root())
+        path = folder / f"{name}.binary"
+        if not path.is_file():
+            measured.write_table(path, db, name)
+        return path
     except measured.MeasuredError as error:
-        raise BenchError(f"{path} not found, and it cannot be generated: {error}") from None
-    return path
+        raise BenchError(f"{name}: {error}") from None
 
 
 def load_table(name, folder=None, db="merl"):
