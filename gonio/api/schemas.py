@@ -88,9 +88,7 @@ def check_json_bounds(value, what="file", max_depth=MAX_FILE_DEPTH, max_values=M
 
 
 def shipped_name(value):
-    """``DB/NAME`` of the shipped measured material ``value`` names (``merl/dark-red-paint`` or a unique bare
-    name), else None; a bare name more than one database has is a ValueError listing the choices.  Never a path:
-    no file is looked at."""
+    """``DB/NAME`` of the shipped material ``value`` names, else None (no file is looked at; ambiguous: ValueError)."""
     from ..reconstruction.measured import resolve
 
     found = resolve(value)
@@ -98,8 +96,7 @@ def shipped_name(value):
 
 
 def _named():
-    return (f"a built-in material ({', '.join(BUILTIN)}), a shipped measured material DB/NAME "
-            "(merl/dark-red-paint; gonio materials lists them)")
+    return f"a built-in material ({', '.join(BUILTIN)}), a shipped one DB/NAME (merl/dark-red-paint: GET /materials)"
 
 
 def check_material(value: str, what: str = "material") -> str:
