@@ -33,6 +33,7 @@ from .acquire import add_acquire, add_demo
 from .bench import add_bench
 from .materials import add_materials
 from .options import PROG, Parser, UsageError
+from .prior import add_prior
 from .rig import add_plan, add_rig, add_sim
 from .serve import add_serve
 from .tables import add_eval, add_render, add_trial
@@ -53,8 +54,8 @@ ERROR_STATUS = (
 )
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
-COMMANDS = (add_render, add_eval, add_trial, add_materials, add_bench, add_sim, add_rig, add_plan, add_acquire,
-            add_demo, add_serve)
+COMMANDS = (add_render, add_eval, add_trial, add_materials, add_prior, add_bench, add_sim, add_rig, add_plan,
+            add_acquire, add_demo, add_serve)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -126,8 +126,17 @@ def add_trial(sub):
     p.add_argument("--rate", type=options.rate, required=True,
                    help="fraction of the valid cells measured, in (0, 1] (e.g. 0.05 or 5%%)")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the draw (default 0)")
-    p.add_argument("--method", choices=("fast", "paper"), default="fast",
-                   help="fast: gonio's global solver (default); paper: the seed's block-wise SPGL1 (slow)")
+    p.add_argument("--method", choices=("fast", "paper", "pca", "prior"), default=None,
+                   help="prior: fast's solve with a learned prior filling what no reading covers (the default "
+                        "when a prior is available: --prior given or the default prior built); fast: gonio's "
+                        "global solver (the default otherwise); pca: Nielsen et al.'s ridge fit of the prior's "
+                        "components; paper: the seed's block-wise SPGL1 (slow)")
+    p.add_argument("--prior", metavar="PRIOR.npz", default=None,
+                   help="the learned prior of --method prior/pca: a file of gonio prior train, or 'default' "
+                        "(the MERL fits without the six seeds, trained into the cache on first use)")
+    p.add_argument("--rig", metavar="default|RIG.toml", default=None,
+                   help="sample only the cells this rig can reach (default: the reference rig; same as "
+                        "--reachable-only with 'default')")
     p.add_argument("--noise", type=options.noise, default=0.0, metavar="SIGMA",
                    help="relative Gaussian noise of each reading (default 0: exact readings)")
     p.add_argument("--sensor", choices=SENSORS, default=None,
@@ -178,8 +187,8 @@ def _sensor_options(args):
         return {}
     if args.noise:
         raise UsageError("give either --noise or --sensor, not both")
-    if args.method != "fast":
-        raise UsageError("--sensor needs --method fast (per-reading uncertainties are weighed by fast only)")
+    if args.method not in ("fast", "prior"):
+        raise UsageError("--sensor needs --method fast or prior (per-reading uncertainties are weighed by those)")
     exposure = DEFAULT_TRIAL_EXPOSURE_MS if args.exposure is None else args.exposure
     if args.max_exposure_ms is not None and exposure != "auto":
         raise UsageError("--max-exposure-ms caps --exposure auto; with a fixed exposure leave it out")
@@ -188,18 +197,37 @@ def _sensor_options(args):
                 weigh=not args.ignore_noise)
 
 
+def _announce(line):
+    import sys
+
+    print(f"gonio: {line}", file=sys.stderr, flush=True)
+
+
+def _rig(name):
+    """The rig of ``--rig``: ``default`` (or none) for the reference rig, else a RIG.toml file."""
+    from ..devices.rig_model import RigModel
+
+    return RigModel.default() if name in (None, "default") else RigModel.load(name)
+
+
 def cmd_trial(args):
     from ..reconstruction.merl import write_merl
     from ..reconstruction.pictures import comparison_png
+    from ..reconstruction.prior import PriorError
+    from ..reconstruction.prior_store import choose_method
     from ..reconstruction.trial import run_trial
 
     check_output(args.output)
     check_output(args.png)
+    try:
+        args.method, prior = choose_method(args.method, args.prior, announce=_announce)
+    except PriorError as error:
+        raise UsageError(str(error)) from None
     extra = _sensor_options(args)
-    if args.reachable_only:
-        from ..devices.rig_model import RigModel
-
-        extra["measurable"] = RigModel.default().reachable_mask()
+    if prior is not None:
+        extra["prior"] = prior
+    if args.reachable_only or args.rig is not None:
+        extra["measurable"] = _rig(args.rig).reachable_mask()
     reference, material = _reference(args)
     with common.fraction_bar(f"{args.method} {percent(args.rate)}") as progress:
         try:
@@ -214,7 +242,7 @@ def cmd_trial(args):
     if args.sensor:
         exposure = "auto exposure" if record["exposure"] == "auto" else f"{record['exposure']:g} ms"
         noise = f", sensor {args.sensor} at {exposure}{'' if record['weighted'] else ', noise ignored'}"
-    if args.reachable_only:
+    if args.reachable_only or args.rig is not None:
         noise += f", reachable only ({record['measured_share']:.0%} of the sampled cells)"
     if args.png:
         title = (f"{material}: {args.method}, {percent(args.rate)} sampling "

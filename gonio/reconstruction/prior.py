@@ -201,6 +201,9 @@ class Prior:
         """Read a prior written by :meth:`save`; a :class:`PriorError` naming the problem otherwise."""
         path = Path(path)
         try:
+            with open(path, "rb") as f:
+                if f.read(4) != b"PK\x03\x04":
+                    raise PriorError(f"prior {path}: not a gonio prior file (not an .npz archive)")
             with np.load(path, allow_pickle=False) as data:
                 version = int(data["format_version"])
                 if version != FORMAT_VERSION:
