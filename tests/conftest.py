@@ -18,9 +18,15 @@ reason.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# The default prior (gonio.reconstruction.prior_store) is looked for in an empty folder of this session, so
+# that a prior built on this machine does not change what the tests run: without one, commands default to
+# method fast, as on a fresh machine; tests that need a prior train a small one or name it.
+os.environ["GONIO_PRIOR_DIR"] = tempfile.mkdtemp(prefix="gonio-test-priors-")
 
 HINT = "set GONIO_CACHE_DIR to a folder gonio may write its tables into"
 

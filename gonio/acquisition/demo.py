@@ -92,6 +92,8 @@ class DemoResult:
     exposure: object = None
     exposures: dict | None = None
     rig_seconds: float | None = None
+    #: The final table's method: ``fast``, or ``prior`` with a learned prior.
+    method: str = "fast"
     #: The online reconstruction's held-out estimates, one per version (not in the record).
     history: list = field(default_factory=list)
 
@@ -204,7 +206,7 @@ def _colocated_rig(device, *, rig, cpu):
 
 def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=None, every=None,
              out_dir=DEFAULT_OUT, on_progress=None, command=None, drift=0.0, *, exposure=None,
-             max_exposure_ms=None, exposure_target=None, exposure_budget=None) -> DemoResult:
+             max_exposure_ms=None, exposure_target=None, exposure_budget=None, prior=None) -> DemoResult:
     """Measure ``material`` on a fresh simulator at ``rate`` and reconstruct it online into ``out_dir``.
 
     Parameters
@@ -229,6 +231,8 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         The command line to name in the report.
     drift : float
         The simulated lamp's drift per rig hour (``gonio sim --drift``), in [-1, 1].
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        Make the final table by method ``prior`` with it (default: ``fast``).
 
     Raises :class:`~gonio.acquisition.session.SessionError` for an unknown
     material, a simulator that does not start or a run that does not complete.
@@ -272,7 +276,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         engine = RunEngine(store, rig=rig, device_factory=functools.partial(_colocated_rig, rig=rig, cpu=cpu))
         # a last held-out estimate at the final readings (a preview's time): the final table's estimate
         online = OnlineReconstruction(store, run_id, every=every, output=table_path,
-                                      reference=lambda: work.join("truth"))
+                                      reference=lambda: work.join("truth"), prior=prior)
         online.attach(engine).start()
         work.start("truth", lambda: material_table(material) if truth is None else truth, low_priority=True)
         t_acquire = time.perf_counter()
@@ -288,7 +292,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
     table = online.wait_final()
     t_picture = time.perf_counter()
     metrics = online.metrics
-    title = (f"{name}: online fast reconstruction, {percent(rate)} plan "
+    title = (f"{name}: online {online.method} reconstruction, {percent(rate)} plan "
              f"({progress['done']:,} readings from the simulated rig)")
     comparison_png(work.join("truth"), table, png_path, metrics=metrics, title=title)
     seconds = time.perf_counter() - t_start
@@ -303,7 +307,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         saturation_retries=progress["saturation_retries"], exposure=plan.exposure or plan.exposure_ms,
         exposures=progress.get("exposures"), rig_seconds=_rig_seconds(plan, progress.get("exposures")),
         error_estimate=(online.history or [None])[-1], estimated_render_psnr=online.estimated_render_psnr,
-        timings=timings, command=command, history=online.history)
+        timings=timings, command=command, history=online.history, method=online.method)
     plan_summary = plan.summary() if hasattr(plan, "summary") else {"entries": planned}
     report_path.write_text(demo_report(result.as_dict(), plan_summary, online.history), encoding="utf-8")
     return result

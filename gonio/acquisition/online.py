@@ -140,12 +140,13 @@ class OnlineReconstruction:
     track_reference : bool
         Also score every intermediate version against the reference (about a
         second each; for tests and benchmarks).
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        The final table is then made by method ``prior`` (previews: ``fast``).
     """
 
     def __init__(self, store, run_id, *, every=DEFAULT_EVERY, holdout=DEFAULT_HOLDOUT, seed=0, reference=None,
                  output=None, noise=0.0, one_core=True, final_estimate=True, track_reference=False,
-                 min_readings=MIN_READINGS,
-                 poll_interval=POLL_INTERVAL, record_events=True):
+                 min_readings=MIN_READINGS, poll_interval=POLL_INTERVAL, record_events=True, prior=None):
         if every < 1:
             raise ValueError(f"every {every!r} must be at least 1 reading")
         if not 0 <= holdout < 0.5:
@@ -163,6 +164,7 @@ class OnlineReconstruction:
         self.min_readings = int(min_readings)
         self.poll_interval = float(poll_interval)
         self.record_events = bool(record_events)
+        self.prior, self.method = prior, "fast" if prior is None else "prior"
         self._reference_source = reference
         lazy = reference is None or callable(reference) or isinstance(reference, (str, Path))
         self._reference = None if lazy else np.asarray(reference)
@@ -427,7 +429,6 @@ class OnlineReconstruction:
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
         def part(mask):
             return residual_variance(estimate, eps, cells[mask], values[mask], None if sigma is None else sigma[mask])
-
         table = table_from_log(estimate, eps, self._valid, cells, values)
         table.setflags(write=False)
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
@@ -457,7 +458,7 @@ class OnlineReconstruction:
             if self.holdout > 0 and cells.size >= 2:
                 self.update()
         t0 = time.perf_counter()
-        table = reconstruct(cells, values, method="fast", noise=self.noise, sigma=sigma)
+        table = reconstruct(cells, values, method=self.method, noise=self.noise, sigma=sigma, prior=self.prior)
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}
@@ -485,7 +486,7 @@ class OnlineReconstruction:
             if self._history:
                 self._history[-1]["final_version"] = self._version
         self._record(EventKind.RECONSTRUCTION, {"version": self._version, "readings": count,
-                                        "seconds": self.final_seconds,
+                                        "seconds": self.final_seconds, "method": self.method,
                                         "path": None if path is None else str(path), "metrics": metrics,
                                         "estimated_render_psnr": estimated})
         return table

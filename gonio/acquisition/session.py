@@ -67,6 +67,8 @@ class AcquireResult:
     estimated_render_psnr: float | None
     metrics: dict | None
     table: str | None
+    #: The final table's method: ``fast``, or ``prior`` with a learned prior.
+    method: str = "fast"
 
     @property
     def completed(self) -> bool:
@@ -134,10 +136,12 @@ class AcquireSession:
         or :class:`~gonio.reconstruction.materials.UnknownMaterial` now, not after the run.
     output : path, optional
         Where to write the final table (MERL ``.binary``).
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        Make the final table by method ``prior`` with it (default: ``fast``).
     """
 
     def __init__(self, store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY,
-                 reference=None, output=None, exposure_options=None):
+                 reference=None, output=None, exposure_options=None, prior=None):
         if (plan is None) == (run_id is None):
             raise SessionError("give either a plan (a new run) or a run id (go on with one)")
         if exposure_ms is not None and not (isinstance(exposure_ms, (int, float)) and not isinstance(exposure_ms, bool)
@@ -152,6 +156,7 @@ class AcquireSession:
         self.every = every
         self.reference = reference
         self.output = output
+        self.prior = prior
         store.mark_interrupted()
         if run_id is None:
             options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
@@ -172,7 +177,7 @@ class AcquireSession:
         store, run_id = self.store, self.run_id
         engine = RunEngine(store)
         online = OnlineReconstruction(store, run_id, every=self.every, output=self.output,
-                                      reference=self.reference).attach(engine).start()
+                                      reference=self.reference, prior=self.prior).attach(engine).start()
         t0 = time.perf_counter()
         try:
             state = follow_run(engine, online, run_id, on_progress)
@@ -192,7 +197,7 @@ class AcquireSession:
             planned=progress["planned"], seconds=seconds,
             readings_per_s=progress["session_readings"] / seconds if seconds > 0 else None,
             error_estimate=status["error_estimate"], estimated_render_psnr=status["estimated_render_psnr"],
-            metrics=status["metrics"], table=status["final_path"])
+            metrics=status["metrics"], table=status["final_path"], method=online.method)
 
 
 def acquire(store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY, reference=None,

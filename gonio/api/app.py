@@ -105,20 +105,20 @@ def _error_response(status, detail, **extra):
 
 
 def create_app(db_path, token=None, *, heartbeat_s=15.0, every=None, simulator_args=(), rig=None,
-               materials_dir=None) -> FastAPI:
+               materials_dir=None, prior=None) -> FastAPI:
     """The gonio service's ASGI app over the store at ``db_path``.
 
     ``token``: the bearer token of mutating requests (default
     :func:`gonio.api.auth.resolve_token`: ``$GONIO_TOKEN`` or ``DB.token``).
     ``heartbeat_s``: seconds between heartbeats of an idle event stream.
-    ``every``, ``simulator_args``, ``rig``: see :class:`gonio.api.service.Service`.
+    ``every``, ``simulator_args``, ``rig``, ``prior``: see :class:`gonio.api.service.Service`.
     ``materials_dir``: the folder whose MERL tables requests may name
     (default ``$GONIO_MATERIALS_DIR``; unset: built-in and shipped materials only).
     The store is opened (and runs left running marked interrupted) when the
     app starts, and everything is stopped when it shuts down.
     """
     token, token_source, generated = resolve_token(db_path, token)
-    service = Service(db_path, rig=rig, every=every, simulator_args=simulator_args)
+    service = Service(db_path, rig=rig, every=every, simulator_args=simulator_args, prior=prior)
 
     @asynccontextmanager
     async def lifespan(app):

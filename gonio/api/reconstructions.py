@@ -46,10 +46,13 @@ class Reconstructions:
     every : int, optional
         Readings between two reconstructions for runs that do not say (default a fifth of the plan,
         at least :data:`MIN_EVERY`).
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        The final tables are made by method ``prior`` with it (default: ``fast``).
     """
 
-    def __init__(self, store, engine, data_dir, every=None):
+    def __init__(self, store, engine, data_dir, every=None, prior=None):
         self.store = store
+        self.prior = prior
         self.engine = engine
         self.data_dir = Path(data_dir)
         self.every = every
@@ -115,7 +118,7 @@ class Reconstructions:
             reference = run.get("reference")
             online = OnlineReconstruction(
                 self.store, run_id, every=self.every_of(run), output=self.table_path(run_id),
-                reference=(lambda: self.reference_table(reference)) if reference else None)
+                reference=(lambda: self.reference_table(reference)) if reference else None, prior=self.prior)
             online.attach(self.engine).start()
             self._online[run_id] = online
             self._generation[run_id] = self._generation.get(run_id, 0) + 1

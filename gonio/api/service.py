@@ -96,13 +96,16 @@ class Service:
         Readings between two online reconstructions (default a fifth of the plan, at least 1000).
     simulator_args : sequence of str
         Extra ``gonio sim`` arguments for every simulator launched (tests).
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        Make every run's final table by method ``prior`` with it (default: ``fast``).
     """
 
-    def __init__(self, db_path, *, rig=None, every=None, simulator_args=()):
+    def __init__(self, db_path, *, rig=None, every=None, simulator_args=(), prior=None):
         self.db_path = Path(db_path)
         self.data_dir = self.db_path.with_name(self.db_path.name + ".d")
         self.rig = rig if rig is not None else RigModel.default()
         self.every = every
+        self.prior = prior
         self.store = None
         self.engine = None
         self.reconstructions = None
@@ -128,7 +131,8 @@ class Service:
         self.interrupted = self.store.mark_interrupted()
         self.engine = RunEngine(self.store, device_factory=self.devices.open_device, rig=self.rig)
         self.engine.add_listener(self._on_engine_event)
-        self.reconstructions = Reconstructions(self.store, self.engine, self.data_dir, every=self.every)
+        self.reconstructions = Reconstructions(self.store, self.engine, self.data_dir, every=self.every,
+                                               prior=self.prior)
         self.outputs = Outputs(self.store, self.data_dir, self.reconstructions)
         self.devices.open(self.store)
         for run in self.store.list_runs():  # a final table lost to a crash is made again

@@ -80,6 +80,7 @@ def add_acquire(sub):
     p.add_argument("--reference", metavar="NAME|PATH.binary",
                    help="ground truth to score the final table against (a built-in or shipped material, e.g. "
                         "merl/dark-red-paint, or a table)")
+    options.add_method_options(p)
     p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
@@ -105,10 +106,11 @@ def cmd_acquire(args):
     if args.run is not None and auto:
         raise UsageError("--exposure auto, --max-exposure-ms and --exposure-target are for a new run (--plan), "
                          "not --run (a run keeps its exposure policy)")
+    prior = options.method_prior(args)
     favour_run_threads()
     session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=fixed,
                              exposure_options=auto or None, every=args.every, reference=args.reference,
-                             output=args.output)
+                             output=args.output, prior=prior)
     run_id = session.run_id
     try:
         with RunBar(f"run {run_id}") as bar:
@@ -163,6 +165,7 @@ def add_demo(sub):
                    help="the simulated lamp's drift per rig hour, in [-1, 1] (gonio sim --drift; default 0)")
     p.add_argument("--out", type=Path, default=Path("gonio-demo"), metavar="DIR",
                    help="folder of the store, table, picture and report (default ./gonio-demo)")
+    options.add_method_options(p)
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: render_psnr, paper_psnr, log_rmse, readings, seconds, table, ...")
     p.set_defaults(func=cmd_demo)
@@ -172,10 +175,11 @@ def cmd_demo(args):
     from ..acquisition.demo import material_name, run_demo
     from ..acquisition.engine import favour_run_threads
 
+    prior = options.method_prior(args)
     favour_run_threads()
     with RunBar(f"demo {material_name(args.material)}") as bar:
         result = run_demo(args.material, args.rate, args.seed, every=args.every, **options.exposure_arguments(args),
-                          out_dir=args.out, on_progress=bar, command=args.command, drift=args.drift)
+                          out_dir=args.out, on_progress=bar, command=args.command, drift=args.drift, prior=prior)
     if args.json:
         print_json(result.as_dict())
         return

@@ -186,6 +186,33 @@ def add_budget_option(p):
                         "(default 1.15)")
 
 
+def add_method_options(p):
+    """``--method fast|prior`` and ``--prior PRIOR.npz|default``: how the final table is made."""
+    p.add_argument("--method", choices=("fast", "prior"), default=None,
+                   help="the final table's method: prior (fast's solve with a learned prior filling what no "
+                        "reading covers; the default when a prior is available: --prior given or the default "
+                        "prior built) or fast (the default otherwise)")
+    p.add_argument("--prior", metavar="PRIOR.npz", default=None,
+                   help="the learned prior of --method prior: a file of gonio prior train, or 'default' (the "
+                        "MERL fits without the six seeds, trained into the cache on first use)")
+
+
+def method_prior(args):
+    """The :class:`~gonio.reconstruction.prior.Prior` of ``--method``/``--prior`` (None for ``fast``)."""
+    import sys
+
+    from ..reconstruction.prior import PriorError
+    from ..reconstruction.prior_store import choose_method
+
+    def announce(line):
+        print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+    try:
+        return choose_method(args.method, args.prior, announce=announce)[1]
+    except PriorError as error:
+        raise UsageError(str(error)) from None
+
+
 def exposure_arguments(args):
     """``{"exposure", "max_exposure_ms", "exposure_target"[, "exposure_budget"]}`` of parsed options (None: not given).
 

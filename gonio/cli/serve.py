@@ -30,6 +30,7 @@ def add_serve(sub):
     p.add_argument("--materials", type=Path, metavar="DIR",
                    help="folder of MERL .binary tables requests may name as a material or reference "
                         "(default $GONIO_MATERIALS_DIR; unset: built-in and shipped materials only)")
+    options.add_method_options(p)
     p.set_defaults(func=cmd_serve)
 
 
@@ -43,9 +44,10 @@ def cmd_serve(args):
         raise UsageError(f"{db}: folder {db.parent} does not exist")
     if args.materials is not None and not args.materials.is_dir():
         raise UsageError(f"--materials {args.materials}: not a folder")
+    prior = options.method_prior(args)
     try:
         serve(db, host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log,
-              materials_dir=args.materials)
+              materials_dir=args.materials, prior=prior)
     except OSError as error:
         if error.filename is not None:
             raise
