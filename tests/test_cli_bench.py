@@ -295,7 +295,7 @@ def test_sim_quality_reports_every_target_and_resumes(tmp_path):
                    reach=lambda material, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 39.5,
                                                  "reachable_share": 0.79},
                    planner=lambda rate, opts: 16000.0 if opts else 18000.0, policies=policies,
-                   drift_materials=["dark-red-paint"])
+                   drift_materials=["dark-red-paint"], prepare=lambda: None)
     data = sim_quality.run(**options, demo_runs=3)
     assert calls == ["chrome-steel", "dark-red-paint", "glossy-plastic",  # built-ins go by name
                      "dark-red-paint --drift 0.05", "maroon-plastic --exposure 10", "maroon-plastic",
@@ -308,8 +308,9 @@ def test_sim_quality_reports_every_target_and_resumes(tmp_path):
     assert targets["drift"]["passed"] is True and abs(targets["drift"]["value"] + 0.4) < 1e-9
     assert targets["demo_time"] == {**targets["demo_time"], "median": 42.0, "max": 43.0, "runs": 3, "passed": True}
     md = (tmp_path / "results" / "sim_quality.md").read_text()
-    assert "| dark-red-paint | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 39.50 | -2.00 | 42.00 | +0.50 |" in md
-    assert "| glossy-plastic | 100 / 120 | 38.00 |" in md and "+2.50 | 5.00 |" in md
+    assert ("| dark-red-paint | fast | 100 / 120 | 41.50 | 42.50 | 0.0500 | 50.00 | 39.50 | – | -2.00 | 42.00 "
+            "| +0.50 |") in md
+    assert "| glossy-plastic | fast | 100 / 120 | 38.00 |" in md and "+2.50 | 5.00 |" in md
     assert "| fixed 10 ms | --exposure 10 | 4.44 | 1.000 | 5.00 | 35.00 |" in md
     assert "| auto (default) | (none) | 5.00 | 1.125 |" in md
     assert "| 2 | glossy-plastic | 100 | 42.0 | 4.0 | 30.0 | 800 | 4.5 |" in md

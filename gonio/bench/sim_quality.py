@@ -4,15 +4,16 @@ Where ``paper-table`` samples a table directly, this runs what a user runs:
 ``gonio demo --material TABLE`` for each material (a simulator process
 with its default noise, a 5 % plan on the reference rig with the default
 exposure policy, acquisition over the serial protocol into a SQLite store,
-online reconstruction), in a fresh process each, and scores the final table
-against the clean one.  The rig cannot reach every cell (grazing angles
+online reconstruction; the final table by method ``prior`` with the default
+prior, which the bench builds first if it is not yet), in a fresh process
+each, and scores the final table against the clean one.  The rig cannot reach every cell (grazing angles
 beyond its elevation limits, arms too close), so these figures sit below the
 paper table's: they are what a lab gets, not what the solver can do.
 
 Beside each row: a noise-free ``fast`` trial on the same rate's draw, from
 every sampled cell and from the reachable ones only (the ceiling for this
-rig without prior knowledge), and the run's own estimate of its final
-table's render PSNR.  Then three studies: the same demo with the lamp
+rig without prior knowledge), the same reachable-only trial by ``prior``,
+and the run's own estimate of its final table's render PSNR.  Then three studies: the same demo with the lamp
 drifting (``gonio sim --drift``), the exposure policies on a tuning
 material (Metric 1 against rig hours), and the README's ``gonio demo``
 timed in fresh processes.  The targets and the report are in
@@ -61,7 +62,7 @@ POLICIES = (
 #: What a demo's JSON record keeps.
 _KEEP = ("material", "render_psnr", "paper_psnr", "log_rmse", "readings", "planned", "seconds",
          "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds", "saturation_retries",
-         "timings", "estimated_render_psnr", "estimate", "rig_seconds", "exposures", "estimated_seconds")
+         "timings", "estimated_render_psnr", "estimate", "rig_seconds", "exposures", "estimated_seconds", "method")
 
 
 def demo_run(material, rate, seed=0, options=(), workdir=None) -> dict:
@@ -100,15 +101,24 @@ def reachable_only(material, rate, seed=0) -> dict:
     from ..devices.rig_model import RigModel
     from ..reconstruction.materials import load_material
     from ..reconstruction.metrics import render_psnr
+    from ..reconstruction.prior_store import default_prior
     from ..reconstruction.reconstruct import reconstruct
     from ..reconstruction.trial import sample_reference
 
     reference = load_material(str(material))
     valid, cells, values = sample_reference(reference, rate, seed=seed)
     keep = RigModel.default().reachable_mask().ravel()[cells]
+    prior_table = reconstruct(cells[keep], values[keep], valid=valid, method="prior", prior=default_prior())
     return {"all_cells_psnr": render_psnr(reference, reconstruct(cells, values, valid=valid)),
             "reachable_only_psnr": render_psnr(reference, reconstruct(cells[keep], values[keep], valid=valid)),
+            "prior_reachable_only_psnr": render_psnr(reference, prior_table),
             "reachable_share": float(keep.mean())}
+
+
+def _build_default_prior():
+    from ..reconstruction.prior_store import default_prior
+
+    default_prior(announce=common.log)
 
 
 def _source(name, merl_dir):
@@ -119,8 +129,13 @@ def _source(name, merl_dir):
 def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.DEFAULT_OUT,
         command="gonio bench sim-quality", resume=False, runner=demo_run,
         reach=reachable_only, planner=plan_seconds, demo_runs=DEFAULT_DEMO_RUNS, drift_materials=DRIFT_MATERIALS,
-        tradeoff_material=TRADEOFF_MATERIAL, policies=POLICIES) -> dict:
-    """Every part of the bench (module docstring) in order; returns the data written."""
+        tradeoff_material=TRADEOFF_MATERIAL, policies=POLICIES, prepare=None) -> dict:
+    """Every part of the bench (module docstring) in order; returns the data written.
+
+    ``prepare`` is called first (default: build the default prior if it is
+    absent, so that every demo makes its final table with it).
+    """
+    (prepare or _build_default_prior)()
     materials = list(materials)
     files = common.ResultFiles(out, NAME)
     header = common.machine_header(command, rate=rate)

@@ -11,6 +11,8 @@ Targets (the measurement-grade readings issue; each ``check_*`` returns
   of the true Metric 1 (:func:`check_estimate`);
 * (d) a run with the lamp drifting within :data:`TARGET_DRIFT_DB` of the same
   run without (:func:`check_drift`);
+* (the learned prior issue's (f)) every seed material at least
+  :data:`TARGET_SEED_DB` (:func:`check_seed_floor`);
 * the README's ``gonio demo`` under :data:`TARGET_DEMO_SECONDS` every time
   (:func:`check_demo_time`), and dark-red-paint at least :data:`TARGET_DB`
   (:func:`check_target`, the service issue's).
@@ -25,12 +27,14 @@ from . import common
 from .common import fmt, markdown_table
 
 TARGET_MATERIAL = "dark-red-paint"
+SEEDS = common.SEED_MATERIALS
 TARGET_DB = 40.0
 TARGET_DEMO_SECONDS = 60.0
 TARGET_GAP_DB = 2.0
 TARGET_TIME_RATIO = 1.15
 TARGET_ESTIMATE_DB = 2.0
 TARGET_DRIFT_DB = 1.0
+TARGET_SEED_DB = 50.0
 #: The policy labels of the time-ratio target: the baseline and the default.
 BASELINE_POLICY, DEFAULT_POLICY = "fixed 10 ms", "auto (default)"
 
@@ -113,10 +117,20 @@ def check_demo_time(data) -> dict:
             "runs": len(seconds), "passed": (max(seconds) < TARGET_DEMO_SECONDS) if seconds else None}
 
 
+def check_seed_floor(data) -> dict:
+    """Every seed material's Metric 1 at least TARGET_SEED_DB (the lowest is the value)."""
+    seeds = [(r["material"], r["render_psnr"]) for r in data.get("results", []) if r["material"] in SEEDS]
+    worst = min(seeds, key=lambda item: item[1], default=(None, None))
+    return {"target": f"(prior issue, f) every seed material >= {TARGET_SEED_DB:g} dB Metric 1",
+            "value": worst[1], "worst_material": worst[0], "mean": common.mean([v for _, v in seeds]) if seeds
+            else None, "passed": None if len(seeds) < len(SEEDS) else worst[1] >= TARGET_SEED_DB}
+
+
 def check_all(data) -> dict:
     """Every target of the bench, by name."""
     return {"gap": check_gap(data), "time_ratio": check_time_ratio(data), "estimate": check_estimate(data),
-            "drift": check_drift(data), "dark_red": check_target(data), "demo_time": check_demo_time(data)}
+            "drift": check_drift(data), "dark_red": check_target(data), "demo_time": check_demo_time(data),
+            "seed_floor": check_seed_floor(data)}
 
 
 def _hours(seconds):
@@ -137,9 +151,10 @@ def _worst_and_mean(check, unit="dB"):
 
 def render_markdown(data) -> str:
     rate = data["config"]["rate"]
-    rows = [(r["material"], f"{r['readings']:,} / {r['planned']:,}", fmt(r["render_psnr"]), fmt(r["paper_psnr"]),
-             fmt(r["log_rmse"], ".4f"), fmt(r.get("all_cells_psnr")), fmt(r.get("reachable_only_psnr")),
-             fmt(gap(r)), fmt(r.get("estimated_render_psnr")), fmt(estimate_error(r), "+.2f"),
+    rows = [(r["material"], r.get("method", "fast"), f"{r['readings']:,} / {r['planned']:,}", fmt(r["render_psnr"]),
+             fmt(r["paper_psnr"]), fmt(r["log_rmse"], ".4f"), fmt(r.get("all_cells_psnr")),
+             fmt(r.get("reachable_only_psnr")), fmt(r.get("prior_reachable_only_psnr")), fmt(gap(r)),
+             fmt(r.get("estimated_render_psnr")), fmt(estimate_error(r), "+.2f"),
              _hours(r.get("rig_seconds")), fmt(r["readings_per_s"], ".0f"), fmt(r["seconds"], ".0f"))
             for r in data.get("results", [])]
     targets = check_all(data)
@@ -174,20 +189,27 @@ def render_markdown(data) -> str:
         f"Each row is one `gonio demo --material TABLE --rate {rate:g}` in a fresh process: a simulator replaying "
         "the table with its default noise (`gonio sim --speed 0`), a plan on the reference rig with the default "
         "exposure policy (cells the rig cannot reach are dropped and filled in by the reconstruction), "
-        "acquisition over the serial protocol into SQLite, online `fast` reconstruction; scored against the clean "
+        "acquisition over the serial protocol into SQLite, online `fast` previews and the final table by the "
+        "method shown (`prior`: with the default prior, trained without the six seeds); scored against the clean "
         "table as in EVALUATION.md. Readings: stored of planned. Noise-free columns: Metric 1 of a noise-free "
         "`fast` trial on the same rate's draw (as `gonio trial`), from every sampled cell and from the cells the "
-        "rig can reach only (the ceiling without prior knowledge); gap: that ceiling minus the demo's Metric 1. "
+        "rig can reach only (the ceiling without prior knowledge), and the latter by `prior`; gap: the `fast` "
+        "ceiling minus the demo's Metric 1. "
         "Estimate: the run's own estimate of its final table's Metric 1 (no ground truth used), and its error. "
         "Rig hours: what the run's moves, exposures and readouts would take on the real rig.",
         "",
-        markdown_table(["material", "readings", "Metric 1 (dB)", "Metric 2 (dB)", "Metric 3",
-                        "noise-free, all cells", "noise-free, reachable only", "gap (dB)", "estimate (dB)",
+        markdown_table(["material", "method", "readings", "Metric 1 (dB)", "Metric 2 (dB)", "Metric 3",
+                        "noise-free, all cells", "noise-free, reachable only", "noise-free prior, reachable only",
+                        "gap (dB)", "estimate (dB)",
                         "estimate - truth", "rig hours", "readings / s", "seconds"], rows),
         "",
         f"- {targets['gap']['target']}: {_worst_and_mean(targets['gap'])}.",
         f"- {targets['estimate']['target']}: {_worst_and_mean(targets['estimate'])}.",
         f"- {dark_red['target']}: {common.verdict(dark_red['passed'], fmt(dark_red['value']) + ' dB')}.",
+        f"- {targets['seed_floor']['target']}: " + common.verdict(
+            targets["seed_floor"]["passed"], None if targets["seed_floor"]["value"] is None else
+            f"lowest {targets['seed_floor']['value']:.2f} dB ({targets['seed_floor']['worst_material']}), mean "
+            f"{targets['seed_floor']['mean']:.2f} dB") + ".",
         "",
         "## Lamp drift",
         "",
