@@ -22,8 +22,10 @@ def add_bench(sub):
                                    "so an interrupted run leaves a partial report; --resume skips the "
                                    "trials already recorded. See benchmarks/README.md.")
     benches = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    from .bench_prior import add_bench_prior
+
     for add in (add_bench_paper_table, add_bench_generalisation, add_bench_paper_blocks, add_bench_rig,
-                add_bench_service, add_bench_sim_quality):
+                add_bench_service, add_bench_sim_quality, add_bench_prior):
         add(benches)
 
 

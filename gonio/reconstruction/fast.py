@@ -102,8 +102,14 @@ _AXES = (1, 2, 3)
 _EDGE_MODES = ("nearest", "nearest", "wrap")  # phi_d wraps by reciprocity
 
 
+#: Environment variable capping the solver's threads (e.g. 1 in each worker process of a cluster).
+THREADS_VAR = "GONIO_THREADS"
+
+
 def _workers():
-    return max(1, min(len(os.sched_getaffinity(0)), 8))
+    cap = os.environ.get(THREADS_VAR, "")
+    cap = int(cap) if cap.isdigit() and int(cap) > 0 else 8
+    return max(1, min(len(os.sched_getaffinity(0)), 8, cap))
 
 
 def _dct(x):
