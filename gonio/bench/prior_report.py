@@ -196,7 +196,8 @@ def render_markdown(data) -> str:
         "",
         f"{config['folds']} folds over {len(config['pool'])} MERL materials (a fixed split, seed "
         "materials not special); each fold's materials are scored with a prior trained on the other folds' "
-        + ("" if not config["test"] else "and " + ", ".join(config["test"]) + " with the prior of all of them")
+        "materials" + ("" if not config["test"] else ", and " + ", ".join(config["test"])
+                       + " with the prior of all of them")
         + f"; priors of {config['components']} components. Budgets: "
         + ", ".join(_budget_label(b) for b in config["budgets"]) + "; reach: " + ", ".join(config["reaches"])
         + "; seeds: " + str(config["seeds"]) + " (optimal budgets: seed 0). Metric 1 (render PSNR, dB) as in "

@@ -392,7 +392,7 @@ def _sweep(client, the_plan, todo, data, header, loader, prior_cache, components
                 record = future.result()
                 data["trials"].append(record)
                 common.log(f"{label}: metric 1 {common.fmt(record['render_psnr'])} dB, "
-                           f"{percent(record['rate'])}, {record['seconds']:.1f} s")
+                           f"{record['samples']:,} cells ({percent(record['rate'])}), {record['seconds']:.1f} s")
             future.release()
             bar.update()
             if time.monotonic() - last >= SAVE_INTERVAL_S:

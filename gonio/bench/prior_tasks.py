@@ -54,7 +54,7 @@ class TableLoader:
     """
 
     def __init__(self, folders):
-        self.folders = {db: str(folder) for db, folder in folders.items()}
+        self.folders = {db: str(Path(folder).expanduser()) for db, folder in folders.items()}
 
     def __call__(self, db, name):
         if db == BUILTIN_DB:
@@ -63,7 +63,7 @@ class TableLoader:
             return builtin_table(name)
         if db not in self.folders:
             raise common.BenchError(f"no table folder for database {db!r}")
-        return common.load_table(name, Path(self.folders[db]).expanduser(), db=db)
+        return common.load_table(name, Path(self.folders[db]), db=db)
 
 
 def qualified(db, name) -> str:
