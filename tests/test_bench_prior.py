@@ -188,3 +188,36 @@ def test_the_test_databases_count_in_the_worst_case_and_get_their_own_table():
 ])
 def test_bad_options_are_one_line_errors(tmp_path, args, words):
     assert_one_line_error(run_gonio("bench", "prior", *args, "--out", str(tmp_path)), *words)
+
+
+def test_the_command_resumes_a_finished_sweep_without_starting_a_cluster(tmp_path, monkeypatch, capsys):
+    from gonio import cli
+
+    try:
+        pool = [("merl", n) for n in common.list_materials("merl")]
+    except common.BenchError as error:
+        pytest.skip(f"the MERL materials cannot be listed here: {error}")
+    budget = prior_study.parse_budget("0.01")
+    spec = prior_study.plan(pool=pool, test={}, folds=4, budgets=[budget], methods=["fast"], reaches=["all"],
+                            components=8, seeds=1, tested={"dark-red-paint"})["specs"][0]
+    record = dict(_trial("dark-red-paint", "0.01", "all", "fast", 50.0, fold=spec["fold"]), prior=spec["prior"])
+    files = common.ResultFiles(tmp_path, prior_study.NAME)
+    files.write({"runs": [], "trials": [record]}, "")
+    monkeypatch.setattr(prior_study, "_client", None)  # a cluster would fail the test: nothing is left to run
+    assert cli.main(["bench", "prior", "--folds", "4", "--materials", "dark-red-paint", "--test-db", "--methods",
+                     "fast", "--budgets", "0.01", "--reach", "all", "--components", "8", "--out", str(tmp_path),
+                     "--resume"]) in (0, None)
+    out = capsys.readouterr().out
+    assert [line[:3] for line in out.splitlines()[:5]] == ["(a)", "(b)", "(c)", "(d)", "(e)"]
+    assert "(d) INCOMPLETE (not measured)" in out and f"wrote {tmp_path / 'prior.md'}" in out
+    data = json.loads(files.json.read_text())
+    assert data["runs"][-1]["trials_run"] == 0 and len(data["trials"]) == 1
+
+
+def test_the_solver_threads_follow_gonio_threads(monkeypatch):
+    from gonio.reconstruction import fast
+
+    monkeypatch.setenv(fast.THREADS_VAR, "1")
+    assert fast._workers() == 1
+    monkeypatch.setenv(fast.THREADS_VAR, "not a number")
+    assert fast._workers() == max(1, min(len(__import__("os").sched_getaffinity(0)), 8))

@@ -321,10 +321,10 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
     try:
         _sweep(client, the_plan, todo, data, header, loader, prior_cache, int(components), int(threads), save)
     finally:
+        save()  # every trial completed so far, also when interrupted
         client.close()
         if cluster is not None:
             cluster.close()
-    save()
     if data["failures"]:
         first = data["failures"][0]
         raise StudyError(f"{len(data['failures'])} of {len(todo)} trials failed (kept out of {files.json}; "
