@@ -39,18 +39,18 @@ def test_the_folds_are_a_fixed_partition_with_nothing_special_about_the_seeds():
 
 def test_a_tiny_sweep_on_two_workers_records_every_trial_and_resumes(tmp_path, merl_dir):
     pool = BUILTINS + [("merl", "dark-red-paint")]
-    kwargs = dict(folds=2, budgets=["0.01", "r20"], methods=["fast", "pca", "prior"], reaches=["all"],
+    kwargs = dict(folds=2, budgets=["r20"], methods=["fast", "pca", "prior"], reaches=["all"],
                   components=3, fold_materials=1, out=tmp_path / "out", pool=pool, test={},
                   loader=TableLoader({"merl": merl_dir}), prior_cache=tmp_path / "priors", workers=2)
     data = prior_study.run(**kwargs)
     split = data["config"]["split"]
     scored = [fold[0] for fold in split]
-    expected = {(str(f), name, budget, "all", method, 0)
-                for f, name in enumerate(scored) for budget in ("0.01", "r20") for method in ("fast", "pca", "prior")}
+    expected = {(str(f), name, "r20", "all", method, 0) for f, name in enumerate(scored)
+                for method in ("fast", "pca", "prior")}
     got = [(str(t["fold"]), t["material"], t["budget"], t["reach"], t["method"], t["seed"]) for t in data["trials"]]
     assert sorted(got) == sorted(expected) and not data["failures"]
-    assert data["runs"][-1]["trials_run"] == 12 and data["runs"][-1]["priors_trained"] == 2
-    assert {t["samples"] for t in data["trials"] if t["budget"] == "r20"} == {20}
+    assert data["runs"][-1]["trials_run"] == 6 and data["runs"][-1]["priors_trained"] == 2
+    assert {t["samples"] for t in data["trials"]} == {20}
     for t in data["trials"]:  # every prior held its fold's materials out
         prior = Prior.load(tmp_path / "priors" / f"{t['prior']}.npz")
         fold = split[int(t["fold"])]
@@ -59,14 +59,20 @@ def test_a_tiny_sweep_on_two_workers_records_every_trial_and_resumes(tmp_path, m
         assert np.isfinite(t["render_psnr"]) and t["render_psnr"] > 10
 
     files = common.ResultFiles(tmp_path / "out", prior_study.NAME)
-    assert len(json.loads(files.json.read_text())["trials"]) == 12
+    assert len(json.loads(files.json.read_text())["trials"]) == 6
     markdown = files.md.read_text()
     assert "## Targets" in markdown and "## Metric 1 (dB): merl folds" in markdown
     assert "INCOMPLETE" in markdown  # four materials are not the 100 of MERL
 
     again = prior_study.run(**kwargs, resume=True)
     assert again["runs"][-1]["trials_run"] == 0 and again["runs"][-1]["priors_trained"] == 0
-    assert len(again["runs"]) == 2 and len(again["trials"]) == 12
+    assert len(again["runs"]) == 2 and len(again["trials"]) == 6
+
+    # A wider sweep resumed runs only what is new, with the priors already trained.
+    wider = prior_study.run(**dict(kwargs, budgets=["r20", "0.01"], methods=["pca"]), resume=True)
+    assert wider["runs"][-1]["trials_run"] == 2 and wider["runs"][-1]["priors_trained"] == 0
+    assert sorted(t["budget"] for t in wider["trials"]) == ["0.01", "0.01", "r20", "r20"]
+    assert len(wider["set_aside"]) == 4  # fast and prior, kept for a run that asks for them again
 
 
 @pytest.fixture(scope="module")

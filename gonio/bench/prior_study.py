@@ -16,7 +16,9 @@ CPU (``workers=``), or an existing cluster (``scheduler="tcp://host:8786"``).
 Results are written as they complete, so an interrupted sweep leaves a valid
 partial report, and ``resume=True`` skips every trial already recorded (the
 key: fold, database, material, budget, reach, method, seed and the hash of
-the fold's prior).  Priors are cached under ``prior_cache``
+the fold's prior); recorded trials outside the configuration resumed are
+kept aside in the JSON (``set_aside``), out of the report, for a later run
+that asks for them again.  Priors are cached under ``prior_cache``
 (``~/.cache/gonio/bench-priors/<hash>.npz``) and reused by later runs.
 
 Running on a cluster::
@@ -294,11 +296,14 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
         + "".join(f", {len(n)} {db}" for db, n in test.items()),
         cluster=scheduler or f"local, {workers or _usable_cpus()} worker processes", threads_per_task=int(threads))
     files = common.ResultFiles(out, NAME)
-    data = {"bench": "prior", "runs": [header], "config": config, "trials": [], "failures": []}
+    data = {"bench": "prior", "runs": [header], "config": config, "trials": [], "set_aside": [], "failures": []}
     wanted = {_key(s) for s in specs}
     if resume and (old := files.load()) is not None:
         data["runs"] = list(old.get("runs", [])) + [header]
-        data["trials"] = [common.restore_trial(t) for t in old.get("trials", []) if _key(t) in wanted]
+        recorded = [common.restore_trial(t) for t in old.get("trials", []) + old.get("set_aside", [])]
+        data["trials"] = [t for t in recorded if _key(t) in wanted]
+        # Trials of another configuration are kept, out of the report, for a later run that wants them.
+        data["set_aside"] = [t for t in recorded if _key(t) not in wanted]
     done = {_key(t) for t in data["trials"]}
     todo = [s for s in specs if _key(s) not in done]
     header["trials_run"] = 0
