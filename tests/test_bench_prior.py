@@ -51,12 +51,15 @@ def test_a_tiny_sweep_on_two_workers_records_every_trial_and_resumes(tmp_path, m
     assert sorted(got) == sorted(expected) and not data["failures"]
     assert data["runs"][-1]["trials_run"] == 6 and data["runs"][-1]["priors_trained"] == 2
     assert {t["samples"] for t in data["trials"]} == {20}
+    assert all((t["prior"] is None) == (t["method"] == "fast") for t in data["trials"])
     for t in data["trials"]:  # every prior held its fold's materials out
+        assert np.isfinite(t["render_psnr"]) and t["render_psnr"] > 10
+        if t["prior"] is None:
+            continue
         prior = Prior.load(tmp_path / "priors" / f"{t['prior']}.npz")
         fold = split[int(t["fold"])]
         assert len(prior.trained_on) == len(pool) - len(fold)
         assert not {n.split("/")[1] for n in prior.trained_on} & set(fold)
-        assert np.isfinite(t["render_psnr"]) and t["render_psnr"] > 10
 
     files = common.ResultFiles(tmp_path / "out", prior_study.NAME)
     assert len(json.loads(files.json.read_text())["trials"]) == 6

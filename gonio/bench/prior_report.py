@@ -230,7 +230,8 @@ def render_markdown(data) -> str:
                 samples = next(c["samples"] for c in cells if c)
                 row = [_budget_label(budget), reach, fmt(samples, ",.0f")]
                 for c in cells:
-                    row += [fmt(c["mean"]) if c else "–", fmt(c["worst"]) if c else "–"]
+                    row += [fmt(c["mean"]) if c else "–",
+                            f"{fmt(c['worst'])} ({c['worst_material']})" if c else "–"]
                 rows.append(row + [count])
         headers = ["budget", "reach", "cells measured"] + [f"{m} {w}" for m in methods for w in ("mean", "worst")]
         out += ["", f"## Metric 1 (dB): {group}", ""]

@@ -16,7 +16,7 @@ CPU (``workers=``), or an existing cluster (``scheduler="tcp://host:8786"``).
 Results are written as they complete, so an interrupted sweep leaves a valid
 partial report, and ``resume=True`` skips every trial already recorded (the
 key: fold, database, material, budget, reach, method, seed and the hash of
-the fold's prior); recorded trials outside the configuration resumed are
+the fold's prior, none for ``fast`` on random cells); recorded trials outside the configuration resumed are
 kept aside in the JSON (``set_aside``), out of the report, for a later run
 that asks for them again.  Priors are cached under ``prior_cache``
 (``~/.cache/gonio/bench-priors/<hash>.npz``) and reused by later runs.
@@ -24,7 +24,7 @@ that asks for them again.  Priors are cached under ``prior_cache``
 Running on a cluster::
 
     dask scheduler                                   # on one machine
-    GONIO_THREADS=1 dask worker tcp://HOST:8786 --nworkers 8 --nthreads 1   # on each worker machine
+    dask worker tcp://HOST:8786 --nworkers 8 --nthreads 1   # on each worker machine
     gonio bench prior --scheduler tcp://HOST:8786 --resume
 
 Every worker needs the same gonio, and the table folders (``--merl-dir``,
@@ -161,7 +161,9 @@ def plan(*, pool, test, folds, budgets, methods, reaches, components, seeds, fol
                         for seed in (range(seeds) if kind != "optimal" else (0,)):
                             specs.append({"fold": fold, "db": db, "material": name, "budget": spelling, "kind": kind,
                                           "value": value, "reach": reach, "method": method, "seed": seed,
-                                          "prior": h})
+                                          # fast on random cells does not depend on the prior: no hash, so
+                                          # a sweep resumed with other priors keeps those trials
+                                          "prior": h if method in PRIOR_METHODS or kind == "optimal" else None})
     return {"split": split, "priors": priors, "specs": specs}
 
 
@@ -338,7 +340,7 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
 
 
 def _needs_prior(spec):
-    return spec["method"] in PRIOR_METHODS or spec["kind"] == "optimal"
+    return spec["prior"] is not None
 
 
 def _prepare_tables(loader, materials):
@@ -397,7 +399,9 @@ def _sweep(client, the_plan, todo, data, header, loader, prior_cache, components
                 record = future.result()
                 data["trials"].append(record)
                 common.log(f"{label}: metric 1 {common.fmt(record['render_psnr'])} dB, "
-                           f"{record['samples']:,} cells ({percent(record['rate'])}), {record['seconds']:.1f} s")
+                           f"{record['samples']:,} cells"
+                           + (f" ({percent(record['rate'])})" if spec["kind"] == "rate" else "")
+                           + f", {record['seconds']:.1f} s")
             future.release()
             bar.update()
             if time.monotonic() - last >= SAVE_INTERVAL_S:
