@@ -71,8 +71,15 @@ def test_a_tiny_sweep_on_two_workers_records_every_trial_and_resumes(tmp_path, m
     assert again["runs"][-1]["trials_run"] == 0 and again["runs"][-1]["priors_trained"] == 0
     assert len(again["runs"]) == 2 and len(again["trials"]) == 6
 
-    # A wider sweep resumed runs only what is new, with the priors already trained.
-    wider = prior_study.run(**dict(kwargs, budgets=["r20", "0.01"], methods=["pca"]), resume=True)
+    # A wider sweep resumed runs only what is new, with the priors already trained, here on a cluster of its
+    # own given by its scheduler's address (which the study leaves running).
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        wider = prior_study.run(**dict(kwargs, budgets=["r20", "0.01"], methods=["pca"], workers=None,
+                                       scheduler=cluster.scheduler_address), resume=True)
+        assert len(cluster.workers) == 1
+    assert wider["runs"][-1]["cluster"].startswith("tcp://")
     assert wider["runs"][-1]["trials_run"] == 2 and wider["runs"][-1]["priors_trained"] == 0
     assert sorted(t["budget"] for t in wider["trials"]) == ["0.01", "0.01", "r20", "r20"]
     assert len(wider["set_aside"]) == 4  # fast and prior, kept for a run that asks for them again
