@@ -120,6 +120,7 @@ def test_optimal_budgets_say_what_is_missing(tmp_path):
     with pytest.raises(prior_study.StudyError, match="optimal_cells"):
         prior_study.run(folds=3, budgets=["20"], methods=["pca"], reaches=["all"], components=2, pool=BUILTINS,
                         test={}, out=tmp_path, prior_cache=tmp_path / "priors", workers=1)
+    assert not (tmp_path / "prior.json").exists()  # refused before anything was written
 
 
 # --------------------------------------------------------------------------- the report

@@ -271,7 +271,7 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
     if materials is not None:
         unknown = sorted(set(materials) - {n for _, n in pool})
         if unknown:
-            raise StudyError(f"material {unknown[0]!r} is not in the fold pool; choose from "
+            raise StudyError(f"material {unknown[0][:40]!r} is not in the fold pool; choose from "
                              + ", ".join(sorted(n for _, n in pool)[:8]) + ", ...")
     if test is None:
         test = {db: common.list_materials(db) for db in test_dbs}
@@ -315,11 +315,11 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
         data["targets"] = report.check_targets(data)
         files.write(data, report.render_markdown(data))
 
+    if any(s["kind"] == "optimal" for s in todo) and not tasks.optimal_available():
+        raise StudyError(tasks.OPTIMAL_MISSING)  # before the result files are touched
     save()
     if not todo:
         return data
-    if any(s["kind"] == "optimal" for s in todo) and not tasks.optimal_available():
-        raise StudyError(tasks.OPTIMAL_MISSING)
     untrained = {s["prior"] for s in todo if _needs_prior(s)
                  and not (prior_cache / f"{s['prior']}.npz").is_file()}
     _prepare_tables(loader, {(s["db"], s["material"]) for s in todo}
