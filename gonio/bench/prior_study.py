@@ -264,7 +264,7 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
         if db not in ("rgl", "nielsen"):
             raise StudyError(f"test database {db!r} is unknown; choose from rgl, nielsen")
     merl_dir = Path(merl_dir).expanduser() if merl_dir else common.default_merl_dir()
-    cache = Path(cache).expanduser() if cache else common.CACHE_ROOT.expanduser()
+    cache = Path(cache).expanduser() if cache else common.cache_root()
     if pool is None:
         pool = [("merl", n) for n in common.list_materials("merl")]
     pool = [tuple(p) for p in pool]

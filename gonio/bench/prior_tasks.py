@@ -48,9 +48,11 @@ class TableLoader:
     Parameters
     ----------
     folders : dict
-        ``{db: folder}``: where the tables of each database are (generated
-        there first when missing, see :func:`common.load_table`).  The
-        ``builtin`` database needs none.
+        ``{db: folder}``: where tables of each database may be
+        (``NAME.binary``); a material without a file there is evaluated
+        from its shipped fit (:func:`gonio.reconstruction.measured.evaluate`,
+        about a second, nothing written: a sweep reads a hundred tables).
+        The ``builtin`` database needs none.
     """
 
     def __init__(self, folders):
@@ -63,7 +65,12 @@ class TableLoader:
             return builtin_table(name)
         if db not in self.folders:
             raise common.BenchError(f"no table folder for database {db!r}")
-        return common.load_table(name, Path(self.folders[db]), db=db)
+        path = Path(self.folders[db]) / f"{name}.binary"
+        if path.is_file():
+            return common.load_table(name, path.parent, db=db)
+        from ..reconstruction import measured
+
+        return measured.evaluate(db, name)
 
 
 def qualified(db, name) -> str:

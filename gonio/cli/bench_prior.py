@@ -73,9 +73,9 @@ def add_bench_prior(benches):
     p.add_argument("--threads", type=options.positive_int, default=1, metavar="N",
                    help="reconstruction threads of each task (default 1: one worker process per core)")
     p.add_argument("--merl-dir", type=Path, default=None, metavar="DIR",
-                   help=f"folder of the MERL tables (default ${common.MERL_DIR_VAR} or {common.CACHE_ROOT})")
+                   help=f"folder of the MERL tables (default ${common.MERL_DIR_VAR} or {common.cache_root()})")
     p.add_argument("--cache", type=Path, default=None, metavar="DIR",
-                   help=f"root of the RGL and Nielsen tables, DIR/<db> (default {common.CACHE_ROOT})")
+                   help=f"root of the RGL and Nielsen tables, DIR/<db> (default {common.cache_root()})")
     p.add_argument("--prior-cache", type=Path, default=study.DEFAULT_PRIOR_CACHE, metavar="DIR",
                    help=f"where trained priors are kept and reused (default {study.DEFAULT_PRIOR_CACHE})")
     p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
