@@ -320,10 +320,6 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
     save()
     if not todo:
         return data
-    untrained = {s["prior"] for s in todo if _needs_prior(s)
-                 and not (prior_cache / f"{s['prior']}.npz").is_file()}
-    _prepare_tables(loader, {(s["db"], s["material"]) for s in todo}
-                    | {m for h in untrained for m in the_plan["priors"][h]})
     client, cluster = _client(scheduler, int(workers or _usable_cpus()))
     try:
         _sweep(client, the_plan, todo, data, header, loader, prior_cache, int(components), int(threads), save)
@@ -341,16 +337,6 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
 
 def _needs_prior(spec):
     return spec["prior"] is not None
-
-
-def _prepare_tables(loader, materials):
-    """Generate missing tables now, one at a time, so that no two workers write the same file."""
-    if not isinstance(loader, tasks.TableLoader):
-        return
-    for db, name in sorted(materials):
-        if db != tasks.BUILTIN_DB and not (Path(loader.folders.get(db, ".")) / f"{name}.binary").is_file():
-            common.log(f"generating the table of {db}/{name}")
-            loader(db, name)
 
 
 def _sweep(client, the_plan, todo, data, header, loader, prior_cache, components, threads, save):
