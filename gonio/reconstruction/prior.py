@@ -6,7 +6,7 @@ low-dimensional subspace once mapped to a log domain.  Two mappings:
 them, ``log((rho * w + eps) / (rho_ref * w + eps))`` with ``w = cos theta_i
 * cos theta_o`` and ``rho_ref`` the median table of the database (the
 ``pca`` baseline's), and ``"log"`` (the default), ``log(rho + eps)`` with
-``eps`` 1 % of each sample's median: ``fast``'s own domain, which does not
+``eps`` chosen per sample as ``fast`` chooses it for its readings: ``fast``'s own domain, which does not
 discount the grazing cells a rig cannot reach, where the prior matters most.
 
 :class:`Prior` holds that subspace over the valid cells of the MERL grid (the mean, the leading components and their
@@ -44,6 +44,7 @@ import numpy as np
 from ..errors import GonioError
 from .geometry import geometric_valid_mask, io_from_half_diff
 from .grid import CHANNEL_SCALE, GRID_SHAPE, TABLE_SHAPE, cell_angles
+from .transforms import log_offsets
 
 __all__ = ["DEFAULT_COMPONENTS", "MAPPING_EPSILON", "Prior", "PriorError", "cosine_weights", "train_prior",
            "valid_position"]
@@ -125,8 +126,8 @@ class Prior:
     residual: np.ndarray
     epsilon: float = MAPPING_EPSILON
     trained_on: tuple = field(default=())
-    #: ``"nielsen"``: ``log((rho w + eps) / (rho_ref w + eps))``; ``"log"``: ``log(rho + eps)`` with ``eps``
-    #: a :data:`LOG_EPS_FRACTION` of each sample's median (``fast``'s domain, up to its offset).
+    #: ``"nielsen"``: ``log((rho w + eps) / (rho_ref w + eps))``; ``"log"``: ``log(rho + eps)`` with each
+    #: sample's ``eps`` chosen as ``fast`` chooses it for readings (:func:`~.transforms.log_offsets`).
     mapping: str = "nielsen"
 
     @property
@@ -229,10 +230,6 @@ class Prior:
 # --------------------------------------------------------------------------- training
 
 
-#: ``"log"`` mapping: each training sample's offset, as a fraction of its median over the valid cells.
-LOG_EPS_FRACTION = 0.01
-
-
 def _spool(tables, n, store, progress, mapping="nielsen"):
     """Write ``rho * w`` of each table's channels into rows of ``store`` ``(3 n, D)``; returns tables read."""
     flat, w = _valid_flat(), cosine_weights()
@@ -248,7 +245,7 @@ def _spool(tables, n, store, progress, mapping="nielsen"):
             raise PriorError(f"training table {count} holds NaN or infinite values at valid cells")
         if mapping == "log":
             rho = np.maximum(values, 0.0)
-            eps = np.maximum(LOG_EPS_FRACTION * np.median(rho, axis=0), 1e-6)
+            eps = log_offsets(values)  # as fast maps its readings: the fit then works in the training's domain
             store[3 * count:3 * count + 3] = np.log(rho + eps).T.astype(np.float32)
         else:
             store[3 * count:3 * count + 3] = _weighted(values, w).T.astype(np.float32)

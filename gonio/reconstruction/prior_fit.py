@@ -62,6 +62,11 @@ class PriorSettings:
     offset_width: float = 3.0
     #: and fading with this length beyond ``near`` (0: kept whole).
     decay: float = 0.0
+    #: The prior's share far from every reading; the rest is ``fast``'s smooth continuation.  Two
+    #: estimates with errors of a size averaged: on the tuning materials at 5 % of the reachable cells,
+    #: 0.5 was never more than 0.3 dB below ``fast`` where 1 was up to 3.4 dB below (and gained 1.4 dB
+    #: at most where 1 gained 3); at 0.1 % 1 is 0.4 dB better on average.
+    share: float = 0.5
 
 
 def _design(prior, cells):
@@ -146,7 +151,7 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     readings, spread by normalised convolution and carried outwards from
     the nearest reading), takes over where the nearest reading is far:
     beyond :attr:`PriorSettings.near` grid steps it blends in over
-    :attr:`PriorSettings.ramp` more.
+    :attr:`PriorSettings.ramp` more, up to :attr:`PriorSettings.share`.
     """
     from scipy import ndimage
 
@@ -163,7 +168,7 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
                                               - base.reshape(3, -1)[:, flat_cells])
     offset = warm_start(measured, residual, settings.offset_width)
     distance = ndimage.distance_transform_edt(~measured).astype(np.float32)
-    share = np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
+    share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
     if settings.decay > 0:
         offset *= np.exp(-np.maximum(distance - settings.near, 0.0) / settings.decay)
     base += offset
