@@ -1,0 +1,255 @@
+"""Optimal cells for a tiny budget: where to measure so a learned prior's fit is well posed.
+
+With a few dozen readings, *which* cells are read could matter more than
+how many.  The ``pca`` fit (:mod:`.prior_fit`) solves ridge least squares
+for the coefficients of the prior's components from the rows ``Q_S`` of
+the component matrix at the measured cells; the cells decide how well that
+system is conditioned.  :func:`optimal_cells` chooses them greedily, one
+cell at a time, by one of three criteria:
+
+``"condition"`` (the default)
+    Nielsen, Jensen and Ramamoorthi's (2015) criterion: each step adds the
+    cell that minimises the condition number of ``Q_S`` over the leading
+    ``min(|S| + 1, components)`` components (their number grows with the
+    cells up to ``components``).  Every candidate's new extreme
+    eigenvalues of ``Q_S^T Q_S`` are the extreme roots of the secular
+    equation of a rank-one update, found by bisection.
+``"dopt"``
+    A greedy D-optimal design: each step adds the cell that most raises
+    ``log det(Q_S^T Q_S + eta I)``, the one of largest ``x^T M^{-1} x``;
+    ``M^{-1}`` and every candidate's quadratic form follow by rank-one
+    (Sherman-Morrison) updates, one pass over the candidates per step.
+    ``eta`` is ``ridge`` times the mean diagonal of ``Q_S^T Q_S`` expected
+    for ``count`` cells, as the ``pca`` fit regularises.
+``"bayes"``
+    The D-optimal design of the MAP fit (:func:`~.prior_fit.fit_coefficients`):
+    components scaled by their prior standard deviation, each cell by what
+    the components leave there, ``eta = 1``.
+
+Which is best was measured with the ``pca`` method on the eight tuning
+materials held out of the prior, at 20 and 100 cells, with a prior in the
+``log`` and one in the ``nielsen`` mapping: ``"condition"`` cells gave the
+highest Metric 1 of the three criteria in all four cases, so it is the
+default.  None of them beat random cells of the same number there (the
+per-cell random draw is already dense where the grid is, near the specular
+peak).
+
+Only the leading ``components`` of the prior enter the design (default
+``min(count, k)``).  The candidates are the valid cells inside ``allowed``
+(a rig's reach, e.g. ``RigModel.default().reachable_mask()``: this module
+sits below the devices and takes the mask, not the rig), of which at most
+``candidates`` (default :data:`DEFAULT_CANDIDATES` of the criterion) are
+kept by a draw of ``seed``; the result is deterministic for a prior and a
+seed::
+
+    from gonio.reconstruction.optimal import optimal_cells
+
+    cells = optimal_cells(prior, 20, allowed=rig.reachable_mask())   # 20 flat grid cells
+    record, table = run_trial(reference, None, cells=cells, method="pca", prior=prior)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import GonioError
+from .grid import GRID_SHAPE
+from .prior import _valid_flat
+
+__all__ = ["CRITERIA", "DEFAULT_CANDIDATES", "OptimalDesignError", "design_log_det", "design_condition",
+           "optimal_cells"]
+
+#: Candidate cells each criterion scans at most (a deterministic draw of the allowed valid cells): the
+#: condition number's bisections cost about 50 times a D-optimal step (100 cells in a few seconds either way).
+DEFAULT_CANDIDATES = {"condition": 5_000, "dopt": 50_000, "bayes": 50_000}
+#: The design criteria :func:`optimal_cells` knows, the default first.
+CRITERIA = ("condition", "dopt", "bayes")
+#: The ridge of the D-optimal design relative to the mean diagonal of ``Q_S^T Q_S`` (the ``pca`` fit's).
+DEFAULT_RIDGE = 0.05
+#: Bisection steps of the secular equation (the ``"condition"`` criterion).
+_BISECTIONS = 24
+
+
+class OptimalDesignError(GonioError, ValueError):
+    """An optimal design that cannot be made as asked (a bad count, mask or option)."""
+
+
+def _candidates(allowed, limit, seed):
+    """Flat grid cells of the candidates (sorted), their positions in the prior's valid cells, the allowed count."""
+    flat = _valid_flat()
+    if allowed is None:
+        position = np.arange(flat.size)
+    else:
+        allowed = np.asarray(allowed)
+        if allowed.shape != GRID_SHAPE or allowed.dtype != bool:
+            raise OptimalDesignError(f"allowed mask has shape {allowed.shape} and dtype {allowed.dtype}; "
+                                     f"expected a bool mask of shape {GRID_SHAPE}")
+        position = np.flatnonzero(allowed.ravel()[flat])
+    total = position.size
+    if limit is not None and total > limit:
+        rng = np.random.default_rng([int(seed), 13])
+        position = np.sort(rng.choice(position, size=limit, replace=False))
+    return flat[position], position, total
+
+
+def _check_int(value, name, low, high, accepted):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise OptimalDesignError(f"{name} {value!r} is not {accepted}")
+    return int(value)
+
+
+def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, candidates=None, seed=0,
+                  criterion="condition") -> np.ndarray:
+    """``count`` flat grid cells (int64, in the order chosen) that make the prior's fit well conditioned.
+
+    Parameters
+    ----------
+    prior : :class:`~.prior.Prior`
+    count : int >= 1
+        Cells to choose; at most the allowed valid cells.
+    allowed : bool array ``(90, 90, 180)``, optional
+        Only cells inside it are chosen (default: every valid cell).
+    components : int, optional
+        Leading components of the prior in the design (default
+        ``min(count, k)``; at most ``k``).
+    ridge : float, optional
+        ``"dopt"``: ``eta`` relative to the mean diagonal of ``Q_S^T Q_S``
+        for ``count`` cells (default :data:`DEFAULT_RIDGE`, the ``pca``
+        fit's).  Only for ``"dopt"``.
+    candidates : int, optional
+        Candidate cells scanned at most (default :data:`DEFAULT_CANDIDATES`).
+    seed : int >= 0
+        Seed of the draw of the candidates.
+    criterion : {"condition", "dopt", "bayes"}
+        The module docstring says what each optimises.
+
+    Raises :class:`OptimalDesignError` (a ValueError) naming what is wrong.
+    """
+    if criterion not in CRITERIA:
+        raise OptimalDesignError(f"criterion {criterion!r} is unknown; choose one of {', '.join(CRITERIA)}")
+    seed = _check_int(seed, "seed", 0, 2 ** 63 - 1, "an integer >= 0")
+    limit = DEFAULT_CANDIDATES[criterion]
+    if candidates is not None:
+        limit = _check_int(candidates, "candidates", 1, 10 ** 8, "an integer >= 1")
+    eta = DEFAULT_RIDGE if ridge is None else ridge
+    if isinstance(eta, bool) or not isinstance(eta, (int, float, np.floating)) or not (0 < eta <= 1e6):
+        raise OptimalDesignError(f"ridge {ridge!r} is not a number > 0 (relative to the mean diagonal)")
+    cells, position, total = _candidates(allowed, limit, seed)
+    count = _check_int(count, "count", 1, max(total, 1),
+                       f"a number of cells in 1..{total:,} (the allowed valid cells)")
+    k = prior.n_components
+    kc = min(count, k) if components is None else _check_int(components, "components", 1, k,
+                                                              f"an integer in 1..{k} (the prior's components)")
+    if count > cells.size:
+        raise OptimalDesignError(f"count {count} is more than the {cells.size:,} candidate cells scanned; "
+                                 f"give candidates >= count")
+    x = np.ascontiguousarray(prior.components[:kc, position].T, dtype=np.float64)
+    if criterion == "dopt":
+        squares = np.einsum("ij,ij->i", x, x)
+        chosen = _greedy_log_det(x, count, float(eta) * count * float(squares.mean()) / kc)
+    elif criterion == "bayes":
+        x *= np.sqrt(prior.variances[:kc])
+        x /= np.sqrt(_model_variance(prior, position))[:, None]
+        chosen = _greedy_log_det(x, count, 1.0)
+    else:
+        chosen = _greedy_condition(x, count)
+    return cells[chosen].astype(np.int64)
+
+
+def _model_variance(prior, position):
+    """What the components leave at each cell, as the MAP fit weighs it (:func:`~.prior_fit.fit_coefficients`)."""
+    from .prior_fit import PriorSettings
+
+    s = PriorSettings()
+    return np.maximum(s.residual_gain * prior.residual[position].astype(np.float64), s.residual_floor)
+
+
+def _greedy_log_det(x, count, eta):
+    """Rows of ``x`` ``(n, k)`` chosen greedily to maximise ``log det(X_S^T X_S + eta I)``."""
+    n, k = x.shape
+    squares = np.einsum("ij,ij->i", x, x)
+    inverse = np.eye(k) / eta
+    gain = squares / eta  # x^T M^-1 x for every candidate
+    chosen = np.empty(count, dtype=np.int64)
+    for step in range(count):
+        best = int(np.argmax(gain))
+        chosen[step] = best
+        u = inverse @ x[best]
+        scale = 1.0 + float(x[best] @ u)
+        inverse -= np.outer(u, u) / scale
+        projection = x @ u
+        gain -= projection * projection / scale
+        gain[chosen[:step + 1]] = -np.inf
+    return chosen
+
+
+def _secular_root(lam, z2, low, high):
+    """Per candidate, the root in ``(low, high)`` of ``1 + sum z2 / (lam - mu)`` (increasing in ``mu``)."""
+    for _ in range(_BISECTIONS):
+        mid = 0.5 * (low + high)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = 1.0 + (z2 / (lam[None, :] - mid[:, None])).sum(axis=1)
+        above = f > 0
+        high = np.where(above, mid, high)
+        low = np.where(above, low, mid)
+    return 0.5 * (low + high)
+
+
+def _greedy_condition(x, count):
+    """Rows of ``x`` ``(n, k)`` chosen greedily to minimise the condition number (Nielsen's criterion).
+
+    At step ``s`` the design uses the leading ``c = min(s + 1, k)``
+    columns; the new smallest and largest eigenvalues of ``X_S^T X_S + x
+    x^T`` for every candidate ``x`` are the extreme roots of the secular
+    equation in the eigenbasis of ``X_S^T X_S``.
+    """
+    n, k = x.shape
+    chosen = np.empty(count, dtype=np.int64)
+    taken = np.zeros(n, dtype=bool)
+    for step in range(count):
+        c = min(step + 1, k)
+        rows = x[chosen[:step], :c]
+        lam, vectors = np.linalg.eigh(rows.T @ rows)
+        lam = np.maximum(lam, 0.0)
+        z2 = (x[:, :c] @ vectors) ** 2
+        norm = z2.sum(axis=1)
+        if c == 1:
+            score = np.zeros(n)  # one column: every cell is perfectly conditioned; take the strongest
+            score -= norm
+        else:
+            smallest = _secular_root(lam, z2, np.full(n, lam[0]), np.full(n, lam[1]))
+            largest = _secular_root(lam, z2, np.full(n, lam[-1]), lam[-1] + norm)
+            with np.errstate(divide="ignore"):
+                score = largest / smallest
+            score[~np.isfinite(score)] = np.inf
+        score[taken] = np.inf
+        best = int(np.argmin(score))
+        chosen[step] = best
+        taken[best] = True
+    return chosen
+
+
+def design_log_det(prior, cells, components=None, ridge=DEFAULT_RIDGE):
+    """``log det(Q_S^T Q_S + eta I)`` of flat ``cells`` over the leading ``components`` (the ``"dopt"`` score).
+
+    ``eta`` is ``ridge`` times the mean diagonal ``trace(Q_S^T Q_S) / k`` of the cells themselves.
+    """
+    q = _rows(prior, cells, components)
+    normal = q.T @ q
+    eta = ridge * float(np.trace(normal)) / normal.shape[0]
+    return float(np.linalg.slogdet(normal + eta * np.eye(normal.shape[0]))[1])
+
+
+def design_condition(prior, cells, components=None):
+    """The condition number of ``Q_S`` (flat ``cells`` x the leading ``components``): Nielsen's score."""
+    return float(np.linalg.cond(_rows(prior, cells, components)))
+
+
+def _rows(prior, cells, components):
+    from .prior import valid_position
+
+    position = valid_position(cells)
+    if np.any(position < 0):
+        raise OptimalDesignError("a cell of the design lies below the horizon")
+    kc = min(len(position), prior.n_components) if components is None else int(components)
+    return prior.components[:kc, position].T.astype(np.float64)
