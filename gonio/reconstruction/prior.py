@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -212,7 +213,7 @@ class Prior:
             raise
         except FileNotFoundError:
             raise PriorError(f"prior {path}: no such file") from None
-        except (OSError, ValueError, KeyError, EOFError) as error:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:  # a truncated .npz: BadZipFile
             raise PriorError(f"prior {path}: not a gonio prior file ({type(error).__name__}: {error})") from None
         d = _valid_flat().size
         k = prior.components.shape[0] if prior.components.ndim == 2 else 0
