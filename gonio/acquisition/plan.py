@@ -78,6 +78,12 @@ class Plan:
     max_exposure_ms: float | None = None
     exposure_target: float | None = None
     exposure_budget_ms: float | None = None
+    #: ``"optimal"`` for an optimal design (:func:`gonio.reconstruction.optimal.optimal_cells`); None: the
+    #: random draw per block.  ``prior`` then names the learned prior it was made for: ``{"name", "trained_on",
+    #: "components", "mapping"}`` (its file name, its number of training materials, the components of the
+    #: design, the prior's mapping).
+    strategy: str | None = None
+    prior: dict | None = None
 
     def __len__(self):
         return int(self.cells.size)
@@ -173,6 +179,9 @@ class Plan:
             for key in ("max_exposure_ms", "exposure_target"):
                 if getattr(self, key) is not None:
                     data[key] = float(getattr(self, key))
+        if self.strategy is not None:
+            data["strategy"] = self.strategy
+            data["prior"] = dict(self.prior)
         data["entries"] = self.entries
         return data
 

@@ -28,6 +28,11 @@ with :func:`plan_fields`::
                                          # (readout_ms + 0.05 .. 70000; default 1.15 x (exposure_ms + readout_ms))
       "max_exposure_ms": 1000.0,         # auto, optional: longest exposure (> 0, at most 10000)
       "exposure_target": 0.5,            # auto, optional: share of full well aimed at (0.01 .. 0.95)
+      "strategy": "optimal",             # optional: the cells are an optimal design for a learned prior
+                                         # (gonio.reconstruction.optimal); without it a random draw per block
+      "prior": {"name": "prior.npz", "trained_on": 94, "components": 20, "mapping": "log"},
+                                         # with "strategy": the prior's file name, its number of training
+                                         # materials, the design's components, the prior's mapping
       "entries": [
         {"entry": 0, "cell": 123456, "pose_deg": [LA, LE, SA, SE]},
         ...
@@ -84,8 +89,12 @@ VERSION = 1
 
 _TOP_KEYS = ("format", "version", "created", "rate", "seed", "block", "rig", "exposure_ms", "readout_ms",
              "home_pose_deg", "ordering", "counts", "estimated_seconds", "full_grid_seconds",
-             "travel_saved", "note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms", "entries")
-_OPTIONAL_KEYS = ("note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms")
+             "travel_saved", "note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms",
+             "strategy", "prior", "entries")
+_OPTIONAL_KEYS = ("note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms", "strategy",
+                  "prior")
+#: The fields of a plan's ``prior`` (only with ``"strategy": "optimal"``).
+PRIOR_KEYS = ("name", "trained_on", "components", "mapping")
 #: The fields of the automatic exposure policy (only with ``"exposure": "auto"``).
 _AUTO_KEYS = ("max_exposure_ms", "exposure_target", "exposure_budget_ms")
 COUNT_KEYS = ("valid", "sampled", "planned", "unreachable")
@@ -220,6 +229,7 @@ def plan_fields(data, source="<dict>"):
     if note is not None:
         note = v.string(note, "note", "text")
     auto = _auto_fields(v, data, exposure, readout)
+    auto.update(_strategy_fields(v, data))
     counts = v.table(data["counts"], "counts", COUNT_KEYS)
     counts = {k: v.integer(counts[k], f"counts.{k}", f"an integer in 0..{N_CELLS}", minimum=0, maximum=N_CELLS)
               for k in COUNT_KEYS}
@@ -269,6 +279,29 @@ def _auto_fields(v, data, exposure_ms, readout_ms):
                                              f"a share of full well from {low:g} to {high:g}",
                                              minimum=low, maximum=high)
     return fields
+
+
+def _strategy_fields(v, data):
+    """``strategy`` and ``prior`` of a plan (none for a random draw), checked."""
+    strategy = data.get("strategy")
+    if strategy is None:
+        if "prior" in data:
+            raise PlanError(v.source, "prior", "only with \"strategy\": \"optimal\"; accepted: add that field, "
+                                               "or remove this one for a random draw")
+        return {}
+    if strategy != "optimal":
+        raise PlanError(v.source, "strategy", f"expected \"optimal\" (without the field the cells are a random "
+                                              f"draw), got {type(strategy).__name__} {strategy!r:.40}")
+    if "prior" not in data:
+        raise PlanError(v.source, "prior", "missing; an optimal plan names the prior it was made for")
+    prior = v.table(data["prior"], "prior", PRIOR_KEYS)
+    return {"strategy": strategy, "prior": {
+        "name": v.string(prior["name"], "prior.name", "the prior's file name as text"),
+        "trained_on": v.integer(prior["trained_on"], "prior.trained_on", "an integer >= 0 (training materials)",
+                                minimum=0, maximum=10 ** 9),
+        "components": v.integer(prior["components"], "prior.components", "an integer >= 1 (the design's "
+                                "components)", minimum=1, maximum=10 ** 9),
+        "mapping": v.string(prior["mapping"], "prior.mapping", "the prior's mapping as text")}}
 
 
 class _Validator:

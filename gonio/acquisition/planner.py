@@ -73,10 +73,15 @@ from .plan import Plan
 from .plan_file import MAX_EXPOSURE_MS
 from .tour import order_cells, random_order_seconds
 
-__all__ = ["MAX_SEED", "PlanningError", "make_plan"]
+__all__ = ["MAX_OPTIMAL_COUNT", "MAX_SEED", "PlanningError", "STRATEGIES", "make_plan"]
 
 #: The largest seed a plan takes (it is stored as an SQLite integer).
 MAX_SEED = 2 ** 63 - 1
+#: How the cells are chosen: a random draw per block, or an optimal design for a learned prior.
+STRATEGIES = ("random", "optimal")
+#: The most cells an optimal design chooses (a greedy design for a tiny budget; beyond the prior's
+#: components more cells add little, and each costs a pass over the candidates).
+MAX_OPTIMAL_COUNT = 2000
 
 
 class PlanningError(GonioError, ValueError):
@@ -168,17 +173,53 @@ def _checked_degrees(rig, cells, poses):
     return deg, ~bad
 
 
+def _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid):
+    """``(rate, sampled cells, plan fields)`` of the draw (random) or the design (optimal)."""
+    from ..reconstruction.optimal import optimal_cells
+
+    if strategy not in STRATEGIES:
+        raise PlanningError(f"strategy {strategy!r} is unknown; choose one of {', '.join(STRATEGIES)}")
+    n_valid = int(valid.sum())
+    if (rate is None) == (count is None):
+        raise PlanningError("give either a rate or a count of cells, not both and not neither")
+    if count is not None:
+        top = MAX_OPTIMAL_COUNT if strategy == "optimal" else n_valid
+        if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or not 1 <= count <= top:
+            what = "for an optimal design" if strategy == "optimal" else "(the valid cells)"
+            raise PlanningError(f"count {count!r} is not a number of cells in 1..{top:,} {what}")
+        count = int(count)
+    else:
+        rate = float(rate)
+        if not (math.isfinite(rate) and 0 < rate <= 1):
+            raise PlanningError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
+    if strategy == "random":
+        if prior is not None:
+            raise PlanningError("a prior is for strategy 'optimal'; a random draw does not use one")
+        rate = count / n_valid if count is not None else rate
+        return rate, sample_cells(valid, rate, seed=int(seed), block=block), {}
+    if count is None:
+        raise PlanningError("strategy 'optimal' takes a count of cells (e.g. 20), not a rate: it is for tiny budgets")
+    if prior is None:
+        raise PlanningError("strategy 'optimal' needs a learned prior (--prior PRIOR.npz) to choose the cells from")
+    sampled = np.sort(optimal_cells(prior, count, rig.reachable_mask(), seed=int(seed)))
+    fields = {"strategy": "optimal",
+              "prior": {"name": str(prior_name or "<prior>"), "trained_on": len(prior.trained_on),
+                        "components": min(count, prior.n_components), "mapping": prior.mapping}}
+    return count / n_valid, sampled, fields
+
+
 def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
               readout_ms=READOUT_MS, note=None, *, exposure=None, max_exposure_ms=None,
-              exposure_target=None, exposure_budget=None) -> Plan:
-    """Plan a run measuring ``round(rate * valid cells)`` cells (module docstring for the steps).
+              exposure_target=None, exposure_budget=None, count=None, strategy="random", prior=None,
+              prior_name=None) -> Plan:
+    """Plan a run measuring ``round(rate * valid cells)`` cells, or ``count`` (module docstring for the steps).
 
     Parameters
     ----------
-    rate : float in (0, 1]
+    rate : float in (0, 1], or None with ``count``
     seed : int >= 0
         Seed of the draw of the cells (and of the random order the saving
-        is measured against).
+        is measured against); for an optimal design, of its draw of candidates.
     block : three ints
         Block shape of the per-block draw.
     rig : RigModel, optional
@@ -197,6 +238,16 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         The automatic policy's time budget: the plan's time at most this
         times the same plan's at the fixed ``exposure_ms`` (default
         :data:`~gonio.acquisition.exposure.BUDGET_RATIO`).
+    count : int, optional
+        Instead of ``rate``: the number of cells (random: a draw of exactly
+        that many; optimal: at most :data:`MAX_OPTIMAL_COUNT`).
+    strategy : {"random", "optimal"}
+        ``"optimal"``: the cells are :func:`gonio.reconstruction.optimal.optimal_cells`
+        of ``prior`` among the cells the rig reaches, then ordered and posed
+        like any plan; the plan records the strategy and the prior
+        (``prior_name``, e.g. its file name, its training materials' number).
+    prior : :class:`~gonio.reconstruction.prior.Prior`, optional
+        The learned prior of an optimal design.
 
     Raises PlanningError (a ValueError) for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
@@ -204,9 +255,6 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
     valid mask, and the full-grid estimate per rig, are cached).
     """
     rig = RigModel.default() if rig is None else rig
-    rate = float(rate)
-    if not (math.isfinite(rate) and 0 < rate <= 1):
-        raise PlanningError(f"rate {rate!r} is outside (0, 1]; give a fraction, e.g. 0.05 for 5 %")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
         raise PlanningError(f"seed {seed!r} is not an integer in 0..{MAX_SEED}")
     try:
@@ -234,7 +282,7 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         raise PlanningError(f"readout {readout_ms!r} ms is not a number in 0..{MAX_EXPOSURE_MS:g}")
     home = home_radians(rig.home_pose_deg)
     valid = geometric_valid_mask()
-    sampled = sample_cells(valid, rate, seed=int(seed), block=block)
+    rate, sampled, strategy_fields = _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid)
     first, reachable = rig.poses_for_cells(sampled)
     cells = sampled[reachable]
     if cells.size == 0:
@@ -264,4 +312,4 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
                       "seconds": saved, "fraction": saved / random_moves if random_moves > 0 else 0.0},
         entry_ids=np.arange(cells.size, dtype=np.int64), cells=cells.astype(np.int64), poses_deg=poses_deg,
         created=datetime.now(UTC).isoformat(timespec="seconds"), ordering="nearest-neighbour",
-        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>", **auto)
+        home_pose_deg=rig.home_pose_deg, note=note, source="<new plan>", **auto, **strategy_fields)

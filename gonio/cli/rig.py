@@ -150,13 +150,30 @@ def cmd_rig(args):
 # --------------------------------------------------------------------------- plan
 
 
+def _plan_prior(args):
+    """The learned prior of ``--strategy optimal`` (None for a random draw); a UsageError for a bad combination."""
+    if args.strategy != "optimal":
+        if args.prior is not None:
+            raise UsageError("--prior is for --strategy optimal; a random draw does not use a prior")
+        return None
+    if args.count is None:
+        raise UsageError("--strategy optimal takes --count N (e.g. --count 20), not --rate: it is for tiny budgets")
+    if args.prior is None:
+        raise UsageError("--strategy optimal needs --prior PRIOR.npz (a learned prior to choose the cells from)")
+    from ..reconstruction.prior import Prior
+
+    return Prior.load(args.prior)
+
+
 def add_plan(sub):
     from ..acquisition.estimate import READOUT_MS
 
     p = sub.add_parser(
         "plan", help="plan a sparse measurement run: cells, order, arm angles, duration",
-        description="Draw round(RATE x valid cells) cells per block, drop the ones the rig cannot reach (the "
-                    "reconstruction fills them in), order the rest to cut arm travel, give each its arm angles "
+        description="Draw round(RATE x valid cells) cells (or --count N) per block, drop the ones the rig cannot "
+                    "reach (the reconstruction fills them in), or with --strategy optimal choose N cells the rig "
+                    "reaches from a learned prior (gonio.reconstruction.optimal), order the rest to cut arm "
+                    "travel, give each its arm angles "
                     "and write the plan file (JSON, documented in gonio/acquisition/plan_file.py; a person may edit "
                     "it). Prints the cells planned and unreachable, the estimated duration of the plan and of "
                     "measuring every reachable cell on the same rig, and the travel the ordering saves against "
@@ -164,8 +181,18 @@ def add_plan(sub):
         epilog=f"Duration = moves from the home pose (rig model move times, settle included) + (exposure + "
                f"{READOUT_MS:g} ms readout) per reading; homing and calibration not included. With --exposure "
                f"auto the readings' part is the policy's budget, a bound the run keeps.")
-    p.add_argument("--rate", type=options.rate, required=True,
-                   help="fraction of the valid cells to measure, in (0, 1] (e.g. 0.05 or 5%%)")
+    from ..acquisition.planner import MAX_OPTIMAL_COUNT, STRATEGIES
+
+    size = p.add_mutually_exclusive_group(required=True)
+    size.add_argument("--rate", type=options.rate,
+                      help="fraction of the valid cells to measure, in (0, 1] (e.g. 0.05 or 5%%)")
+    size.add_argument("--count", type=options.positive_int, metavar="N",
+                      help=f"number of cells to measure instead of a rate (optimal: at most {MAX_OPTIMAL_COUNT:,})")
+    p.add_argument("--strategy", choices=STRATEGIES, default="random",
+                   help="random: a draw per block (default); optimal: the cells that condition a learned "
+                        "prior's fit best, among those the rig reaches (with --count and --prior)")
+    p.add_argument("--prior", type=Path, metavar="PRIOR.npz",
+                   help="the learned prior of --strategy optimal (a prior file, gonio.reconstruction.prior)")
     p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
                    help="block shape of the per-block draw (default 10x10x10)")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
@@ -185,10 +212,13 @@ def cmd_plan(args):
     from ..reconstruction.sampling import DEFAULT_BLOCK
 
     check_output(args.output)
+    prior = _plan_prior(args)
     rig = _load_rig(args.rig)
     block = args.block or DEFAULT_BLOCK
     try:
-        plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, **options.exposure_arguments(args))
+        plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, count=args.count, strategy=args.strategy,
+                         prior=prior, prior_name=args.prior.name if args.prior else None,
+                         **options.exposure_arguments(args))
     except ValueError as error:  # make_plan's own checks are plain ValueErrors
         raise UsageError(str(error)) from None
     plan.save(args.output)
@@ -199,8 +229,12 @@ def cmd_plan(args):
         return
     c, t = plan.counts, plan.travel_saved
     moves = t["planned_seconds"]
-    print(f"{rig.name}: {percent(args.rate)} of {c['valid']:,} valid cells = {c['sampled']:,} sampled "
-          f"(seed {args.seed}, blocks {'x'.join(map(str, block))})")
+    if plan.strategy == "optimal":
+        print(f"{rig.name}: {c['sampled']:,} optimal cells of {c['valid']:,} valid cells for the prior "
+              f"{plan.prior['name']} ({plan.prior['trained_on']} training materials; candidates seed {args.seed})")
+    else:
+        print(f"{rig.name}: {percent(plan.rate)} of {c['valid']:,} valid cells = {c['sampled']:,} sampled "
+              f"(seed {args.seed}, blocks {'x'.join(map(str, block))})")
     print(f"cells planned      {c['planned']:,}")
     print(f"cells unreachable  {c['unreachable']:,} ({c['unreachable'] / c['sampled']:.1%} of the sampled; "
           "the reconstruction fills them in)")
