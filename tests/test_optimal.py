@@ -12,6 +12,7 @@ from gonio.reconstruction.optimal import (
     OptimalDesignError,
     design_condition,
     design_log_det,
+    design_mean_variance,
     optimal_cells,
 )
 from gonio.reconstruction.prior import valid_position
@@ -58,6 +59,14 @@ def test_d_optimal_design_beats_random_draws(prior, reach):
     best = design_log_det(prior, cells, components=4)
     randoms = [design_log_det(prior, r, components=4) for r in _random_draws(reach, 8)]
     assert best > max(randoms), (best, randoms)
+
+
+def test_i_optimal_design_beats_random_draws(prior, reach):
+    cells = optimal_cells(prior, 8, reach)  # the default criterion
+    assert np.array_equal(cells, optimal_cells(prior, 8, reach, criterion="iopt"))
+    best = design_mean_variance(prior, cells, components=4)
+    randoms = [design_mean_variance(prior, r, components=4) for r in _random_draws(reach, 8)]
+    assert best < min(randoms), (best, randoms)
 
 
 def test_condition_design_beats_random_draws(prior, reach):

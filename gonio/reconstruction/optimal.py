@@ -1,13 +1,23 @@
 """Optimal cells for a tiny budget: where to measure so a learned prior's fit is well posed.
 
-With a few dozen readings, *which* cells are read could matter more than
-how many.  The ``pca`` fit (:mod:`.prior_fit`) solves ridge least squares
-for the coefficients of the prior's components from the rows ``Q_S`` of
-the component matrix at the measured cells; the cells decide how well that
-system is conditioned.  :func:`optimal_cells` chooses them greedily, one
-cell at a time, by one of three criteria:
+With a few dozen readings, *which* cells are read matters.  The ``pca``
+fit (:mod:`.prior_fit`) solves ridge least squares for the coefficients of
+the prior's components from the rows ``Q_S`` of the component matrix at
+the measured cells; the cells decide how well that system is posed.
+:func:`optimal_cells` chooses them greedily, one cell at a time, by one of
+three criteria (``M = Q_S^T Q_S + eta I``, ``eta`` the ``pca`` fit's ridge:
+``ridge`` times the mean diagonal of ``Q_S^T Q_S`` expected for ``count``
+cells):
 
-``"condition"`` (the default)
+``"iopt"`` (the default)
+    An I-optimal design: each step adds the cell that most lowers
+    ``trace(M^{-1} A)``, the mean variance of the fit's prediction over
+    every valid cell, weighted by ``cos theta_i cos theta_o`` (``A = sum_c
+    w_c q_c q_c^T``, estimated on every 16th valid cell).  It asks for the
+    cells that pin down the table where it is seen, not only the
+    coefficients.  ``M^{-1} x`` and ``A M^{-1} x`` of every candidate
+    follow by rank-one (Sherman-Morrison) updates.
+``"condition"``
     Nielsen, Jensen and Ramamoorthi's (2015) criterion: each step adds the
     cell that minimises the condition number of ``Q_S`` over the leading
     ``min(|S| + 1, components)`` components (their number grows with the
@@ -16,23 +26,17 @@ cell at a time, by one of three criteria:
     equation of a rank-one update, found by bisection.
 ``"dopt"``
     A greedy D-optimal design: each step adds the cell that most raises
-    ``log det(Q_S^T Q_S + eta I)``, the one of largest ``x^T M^{-1} x``;
-    ``M^{-1}`` and every candidate's quadratic form follow by rank-one
-    (Sherman-Morrison) updates, one pass over the candidates per step.
-    ``eta`` is ``ridge`` times the mean diagonal of ``Q_S^T Q_S`` expected
-    for ``count`` cells, as the ``pca`` fit regularises.
-``"bayes"``
-    The D-optimal design of the MAP fit (:func:`~.prior_fit.fit_coefficients`):
-    components scaled by their prior standard deviation, each cell by what
-    the components leave there, ``eta = 1``.
+    ``log det M``, the one of largest ``x^T M^{-1} x``.
 
 Which is best was measured with the ``pca`` method on the eight tuning
 materials held out of the prior, at 20 and 100 cells, with a prior in the
-``log`` and one in the ``nielsen`` mapping: ``"condition"`` cells gave the
-highest Metric 1 of the three criteria in all four cases, so it is the
-default.  None of them beat random cells of the same number there (the
-per-cell random draw is already dense where the grid is, near the specular
-peak).
+``log`` and one in the ``nielsen`` mapping.  ``"dopt"`` and
+``"condition"`` both chase the cells where the materials differ most (large
+``theta_d``, towards grazing), where the components also explain least:
+``"dopt"`` lost to random cells of the same number in all four cases,
+``"condition"`` in three.  ``"iopt"`` scored highest of the three in all
+four, beat random cells with the ``log`` prior (at 100 cells on every
+material) and matched them with the ``nielsen`` one.
 
 Only the leading ``components`` of the prior enter the design (default
 ``min(count, k)``).  The candidates are the valid cells inside ``allowed``
@@ -54,20 +58,22 @@ import numpy as np
 
 from ..errors import GonioError
 from .grid import GRID_SHAPE
-from .prior import _valid_flat
+from .prior import _valid_flat, cosine_weights
 
-__all__ = ["CRITERIA", "DEFAULT_CANDIDATES", "OptimalDesignError", "design_log_det", "design_condition",
-           "optimal_cells"]
+__all__ = ["CRITERIA", "DEFAULT_CANDIDATES", "OptimalDesignError", "design_condition", "design_log_det",
+           "design_mean_variance", "optimal_cells"]
 
 #: Candidate cells each criterion scans at most (a deterministic draw of the allowed valid cells): the
-#: condition number's bisections cost about 50 times a D-optimal step (100 cells in a few seconds either way).
-DEFAULT_CANDIDATES = {"condition": 5_000, "dopt": 50_000, "bayes": 50_000}
+#: condition number's bisections cost about 50 times a rank-one step (100 cells in seconds either way).
+DEFAULT_CANDIDATES = {"iopt": 20_000, "condition": 4_000, "dopt": 50_000}
 #: The design criteria :func:`optimal_cells` knows, the default first.
-CRITERIA = ("condition", "dopt", "bayes")
+CRITERIA = ("iopt", "condition", "dopt")
+#: ``"iopt"`` estimates the weighted mean over the valid cells on every this-many-th of them.
+_AVERAGE_STRIDE = 16
 #: The ridge of the D-optimal design relative to the mean diagonal of ``Q_S^T Q_S`` (the ``pca`` fit's).
 DEFAULT_RIDGE = 0.05
 #: Bisection steps of the secular equation (the ``"condition"`` criterion).
-_BISECTIONS = 24
+_BISECTIONS = 16
 
 
 class OptimalDesignError(GonioError, ValueError):
@@ -99,7 +105,7 @@ def _check_int(value, name, low, high, accepted):
 
 
 def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, candidates=None, seed=0,
-                  criterion="condition") -> np.ndarray:
+                  criterion="iopt") -> np.ndarray:
     """``count`` flat grid cells (int64, in the order chosen) that make the prior's fit well conditioned.
 
     Parameters
@@ -113,14 +119,14 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
         Leading components of the prior in the design (default
         ``min(count, k)``; at most ``k``).
     ridge : float, optional
-        ``"dopt"``: ``eta`` relative to the mean diagonal of ``Q_S^T Q_S``
-        for ``count`` cells (default :data:`DEFAULT_RIDGE`, the ``pca``
-        fit's).  Only for ``"dopt"``.
+        ``eta`` relative to the mean diagonal of ``Q_S^T Q_S`` for
+        ``count`` cells (default :data:`DEFAULT_RIDGE`, the ``pca`` fit's);
+        not used by ``"condition"``.
     candidates : int, optional
         Candidate cells scanned at most (default :data:`DEFAULT_CANDIDATES`).
     seed : int >= 0
         Seed of the draw of the candidates.
-    criterion : {"condition", "dopt", "bayes"}
+    criterion : {"iopt", "condition", "dopt"}
         The module docstring says what each optimises.
 
     Raises :class:`OptimalDesignError` (a ValueError) naming what is wrong.
@@ -144,24 +150,25 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
         raise OptimalDesignError(f"count {count} is more than the {cells.size:,} candidate cells scanned; "
                                  f"give candidates >= count")
     x = np.ascontiguousarray(prior.components[:kc, position].T, dtype=np.float64)
-    if criterion == "dopt":
-        squares = np.einsum("ij,ij->i", x, x)
-        chosen = _greedy_log_det(x, count, float(eta) * count * float(squares.mean()) / kc)
-    elif criterion == "bayes":
-        x *= np.sqrt(prior.variances[:kc])
-        x /= np.sqrt(_model_variance(prior, position))[:, None]
-        chosen = _greedy_log_det(x, count, 1.0)
-    else:
+    if criterion == "condition":
         chosen = _greedy_condition(x, count)
+    else:
+        eta = _ridge(x, count, eta)
+        chosen = _greedy_log_det(x, count, eta) if criterion == "dopt" else _greedy_average(
+            x, count, eta, _weighted_second_moment(prior, kc))
     return cells[chosen].astype(np.int64)
 
 
-def _model_variance(prior, position):
-    """What the components leave at each cell, as the MAP fit weighs it (:func:`~.prior_fit.fit_coefficients`)."""
-    from .prior_fit import PriorSettings
+def _ridge(x, count, relative):
+    """The absolute ridge: ``relative`` times the mean diagonal of ``X_S^T X_S`` expected for ``count`` rows."""
+    return relative * count * float(np.einsum("ij,ij->i", x, x).mean()) / x.shape[1]
 
-    s = PriorSettings()
-    return np.maximum(s.residual_gain * prior.residual[position].astype(np.float64), s.residual_floor)
+
+def _weighted_second_moment(prior, kc):
+    """``A = sum_c w_c q_c q_c^T`` (``k x k``) of the leading ``kc`` components over every 16th valid cell."""
+    q = np.asarray(prior.components[:kc, ::_AVERAGE_STRIDE], dtype=np.float64)
+    w = cosine_weights()[::_AVERAGE_STRIDE].astype(np.float64)
+    return (q * w) @ q.T
 
 
 def _greedy_log_det(x, count, eta):
@@ -183,13 +190,35 @@ def _greedy_log_det(x, count, eta):
     return chosen
 
 
+def _greedy_average(x, count, eta, target):
+    """Rows of ``x`` chosen greedily to minimise ``trace(M^-1 A)``, ``M = X_S^T X_S + eta I`` (I-optimal)."""
+    n, k = x.shape
+    u = x / eta  # M^-1 x of every candidate
+    v = u @ target  # A M^-1 x
+    chosen = np.empty(count, dtype=np.int64)
+    taken = np.zeros(n, dtype=bool)
+    for step in range(count):
+        gain = np.einsum("ij,ij->i", u, v) / (1.0 + np.einsum("ij,ij->i", x, u))
+        gain[taken] = -np.inf
+        best = int(np.argmax(gain))
+        chosen[step], taken[best] = best, True
+        ub, vb = u[best].copy(), v[best].copy()
+        scale = 1.0 + float(x[best] @ ub)
+        coupling = x @ ub
+        u -= np.outer(coupling, ub) / scale
+        v -= np.outer(coupling, vb) / scale
+    return chosen
+
+
 def _secular_root(lam, z2, low, high):
     """Per candidate, the root in ``(low, high)`` of ``1 + sum z2 / (lam - mu)`` (increasing in ``mu``)."""
+    buffer = np.empty_like(z2)
     for _ in range(_BISECTIONS):
         mid = 0.5 * (low + high)
+        np.subtract(lam[None, :], mid[:, None], out=buffer)
         with np.errstate(divide="ignore", invalid="ignore"):
-            f = 1.0 + (z2 / (lam[None, :] - mid[:, None])).sum(axis=1)
-        above = f > 0
+            np.divide(z2, buffer, out=buffer)
+        above = buffer.sum(axis=1) > -1.0
         high = np.where(above, mid, high)
         low = np.where(above, low, mid)
     return 0.5 * (low + high)
@@ -217,7 +246,7 @@ def _greedy_condition(x, count):
             score = np.zeros(n)  # one column: every cell is perfectly conditioned; take the strongest
             score -= norm
         else:
-            smallest = _secular_root(lam, z2, np.full(n, lam[0]), np.full(n, lam[1]))
+            smallest = _secular_root(lam, z2, np.full(n, lam[0]), np.minimum(lam[1], lam[0] + norm))
             largest = _secular_root(lam, z2, np.full(n, lam[-1]), lam[-1] + norm)
             with np.errstate(divide="ignore"):
                 score = largest / smallest
@@ -238,6 +267,19 @@ def design_log_det(prior, cells, components=None, ridge=DEFAULT_RIDGE):
     normal = q.T @ q
     eta = ridge * float(np.trace(normal)) / normal.shape[0]
     return float(np.linalg.slogdet(normal + eta * np.eye(normal.shape[0]))[1])
+
+
+def design_mean_variance(prior, cells, components=None, ridge=DEFAULT_RIDGE):
+    """``trace(M^-1 A)`` of flat ``cells`` (the ``"iopt"`` score, lower is better; ``eta`` as :func:`design_log_det`).
+
+    The cosine-weighted mean over the valid cells of the ridge fit's
+    prediction variance, for unit noise, up to a constant factor.
+    """
+    q = _rows(prior, cells, components)
+    normal = q.T @ q
+    eta = ridge * float(np.trace(normal)) / normal.shape[0]
+    target = _weighted_second_moment(prior, q.shape[1])
+    return float(np.trace(np.linalg.solve(normal + eta * np.eye(normal.shape[0]), target)))
 
 
 def design_condition(prior, cells, components=None):
