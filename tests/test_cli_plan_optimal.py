@@ -40,6 +40,23 @@ def test_optimal_plan_of_20_cells(tmp_path, prior_file):
     assert again.strategy == "optimal" and again.prior == plan.prior
 
 
+def test_optimal_plan_takes_the_default_prior_without_prior(tmp_path, prior_file, monkeypatch):
+    import shutil
+
+    from gonio.reconstruction.prior_store import default_prior_path
+
+    monkeypatch.setenv("GONIO_PRIOR_DIR", str(tmp_path / "priors"))
+    default = default_prior_path()
+    default.parent.mkdir()
+    shutil.copy(prior_file, default)
+    out = tmp_path / "plan.json"
+    result = run_gonio("plan", "--count", "20", "--strategy", "optimal", "--seed", "4", "-o", out)
+    assert result.returncode == 0, result.stderr
+    plan = Plan.load(out)
+    assert plan.prior == {"name": "default", "trained_on": 3, "components": 4, "mapping": "log"}
+    assert len(plan) == 20
+
+
 def test_random_plan_of_a_count(tmp_path):
     out = tmp_path / "plan.json"
     result = run_gonio("plan", "--count", "50", "--seed", "2", "-o", out, "--json")
@@ -65,7 +82,6 @@ def test_plan_file_strategy_fields_are_checked(tmp_path, prior_file):
 @pytest.mark.parametrize("args,words", [
     (["--count", "0", "--strategy", "optimal"], ["--count"]),
     (["--count", "5000", "--strategy", "optimal", "--prior", "@"], ["count 5000", "1..2,000"]),
-    (["--count", "20", "--strategy", "optimal"], ["--strategy optimal needs --prior"]),
     (["--rate", "0.01", "--strategy", "optimal", "--prior", "@"], ["--count"]),
     (["--count", "20", "--prior", "@"], ["--prior is for --strategy optimal"]),
     (["--count", "20", "--rate", "0.01"], ["--rate", "--count"]),

@@ -7,6 +7,7 @@ writes a sparse measurement plan (:func:`gonio.acquisition.plan.make_plan`).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from ..reconstruction.sampling import percent
@@ -159,11 +160,14 @@ def _plan_prior(args):
         return None
     if args.count is None:
         raise UsageError("--strategy optimal takes --count N (e.g. --count 20), not --rate: it is for tiny budgets")
-    if args.prior is None:
-        raise UsageError("--strategy optimal needs --prior PRIOR.npz (a learned prior to choose the cells from)")
-    from ..reconstruction.prior import Prior
+    from ..reconstruction.prior import PriorError
+    from ..reconstruction.prior_store import load_prior
 
-    return Prior.load(args.prior)
+    try:
+        return load_prior(None if args.prior is None else str(args.prior),
+                          announce=lambda line: print(f"gonio: {line}", file=sys.stderr, flush=True))
+    except PriorError as error:
+        raise UsageError(str(error)) from None
 
 
 def add_plan(sub):
@@ -193,7 +197,8 @@ def add_plan(sub):
                    help="random: a draw per block (default); optimal: the cells that condition a learned "
                         "prior's fit best, among those the rig reaches (with --count and --prior)")
     p.add_argument("--prior", type=Path, metavar="PRIOR.npz",
-                   help="the learned prior of --strategy optimal (a prior file, gonio.reconstruction.prior)")
+                   help="the learned prior of --strategy optimal: a file of gonio prior train (default: the "
+                        "default prior, trained into the cache on first use)")
     p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
                    help="block shape of the per-block draw (default 10x10x10)")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
@@ -218,7 +223,7 @@ def cmd_plan(args):
     block = args.block or DEFAULT_BLOCK
     try:
         plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, count=args.count, strategy=args.strategy,
-                         prior=prior, prior_name=args.prior.name if args.prior else None,
+                         prior=prior, prior_name=args.prior.name if args.prior else "default",
                          **options.exposure_arguments(args))
     except ValueError as error:  # make_plan's own checks are plain ValueErrors
         raise UsageError(str(error)) from None
