@@ -66,6 +66,10 @@ EXTRAPOLATION_POWER = 1.0
 #: The extrapolation's mean square log error at :data:`EXTRAPOLATION_DISTANCE` is taken as at least this:
 #: the reachable edge cannot show what a material does at the grazing angles out of reach.
 EXTRAPOLATION_FLOOR = 0.03
+#: A table whose cells out of reach the learned prior filled (method ``prior``) errs differently there:
+#: its ``(interpolation_gain, extrapolation_gain, extrapolation_floor)``, calibrated as above on the same
+#: four tuning materials with the default prior (-0.8, -0.3, +1.6, -1.3 dB).
+PRIOR_FILLED_GAINS = (0.1, 0.3, 0.1)
 #: Monte Carlo draws of the perturbed render.
 DRAWS = 2
 
@@ -226,15 +230,20 @@ def run_reach(store, run_id):
     return model.reachable_mask() & geometric_valid_mask()
 
 
-def table_psnr_estimate(table, cells, values, sigma, reach, record):
+def table_psnr_estimate(table, cells, values, sigma, reach, record, method="fast"):
     """The predicted render PSNR of ``table`` whose ``cells`` hold readings ``values`` (sd ``sigma`` or
     None), from a version's held-out residuals ``record["interpolation"]`` and ``["extrapolation"]``
     (:func:`residual_variance`; the interpolation stands in for a missing extrapolation).  None without them.
+    ``method``: how the table was made (``prior``: with :data:`PRIOR_FILLED_GAINS`).
     """
     interpolation, extrapolation = record.get("interpolation"), record.get("extrapolation")
     if interpolation is None:
         return None
     eps = log_eps(values)
     measured_sd = np.sqrt(np.mean(log_sigma(values, sigma, eps) ** 2, axis=1))
-    sd = cell_sd(cells, measured_sd, reach, interpolation["model"], (extrapolation or interpolation)["model"])
+    gains = {}
+    if method == "prior":
+        gains = dict(zip(("interpolation_gain", "extrapolation_gain", "extrapolation_floor"), PRIOR_FILLED_GAINS))
+    sd = cell_sd(cells, measured_sd, reach, interpolation["model"], (extrapolation or interpolation)["model"],
+                 **gains)
     return predicted_render_psnr(table, sd, eps)

@@ -462,7 +462,7 @@ class OnlineReconstruction:
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}
-        estimated = table_psnr_estimate(table, cells, values, sigma, self._reach, last)
+        estimated = table_psnr_estimate(table, cells, values, sigma, self._reach, last, self.method)
         metrics = None
         reference = self._reference_table()
         if reference is not None:
