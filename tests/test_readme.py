@@ -50,6 +50,7 @@ SOURCES = {
     "rig-bench": ("rig",),
     "service-bench": ("service", "service_before"),
     "sim-quality": ("sim_quality", "sim_quality_before", "gonio rig", "gonio rig --json"),
+    "prior-bench": ("prior",),
 }
 
 MARKER = re.compile(r"<!-- (/?)([\w-]+) -->")
