@@ -114,13 +114,10 @@ def test_reachable_trials_measure_only_what_the_rig_reaches(small_prior):
     assert record["samples"] == pytest.approx(record["measured_share"] * 0.001 * valid.sum(), abs=1)
 
 
-def test_optimal_budgets_say_what_is_missing(tmp_path):
-    if prior_tasks.optimal_available():
-        pytest.skip("gonio.reconstruction.optimal is present: the optimal budgets run")
-    with pytest.raises(prior_study.StudyError, match="optimal_cells"):
-        prior_study.run(folds=3, budgets=["20"], methods=["pca"], reaches=["all"], components=2, pool=BUILTINS,
-                        test={}, out=tmp_path, prior_cache=tmp_path / "priors", workers=1)
-    assert not (tmp_path / "prior.json").exists()  # refused before anything was written
+def test_an_optimal_budget_measures_the_design_of_its_folds_prior(small_prior):
+    cells = prior_tasks.optimal_task(str(small_prior), 20, "reachable")
+    assert cells.size == 20 and np.unique(cells).size == 20
+    assert prior_tasks.reachable_mask().ravel()[cells].all()
 
 
 # --------------------------------------------------------------------------- the report

@@ -315,8 +315,6 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
         data["targets"] = report.check_targets(data)
         files.write(data, report.render_markdown(data))
 
-    if any(s["kind"] == "optimal" for s in todo) and not tasks.optimal_available():
-        raise StudyError(tasks.OPTIMAL_MISSING)  # before the result files are touched
     save()
     if not todo:
         return data

@@ -149,26 +149,11 @@ def reachable_mask():
     return mask
 
 
-def optimal_available() -> bool:
-    """Whether this gonio has :func:`gonio.reconstruction.optimal.optimal_cells` (the optimal budgets)."""
-    try:
-        from ..reconstruction.optimal import optimal_cells  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-OPTIMAL_MISSING = ("integer budgets (optimal cells) need gonio.reconstruction.optimal.optimal_cells, which this "
-                   "gonio does not have; use random budgets (a rate such as 0.01, or r20 for 20 random cells)")
-
-
 def optimal_task(prior_path, count, reach, threads=1):
     """The flat cells of the optimal design of ``count`` cells from a prior (restricted to the rig's reach)."""
+    from ..reconstruction.optimal import optimal_cells
+
     limit_threads(threads)
-    try:
-        from ..reconstruction.optimal import optimal_cells
-    except ImportError:
-        raise common.BenchError(OPTIMAL_MISSING) from None
     allowed = reachable_mask() if reach == "reachable" else None
     cells = optimal_cells(load_prior(prior_path), int(count), allowed=allowed)
     return np.asarray(cells, dtype=np.int64).reshape(-1)
