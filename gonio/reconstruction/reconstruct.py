@@ -126,8 +126,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
                                         progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
     elif method in PRIOR_METHODS:
-        return _reconstruct_with_prior(method, prior, cells, values, measured, logs, eps, valid, noise, sigma,
-                                       progress, options)
+        estimate = _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress,
+                                       options)
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
@@ -140,8 +140,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     return table_from_log(estimate, eps, valid, cells, values, keep)
 
 
-def _reconstruct_with_prior(method, prior, cells, values, measured, logs, eps, valid, noise, sigma, progress,
-                            options):
+def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress, options):
+    """The log estimate ``(3, *GRID_SHAPE)`` of the methods that use a learned prior (``pca``, ``prior``)."""
     from .prior_fit import PriorSettings, pca_coefficients, prior_log_table, reconstruct_prior_log
 
     settings = options.pop("prior_settings", None) or PriorSettings()
@@ -156,10 +156,7 @@ def _reconstruct_with_prior(method, prior, cells, values, measured, logs, eps, v
         estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
                                          sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
                                          settings=settings, progress=report)
-    if noise != 0:
-        return table_from_log(estimate, eps, valid)
-    keep = None if sigma is None else ~(sigma > 0)
-    return table_from_log(estimate, eps, valid, cells, values, keep)
+    return estimate
 
 
 def log_sigma_table(cells, values, sigma, eps):
