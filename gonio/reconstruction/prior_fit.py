@@ -58,10 +58,8 @@ class PriorSettings:
     near: float = 3.0
     #: ... blending in over this many more steps,
     ramp: float = 3.0
-    #: with its offset to the readings spread by a Gaussian of this width (grid steps)
+    #: with its offset to the readings spread by a Gaussian of this width (grid steps).
     offset_width: float = 3.0
-    #: and fading with this length beyond ``near`` (0: kept whole).
-    decay: float = 0.0
     #: The prior's share far from every reading; the rest is ``fast``'s smooth continuation.  Two
     #: estimates with errors of a size averaged: on the tuning materials at 5 % of the reachable cells,
     #: 0.5 was never more than 0.3 dB below ``fast`` where 1 was up to 3.4 dB below (and gained 1.4 dB
@@ -169,8 +167,6 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     offset = warm_start(measured, residual, settings.offset_width)
     distance = ndimage.distance_transform_edt(~measured).astype(np.float32)
     share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
-    if settings.decay > 0:
-        offset *= np.exp(-np.maximum(distance - settings.near, 0.0) / settings.decay)
     base += offset
     base -= estimate
     base *= share
