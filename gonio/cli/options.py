@@ -197,20 +197,25 @@ def add_method_options(p):
                         "MERL fits without the six seeds, trained into the cache on first use)")
 
 
-def method_prior(args):
-    """The :class:`~gonio.reconstruction.prior.Prior` of ``--method``/``--prior`` (None for ``fast``)."""
+def announce(line):
+    """``gonio: LINE`` on stderr: work a user should know is under way (the default prior being trained)."""
     import sys
 
-    from ..reconstruction.prior import PriorError
+    print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+
+def method_and_prior(args):
+    """``(method, Prior or None)`` of ``--method``/``--prior``
+    (:func:`gonio.reconstruction.prior_store.choose_method`; a bad prior is a PriorError, one line as every
+    GonioError)."""
     from ..reconstruction.prior_store import choose_method
 
-    def announce(line):
-        print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+    return choose_method(args.method, args.prior, announce=announce)
 
-    try:
-        return choose_method(args.method, args.prior, announce=announce)[1]
-    except PriorError as error:
-        raise UsageError(str(error)) from None
+
+def method_prior(args):
+    """The :class:`~gonio.reconstruction.prior.Prior` of ``--method``/``--prior`` (None for ``fast``)."""
+    return method_and_prior(args)[1]
 
 
 def exposure_arguments(args):

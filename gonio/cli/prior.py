@@ -64,7 +64,6 @@ def _progress(stage, done, total):
 
 
 def cmd_prior_train(args):
-    from ..reconstruction.prior import PriorError
     from ..reconstruction.prior_store import DEFAULT_EXCLUDED, default_prior_path, describe, train_from_databases
 
     if args.default:
@@ -79,11 +78,8 @@ def cmd_prior_train(args):
     else:
         options.check_output(args.output)
         output, databases, exclude = args.output, args.db, args.exclude
-    try:
-        prior = train_from_databases(databases, exclude, components=args.components, mapping=args.mapping,
-                                     tables_dir=args.tables, progress=_progress)
-    except PriorError as error:
-        raise UsageError(str(error)) from None
+    prior = train_from_databases(databases, exclude, components=args.components, mapping=args.mapping,
+                                 tables_dir=args.tables, progress=_progress)
     prior.save(output)
     summary = describe(prior) | {"path": str(output)}
     if args.json:
@@ -95,16 +91,12 @@ def cmd_prior_train(args):
 
 
 def cmd_prior_show(args):
-    from ..reconstruction.prior import PriorError
     from ..reconstruction.prior_store import default_prior_path, describe, load_prior
 
     if args.prior == "default" and not default_prior_path().is_file():
         raise UsageError(f"the default prior is not built yet ({default_prior_path()}); "
                          "run gonio prior train --default, or any command with --method prior")
-    try:
-        prior = load_prior(args.prior)
-    except PriorError as error:
-        raise UsageError(str(error)) from None
+    prior = load_prior(args.prior)
     summary = describe(prior)
     if args.json:
         print_json(summary)

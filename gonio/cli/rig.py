@@ -7,7 +7,6 @@ writes a sparse measurement plan (:func:`gonio.acquisition.plan.make_plan`).
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from ..reconstruction.sampling import percent
@@ -160,14 +159,9 @@ def _plan_prior(args):
         return None
     if args.count is None:
         raise UsageError("--strategy optimal takes --count N (e.g. --count 20), not --rate: it is for tiny budgets")
-    from ..reconstruction.prior import PriorError
     from ..reconstruction.prior_store import load_prior
 
-    try:
-        return load_prior(None if args.prior is None else str(args.prior),
-                          announce=lambda line: print(f"gonio: {line}", file=sys.stderr, flush=True))
-    except PriorError as error:
-        raise UsageError(str(error)) from None
+    return load_prior(None if args.prior is None else str(args.prior), announce=options.announce)
 
 
 def add_plan(sub):

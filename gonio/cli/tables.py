@@ -197,12 +197,6 @@ def _sensor_options(args):
                 weigh=not args.ignore_noise)
 
 
-def _announce(line):
-    import sys
-
-    print(f"gonio: {line}", file=sys.stderr, flush=True)
-
-
 def _rig(name):
     """The rig of ``--rig``: ``default`` (or none) for the reference rig, else a RIG.toml file."""
     from ..devices.rig_model import RigModel
@@ -213,16 +207,11 @@ def _rig(name):
 def cmd_trial(args):
     from ..reconstruction.merl import write_merl
     from ..reconstruction.pictures import comparison_png
-    from ..reconstruction.prior import PriorError
-    from ..reconstruction.prior_store import choose_method
     from ..reconstruction.trial import run_trial
 
     check_output(args.output)
     check_output(args.png)
-    try:
-        args.method, prior = choose_method(args.method, args.prior, announce=_announce)
-    except PriorError as error:
-        raise UsageError(str(error)) from None
+    args.method, prior = options.method_and_prior(args)
     extra = _sensor_options(args)
     if prior is not None:
         extra["prior"] = prior
