@@ -13,7 +13,8 @@ priors, the rig's reach) are loaded on the worker itself and kept there:
   on (:func:`prior_hash`);
 - :func:`optimal_task` designs the optimal cells of a budget from a prior;
 - :func:`trial_task` samples, reconstructs and scores one material, with
-  the prior loaded once per worker process (:func:`load_prior`).
+  the prior loaded once per worker process
+  (:func:`gonio.reconstruction.prior_store.load_cached`).
 
 Each task first caps the reconstruction's threads (``GONIO_THREADS``, and
 BLAS through threadpoolctl) to the ``threads`` it is given, so a worker
@@ -25,21 +26,19 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
 
 from ..reconstruction.fast import THREADS_VAR
-from ..reconstruction.prior import Prior, train_prior
+from ..reconstruction.prior import train_prior
+from ..reconstruction.prior_store import load_cached
 from . import common
 
 #: The pseudo-database of the analytic built-in materials (tests, quick looks).
 BUILTIN_DB = "builtin"
 #: The prior's mapping the study trains with.
 MAPPING = "log"
-#: Priors kept in memory per worker process (one of 64 components is about 300 MB).
-PRIORS_PER_WORKER = 2
 
 
 class TableLoader:
@@ -124,21 +123,6 @@ def train_task(materials, components, cache, loader, threads=1) -> str:
     return str(path)
 
 
-_prior_lock = threading.Lock()
-
-
-@functools.lru_cache(maxsize=PRIORS_PER_WORKER)
-def _load_prior(path, mtime):
-    return Prior.load(path)
-
-
-def load_prior(path) -> Prior:
-    """The prior at ``path``, read once per worker process (and again only if the file changes)."""
-    path = str(path)
-    with _prior_lock:
-        return _load_prior(path, os.stat(path).st_mtime_ns)
-
-
 @functools.lru_cache(maxsize=1)
 def reachable_mask():
     """The reference rig's reachable cells (computed once per worker process)."""
@@ -155,7 +139,7 @@ def optimal_task(prior_path, count, reach, threads=1):
 
     limit_threads(threads)
     allowed = reachable_mask() if reach == "reachable" else None
-    cells = optimal_cells(load_prior(prior_path), int(count), allowed=allowed)
+    cells = optimal_cells(load_cached(prior_path), int(count), allowed=allowed)
     return np.asarray(cells, dtype=np.int64).reshape(-1)
 
 
@@ -204,7 +188,7 @@ def trial_task(spec, loader, prior_path=None, cells=None, threads=1) -> dict:
     reach = reachable_mask() if spec["reach"] == "reachable" else None
     options = {}
     if spec["method"] != "fast":
-        options["prior"] = load_prior(prior_path)
+        options["prior"] = load_cached(prior_path)
     kind = spec["kind"]
     if kind == "rate":
         record, _ = run_trial(reference, spec["value"], seed=spec["seed"], method=spec["method"],

@@ -16,7 +16,9 @@ for the default one).
 
 from __future__ import annotations
 
+import functools
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -111,7 +113,7 @@ def default_prior(progress=None, announce=None) -> Prior:
     path = default_prior_path()
     if path.is_file():
         try:
-            return _cached_load(str(path), path.stat().st_mtime_ns)
+            return load_cached(path)
         except PriorError:
             pass  # a damaged cache file: train it again
     if announce is not None:
@@ -122,16 +124,23 @@ def default_prior(progress=None, announce=None) -> Prior:
     return prior
 
 
-_LOADED = {}
+#: Priors kept in memory per process (one of 64 components is about 300 MB): a bench worker goes between
+#: its fold's prior and the prior of all MERL.
+PRIORS_IN_MEMORY = 2
+_load_lock = threading.Lock()
 
 
-def _cached_load(path, stamp):
-    """One prior per file and version in memory: a run's previews and final solve share it."""
-    key = (path, stamp)
-    if key not in _LOADED:
-        _LOADED.clear()
-        _LOADED[key] = Prior.load(path)
-    return _LOADED[key]
+@functools.lru_cache(maxsize=PRIORS_IN_MEMORY)
+def _load_version(path, stamp):
+    return Prior.load(path)
+
+
+def load_cached(path) -> Prior:
+    """The prior at ``path``, read once per process and version of the file (a service's runs, a bench
+    worker's trials share it); a file that cannot be read raises its PriorError every time."""
+    path = str(path)
+    with _load_lock:
+        return _load_version(path, os.stat(path).st_mtime_ns)
 
 
 def load_prior(name=None, announce=None) -> Prior:
@@ -142,7 +151,7 @@ def load_prior(name=None, announce=None) -> Prior:
     if not path.is_file():
         raise PriorError(f"prior {name}: no such file (give a file written by gonio prior train, or "
                          f"{DEFAULT_NAME!r})")
-    return _cached_load(str(path), path.stat().st_mtime_ns)
+    return load_cached(path)
 
 
 def describe(prior: Prior) -> dict:
