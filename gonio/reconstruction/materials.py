@@ -154,16 +154,25 @@ def material_name(material) -> str:
     return Path(str(material)).name.removesuffix(".binary")
 
 
+def _named_table(name):
+    """The table of the built-in (:func:`is_builtin`) or shipped (:func:`shipped`) material ``name`` means,
+    else None (``name`` is a path)."""
+    if is_builtin(name):
+        return builtin_table(name)
+    found = shipped(name)
+    if found is None:
+        return None
+    from .measured import load
+
+    return load(*found)
+
+
 def load_material(name_or_path):
     """The table of a material by name (a built-in, :func:`is_builtin`, or a shipped one, :func:`shipped`),
     else of the MERL file at that path."""
-    if is_builtin(name_or_path):
-        return builtin_table(name_or_path)
-    found = shipped(name_or_path)
-    if found is not None:
-        from .measured import load
-
-        return load(*found)
+    table = _named_table(name_or_path)
+    if table is not None:
+        return table
     from .merl import read_merl
 
     return read_merl(name_or_path)
@@ -208,13 +217,9 @@ def check_material(name, what="material"):
     from .merl import MerlFormatError, read_merl
 
     name = str(name)
-    if is_builtin(name):
-        return builtin_table(name)
-    found = shipped(name)
-    if found is not None:
-        from .measured import load
-
-        return load(*found)
+    table = _named_table(name)
+    if table is not None:
+        return table
     if not name.endswith(".binary") and not os.path.lexists(name):
         raise UnknownMaterial(name, what)
 
@@ -233,6 +238,11 @@ def material_table(name):
     Anything else is an :class:`UnknownMaterial`; a missing or malformed file
     fails as :func:`~gonio.reconstruction.merl.read_merl` does.
     """
-    if is_named(name) or name.endswith(".binary"):
-        return load_material(name)
+    table = _named_table(name)
+    if table is not None:
+        return table
+    if name.endswith(".binary"):
+        from .merl import read_merl
+
+        return read_merl(name)
     raise UnknownMaterial(name)
