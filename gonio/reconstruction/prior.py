@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import GonioError
 from .geometry import geometric_valid_mask, io_from_half_diff
-from .grid import CHANNEL_SCALE, GRID_SHAPE, TABLE_SHAPE, cell_angles
+from .grid import GRID_SHAPE, TABLE_SHAPE, cell_angles
 from .transforms import log_offsets
 
 __all__ = ["DEFAULT_COMPONENTS", "MAPPING_EPSILON", "Prior", "PriorError", "cosine_weights", "train_prior",
@@ -173,13 +173,6 @@ class Prior:
         with np.errstate(divide="ignore", invalid="ignore"):
             rho = np.where(w > 0, np.maximum(weighted, 0.0) / w, 0.0)
         return rho
-
-    def table(self, mapped):
-        """A ``(90, 90, 180, 3)`` table of mapped values over the valid cells (MERL's -1 elsewhere)."""
-        table = np.empty(TABLE_SHAPE)
-        table[...] = -CHANNEL_SCALE  # MERL's -1 in file units
-        table.reshape(-1, 3)[_valid_flat()] = self.unmap(mapped)
-        return table
 
     # ----------------------------------------------------------------- files
 
