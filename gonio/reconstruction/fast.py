@@ -156,19 +156,31 @@ def frequency_weights(weight):
     return (1 + np.float32(2 * weight) * radius).astype(np.float32)
 
 
-def warm_start(measured, logs, sigma):
+def nearest_samples(measured):
+    """``(distance, nearest)``: each cell's distance (grid steps) to its nearest measured cell, and that cell's index.
+
+    One Euclidean distance transform; :func:`warm_start` needs the index, and
+    a caller that needs both (the ``prior`` blend) computes them once here.
+    """
+    distance, nearest = ndimage.distance_transform_edt(~measured, return_distances=True, return_indices=True)
+    return distance.astype(np.float32), np.ravel_multi_index(tuple(nearest), measured.shape)
+
+
+def warm_start(measured, logs, sigma, nearest=None):
     """A smooth first estimate of the log table from its measured cells.
 
     Normalised convolution (Gaussian-weighted mean of the nearby samples)
     where samples are dense enough, blended into a blurred nearest-sample
-    fill where they are not.
+    fill where they are not.  ``nearest`` (flat index of each cell's nearest
+    sample, from :func:`nearest_samples`) saves the distance transform.
     """
     mask = measured.astype(np.float32)
     density = ndimage.gaussian_filter(mask, sigma, mode=_EDGE_MODES)
-    # Flat index of every cell's nearest sample: one gather per channel
-    # instead of three index arrays.
-    nearest = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
-    nearest = np.ravel_multi_index(tuple(nearest), measured.shape)
+    if nearest is None:
+        # Flat index of every cell's nearest sample: one gather per channel
+        # instead of three index arrays.
+        nearest = ndimage.distance_transform_edt(~measured, return_distances=False, return_indices=True)
+        nearest = np.ravel_multi_index(tuple(nearest), measured.shape)
     blend = np.clip(density / (0.5 * mask.mean()), 0, 1)
     inverse_density = np.where(density > 1e-6, 1 / np.maximum(density, 1e-12), 0).astype(np.float32)
     sharp = inverse_density * blend
@@ -200,7 +212,8 @@ def _weighted_data(sigma, flat_measured, noise, settings):
     return share.astype(np.float32), threshold.astype(np.float32), float(level)
 
 
-def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None):
+def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None,
+                         nearest=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -218,6 +231,9 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         without it, or with every reading exact, the solve is today's.
     progress : callable, optional
         Called with the number of iterations done.
+    nearest : int array of ``GRID_SHAPE``, optional
+        Each cell's nearest measured cell (:func:`nearest_samples`), if the
+        caller has it already.
 
     Returns
     -------
@@ -241,7 +257,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     channels = logs.shape[0]
     flat_measured = np.flatnonzero(measured)
     observed = logs.reshape(channels, -1)[:, flat_measured].astype(np.float32)
-    coef = _dct(warm_start(measured, logs, settings.warm_start_sigma))
+    coef = _dct(warm_start(measured, logs, settings.warm_start_sigma, nearest))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     weighted = None if sigma is None else _weighted_data(sigma, flat_measured, noise, settings)
     level = noise if weighted is None else weighted[2]

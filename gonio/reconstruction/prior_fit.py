@@ -71,7 +71,8 @@ def _design(prior, cells):
     position = valid_position(cells)
     if np.any(position < 0):
         raise PriorError("a measured cell lies below the horizon")
-    return position, prior.components[:, position].T.astype(np.float64)
+    # C order: BLAS forms the normal matrices of a (cells, k) array in C order several times faster.
+    return position, np.ascontiguousarray(prior.components[:, position].T, dtype=np.float64)
 
 
 def pca_coefficients(prior, cells, values, ridge=PriorSettings.ridge, eps=None):
@@ -100,8 +101,9 @@ def fit_coefficients(prior, cells, values, sigma=None, settings=PriorSettings(),
     inverse_prior = np.diag(1.0 / prior.variances)
     out = np.empty((3, q.shape[1]))
     for c in range(3):
-        qw = q * weight[:, c, None]
-        out[c] = np.linalg.solve(qw.T @ q + inverse_prior, qw.T @ target[:, c])
+        root = np.sqrt(weight[:, c])
+        qw = q * root[:, None]
+        out[c] = np.linalg.solve(qw.T @ qw + inverse_prior, qw.T @ (root * target[:, c]))
     return out
 
 
@@ -151,21 +153,19 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     beyond :attr:`PriorSettings.near` grid steps it blends in over
     :attr:`PriorSettings.ramp` more, up to :attr:`PriorSettings.share`.
     """
-    from scipy import ndimage
+    from .fast import nearest_samples, warm_start
 
-    from .fast import warm_start
-
+    distance, nearest = nearest_samples(measured)
     fast_settings = fast_settings or FastSettings()
     estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                    sigma=sigma_log)
+                                    sigma=sigma_log, nearest=nearest)
     coefficients = fit_coefficients(prior, cells, values, sigma, settings, eps)
     base = prior_log_table(prior, coefficients, eps)
     residual = np.zeros(logs.shape, dtype=np.float32)
     flat_cells = np.asarray(cells, dtype=np.int64)
     residual.reshape(3, -1)[:, flat_cells] = (logs.reshape(3, -1)[:, flat_cells]
                                               - base.reshape(3, -1)[:, flat_cells])
-    offset = warm_start(measured, residual, settings.offset_width)
-    distance = ndimage.distance_transform_edt(~measured).astype(np.float32)
+    offset = warm_start(measured, residual, settings.offset_width, nearest)
     share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
     base += offset
     base -= estimate
