@@ -32,7 +32,8 @@ def test_optimal_plan_of_20_cells(tmp_path, prior_file):
     assert plan.counts["sampled"] == 20 and plan.counts["planned"] == len(plan) == 20
     assert plan.counts["unreachable"] == 0
     assert plan.strategy == "optimal"
-    assert plan.prior == {"name": "small.npz", "trained_on": 3, "components": 4, "mapping": "log"}
+    assert plan.prior == {"name": "small.npz", "trained_on": 3, "components": 4, "mapping": "log",
+                          "criterion": "iopt"}
     expected = optimal_cells(Prior.load(prior_file), 20, RigModel.default().reachable_mask(), seed=4)
     assert sorted(plan.cells.tolist()) == sorted(expected.tolist())
     assert plan.ordering == "nearest-neighbour"
@@ -53,8 +54,25 @@ def test_optimal_plan_takes_the_default_prior_without_prior(tmp_path, prior_file
     result = run_gonio("plan", "--count", "20", "--strategy", "optimal", "--seed", "4", "-o", out)
     assert result.returncode == 0, result.stderr
     plan = Plan.load(out)
-    assert plan.prior == {"name": "default", "trained_on": 3, "components": 4, "mapping": "log"}
+    assert plan.prior == {"name": "default", "trained_on": 3, "components": 4, "mapping": "log",
+                          "criterion": "iopt"}
     assert len(plan) == 20
+
+
+def test_optimal_plan_records_its_criterion_and_older_plans_read_as_iopt(tmp_path, prior_file):
+    out = tmp_path / "plan.json"
+    result = run_gonio("plan", "--count", "12", "--strategy", "optimal", "--prior", prior_file, "--seed", "1",
+                       "--criterion", "dopt", "-o", out)
+    assert result.returncode == 0, result.stderr
+    assert "criterion dopt" in result.stdout
+    plan = Plan.load(out)
+    assert plan.prior["criterion"] == "dopt"
+    expected = optimal_cells(Prior.load(prior_file), 12, RigModel.default().reachable_mask(), seed=1,
+                             criterion="dopt")
+    assert sorted(plan.cells.tolist()) == sorted(expected.tolist())
+    data = plan.to_dict()
+    older = {**data, "prior": {k: v for k, v in data["prior"].items() if k != "criterion"}}
+    assert Plan.from_dict(older).prior["criterion"] == "iopt"   # a plan made before the field
 
 
 def test_random_plan_of_a_count(tmp_path):
@@ -71,7 +89,8 @@ def test_plan_file_strategy_fields_are_checked(tmp_path, prior_file):
     assert run_gonio("plan", "--count", "5", "--strategy", "optimal", "--prior", prior_file, "-o", out).returncode == 0
     data = Plan.load(out).to_dict()
     for change, field in [({"strategy": "best"}, "strategy"), ({"prior": None}, "prior"),
-                          ({"prior": {"name": "x"}}, "prior.trained_on")]:
+                          ({"prior": {"name": "x"}}, "prior.trained_on"),
+                          ({"prior": {**data["prior"], "criterion": "best"}}, "prior.criterion")]:
         with pytest.raises(PlanError, match=f"'{field}'"):
             Plan.from_dict({**data, **change})
     no_strategy = {k: v for k, v in data.items() if k != "strategy"}
@@ -87,6 +106,8 @@ def test_plan_file_strategy_fields_are_checked(tmp_path, prior_file):
     (["--count", "20", "--rate", "0.01"], ["--rate", "--count"]),
     (["--count", "2000000"], ["count 2000000"]),
     (["--count", "20", "--strategy", "best"], ["--strategy"]),
+    (["--count", "20", "--criterion", "dopt"], ["--criterion is for --strategy optimal"]),
+    (["--count", "20", "--strategy", "optimal", "--prior", "@", "--criterion", "aopt"], ["--criterion"]),
 ])
 def test_optimal_plan_bad_arguments(tmp_path, prior_file, args, words):
     args = [str(prior_file) if a == "@" else a for a in args]

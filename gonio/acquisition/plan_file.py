@@ -30,9 +30,11 @@ with :func:`plan_fields`::
       "exposure_target": 0.5,            # auto, optional: share of full well aimed at (0.01 .. 0.95)
       "strategy": "optimal",             # optional: the cells are an optimal design for a learned prior
                                          # (gonio.reconstruction.optimal); without it a random draw per block
-      "prior": {"name": "prior.npz", "trained_on": 94, "components": 20, "mapping": "log"},
+      "prior": {"name": "prior.npz", "trained_on": 94, "components": 20, "mapping": "log",
+                "criterion": "iopt"},
                                          # with "strategy": the prior's file name, its number of training
-                                         # materials, the design's components, the prior's mapping
+                                         # materials, the design's components, the prior's mapping, and
+                                         # the design criterion (optional, "iopt" if absent: older plans)
       "entries": [
         {"entry": 0, "cell": 123456, "pose_deg": [LA, LE, SA, SE]},
         ...
@@ -94,7 +96,9 @@ _TOP_KEYS = ("format", "version", "created", "rate", "seed", "block", "rig", "ex
 _OPTIONAL_KEYS = ("note", "exposure", "max_exposure_ms", "exposure_target", "exposure_budget_ms", "strategy",
                   "prior")
 #: The fields of a plan's ``prior`` (only with ``"strategy": "optimal"``).
-PRIOR_KEYS = ("name", "trained_on", "components", "mapping")
+PRIOR_KEYS = ("name", "trained_on", "components", "mapping", "criterion")
+#: Fields of ``prior`` a plan may leave out, with the value they then take (plans made before the field).
+PRIOR_DEFAULTS = {"criterion": "iopt"}
 #: The fields of the automatic exposure policy (only with ``"exposure": "auto"``).
 _AUTO_KEYS = ("max_exposure_ms", "exposure_target", "exposure_budget_ms")
 COUNT_KEYS = ("valid", "sampled", "planned", "unreachable")
@@ -294,14 +298,23 @@ def _strategy_fields(v, data):
                                               f"draw), got {type(strategy).__name__} {strategy!r:.40}")
     if "prior" not in data:
         raise PlanError(v.source, "prior", "missing; an optimal plan names the prior it was made for")
-    prior = v.table(data["prior"], "prior", PRIOR_KEYS)
+    from ..reconstruction.optimal import CRITERIA
+
+    prior = data["prior"]
+    if isinstance(prior, dict):
+        prior = {**PRIOR_DEFAULTS, **prior}
+    prior = v.table(prior, "prior", PRIOR_KEYS)
+    if prior["criterion"] not in CRITERIA:
+        raise PlanError(v.source, "prior.criterion", f"expected one of {', '.join(CRITERIA)}, got "
+                                                     f"{type(prior['criterion']).__name__} {prior['criterion']!r:.40}")
     return {"strategy": strategy, "prior": {
         "name": v.string(prior["name"], "prior.name", "the prior's file name as text"),
         "trained_on": v.integer(prior["trained_on"], "prior.trained_on", "an integer >= 0 (training materials)",
                                 minimum=0, maximum=10 ** 9),
         "components": v.integer(prior["components"], "prior.components", "an integer >= 1 (the design's "
                                 "components)", minimum=1, maximum=10 ** 9),
-        "mapping": v.string(prior["mapping"], "prior.mapping", "the prior's mapping as text")}}
+        "mapping": v.string(prior["mapping"], "prior.mapping", "the prior's mapping as text"),
+        "criterion": prior["criterion"]}}
 
 
 class _Validator:

@@ -173,7 +173,7 @@ def _checked_degrees(rig, cells, poses):
     return deg, ~bad
 
 
-def _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid):
+def _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid, criterion):
     """``(rate, sampled cells, plan fields)`` of the draw (random) or the design (optimal)."""
     from ..reconstruction.optimal import optimal_cells
 
@@ -201,17 +201,18 @@ def _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, 
         raise PlanningError("strategy 'optimal' takes a count of cells (e.g. 20), not a rate: it is for tiny budgets")
     if prior is None:
         raise PlanningError("strategy 'optimal' needs a learned prior (--prior PRIOR.npz) to choose the cells from")
-    sampled = np.sort(optimal_cells(prior, count, rig.reachable_mask(), seed=int(seed)))
+    sampled = np.sort(optimal_cells(prior, count, rig.reachable_mask(), seed=int(seed), criterion=criterion))
     fields = {"strategy": "optimal",
               "prior": {"name": str(prior_name or "<prior>"), "trained_on": len(prior.trained_on),
-                        "components": min(count, prior.n_components), "mapping": prior.mapping}}
+                        "components": min(count, prior.n_components), "mapping": prior.mapping,
+                        "criterion": criterion}}
     return count / n_valid, sampled, fields
 
 
 def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
               readout_ms=READOUT_MS, note=None, *, exposure=None, max_exposure_ms=None,
               exposure_target=None, exposure_budget=None, count=None, strategy="random", prior=None,
-              prior_name=None) -> Plan:
+              prior_name=None, criterion="iopt") -> Plan:
     """Plan a run measuring ``round(rate * valid cells)`` cells, or ``count`` (module docstring for the steps).
 
     Parameters
@@ -248,6 +249,9 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         (``prior_name``, e.g. its file name, its training materials' number).
     prior : :class:`~gonio.reconstruction.prior.Prior`, optional
         The learned prior of an optimal design.
+    criterion : {"iopt", "condition", "dopt"}
+        The optimal design's criterion (:data:`gonio.reconstruction.optimal.CRITERIA`), recorded in
+        the plan's ``prior``.
 
     Raises PlanningError (a ValueError) for a bad rate, seed, block or exposure, or when no
     sampled cell is reachable.  About 2.5 s for the ~55,000 cells of a 5 %
@@ -282,7 +286,8 @@ def make_plan(rate, seed=0, block=DEFAULT_BLOCK, rig=None, exposure_ms=None,
         raise PlanningError(f"readout {readout_ms!r} ms is not a number in 0..{MAX_EXPOSURE_MS:g}")
     home = home_radians(rig.home_pose_deg)
     valid = geometric_valid_mask()
-    rate, sampled, strategy_fields = _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid)
+    rate, sampled, strategy_fields = _strategy_cells(strategy, rate, count, prior, prior_name, seed, block, rig, valid,
+                                                     criterion)
     first, reachable = rig.poses_for_cells(sampled)
     cells = sampled[reachable]
     if cells.size == 0:

@@ -156,6 +156,8 @@ def _plan_prior(args):
     if args.strategy != "optimal":
         if args.prior is not None:
             raise UsageError("--prior is for --strategy optimal; a random draw does not use a prior")
+        if args.criterion != "iopt":
+            raise UsageError("--criterion is for --strategy optimal; a random draw has no design criterion")
         return None
     if args.count is None:
         raise UsageError("--strategy optimal takes --count N (e.g. --count 20), not --rate: it is for tiny budgets")
@@ -181,6 +183,7 @@ def add_plan(sub):
                f"{READOUT_MS:g} ms readout) per reading; homing and calibration not included. With --exposure "
                f"auto the readings' part is the policy's budget, a bound the run keeps.")
     from ..acquisition.planner import MAX_OPTIMAL_COUNT, STRATEGIES
+    from ..reconstruction.optimal import CRITERIA
 
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--rate", type=options.rate,
@@ -193,6 +196,10 @@ def add_plan(sub):
     p.add_argument("--prior", type=Path, metavar="PRIOR.npz",
                    help="the learned prior of --strategy optimal: a file of gonio prior train (default: the "
                         "default prior, trained into the cache on first use)")
+    p.add_argument("--criterion", choices=CRITERIA, default="iopt",
+                   help="the optimal design's criterion: iopt, the fit's mean prediction variance over the "
+                        "table, weighted by the cosines (default; it beat random cells on every tuning material "
+                        "at 100 cells), condition (Nielsen et al.'s condition number) or dopt (log det)")
     p.add_argument("--block", type=options.block, default=None, metavar="AxBxC",
                    help="block shape of the per-block draw (default 10x10x10)")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig geometry file (default the reference rig)")
@@ -218,6 +225,7 @@ def cmd_plan(args):
     try:
         plan = make_plan(args.rate, seed=args.seed, block=block, rig=rig, count=args.count, strategy=args.strategy,
                          prior=prior, prior_name=args.prior.name if args.prior else "default",
+                         criterion=args.criterion,
                          **options.exposure_arguments(args))
     except ValueError as error:  # make_plan's own checks are plain ValueErrors
         raise UsageError(str(error)) from None
@@ -231,7 +239,8 @@ def cmd_plan(args):
     moves = t["planned_seconds"]
     if plan.strategy == "optimal":
         print(f"{rig.name}: {c['sampled']:,} optimal cells of {c['valid']:,} valid cells for the prior "
-              f"{plan.prior['name']} ({plan.prior['trained_on']} training materials; candidates seed {args.seed})")
+              f"{plan.prior['name']} ({plan.prior['trained_on']} training materials; criterion "
+              f"{plan.prior['criterion']}; candidates seed {args.seed})")
     else:
         print(f"{rig.name}: {percent(plan.rate)} of {c['valid']:,} valid cells = {c['sampled']:,} sampled "
               f"(seed {args.seed}, blocks {'x'.join(map(str, block))})")
