@@ -159,3 +159,26 @@ def test_fast_stays_stable_when_half_the_cells_are_measured():
     out = reconstruct(cells, table.reshape(-1, 3)[cells], valid=VALID)
     assert np.all(np.isfinite(out))
     assert out[VALID].max() <= 1.01 * table[VALID].max()
+
+
+def test_noise_around_zero_is_not_clipped_into_a_bias():
+    # A cell whose truth is 0 reads as noise of either sign; clipping the negative ones at 0 before the
+    # log would average such a region to about 0.4 sd above the truth.
+    from gonio.reconstruction.transforms import NEGATIVE_FLOOR, to_log
+
+    eps = np.array([1e-3, 1e-3, 1e-3])
+    mapped = to_log(np.array([[-2e-4, 0.0, -5e-3]]), eps)
+    np.testing.assert_allclose(mapped, np.log([[8e-4, 1e-3, (1 - NEGATIVE_FLOOR) * 1e-3]]))
+    table = _synthetic_table()
+    dark = np.zeros(GRID_SHAPE, dtype=bool)
+    dark[45:] = True
+    table[dark & VALID] = 0.0
+    cells = sample_cells(VALID, 0.05, seed=0)
+    rng = np.random.default_rng(1)
+    sd = 5e-4   # well below each channel's eps (0.016-0.033 here), as a dark cell's read noise is
+    values = table.reshape(-1, 3)[cells] + sd * rng.standard_normal((cells.size, 3))
+    out = reconstruct(cells, values, sigma=np.full(values.shape, sd))
+    far = np.zeros(GRID_SHAPE, dtype=bool)
+    far[65:] = True   # away from the bright half's edge, which a smooth fit blurs into the dark one
+    bias = out[far & VALID].mean()
+    assert abs(bias) < 0.1 * sd, bias / sd   # clipped at 0 before the log, it was 0.37 sd

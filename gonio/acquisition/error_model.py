@@ -42,7 +42,7 @@ import numpy as np
 
 from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.metrics import EXPOSURE_PERCENTILE, GAMMA, sphere_geometry
-from ..reconstruction.transforms import to_log
+from ..reconstruction.transforms import floored, to_log
 
 __all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", "edge_band", "log_eps",
            "log_sigma", "predicted_render_psnr", "residual_variance", "run_reach", "table_psnr_estimate"]
@@ -88,7 +88,7 @@ def log_sigma(values, sigma, eps):
     if sigma is None:
         return np.zeros_like(values)
     sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
-    out = sigma / (np.maximum(values, 0.0) + eps)
+    out = sigma / (floored(values, eps) + eps)
     return np.where(np.isfinite(out), out, 0.0)
 
 

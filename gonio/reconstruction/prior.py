@@ -44,7 +44,7 @@ import numpy as np
 from ..errors import GonioError
 from .geometry import geometric_valid_mask, io_from_half_diff
 from .grid import GRID_SHAPE, TABLE_SHAPE, cell_angles
-from .transforms import log_offsets
+from .transforms import floored, log_offsets, to_log
 
 __all__ = ["DEFAULT_COMPONENTS", "MAPPING_EPSILON", "Prior", "PriorError", "cosine_weights", "train_prior",
            "valid_position"]
@@ -152,7 +152,7 @@ class Prior:
         if np.any(position < 0):
             raise PriorError("a cell below the horizon has no place in the prior")
         if self.mapping == "log":
-            return np.log(np.maximum(np.asarray(values, dtype=np.float64), 0.0) + eps)
+            return to_log(np.asarray(values, dtype=np.float64), eps)
         w = cosine_weights()[position]
         ref = self.reference[position].astype(np.float64)[:, None]
         return np.log(_weighted(values, w) + self.epsilon) - np.log(ref + self.epsilon)
@@ -161,7 +161,7 @@ class Prior:
         """First-order sd ``(m, 3)`` of the mapped values of readings with sd ``sigma`` (0 where unknown)."""
         sigma = np.where(np.isfinite(sigma) & (np.asarray(sigma) > 0), sigma, 0.0)
         if self.mapping == "log":
-            return sigma / (np.maximum(values, 0.0) + eps)
+            return sigma / (floored(values, eps) + eps)
         w = cosine_weights()[valid_position(cells)][:, None]
         return w * sigma / (_weighted(values, w[:, 0]) + self.epsilon)
 

@@ -16,7 +16,7 @@ from .fast import FastSettings, reconstruct_fast_log
 from .geometry import geometric_valid_mask
 from .grid import CHANNEL_SCALE, GRID_SHAPE, N_CELLS, TABLE_SHAPE
 from .paper import DEFAULT_PAPER_BLOCK, block_count, reconstruct_paper_log
-from .transforms import from_log, log_offsets, to_log
+from .transforms import floored, from_log, log_offsets, to_log
 
 METHODS = ("fast", "paper", "pca", "prior")
 #: Methods that need a learned prior (:mod:`.prior`).
@@ -162,12 +162,12 @@ def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise
 def log_sigma_table(cells, values, sigma, eps):
     """Log-domain standard deviations ``(3, *GRID_SHAPE)`` of readings (``None`` for ``None``).
 
-    ``sigma / (max(rho, 0) + eps)`` per channel, the first-order spread of
-    ``log(rho + eps)``; exact readings (0 or NaN) hold 0.
+    ``sigma / (floored(rho) + eps)`` per channel, the first-order spread of
+    :func:`~.transforms.to_log`; exact readings (0 or NaN) hold 0.
     """
     if sigma is None:
         return None
-    spread = np.where(sigma > 0, sigma, 0.0) / (np.maximum(values, 0.0) + eps)
+    spread = np.where(sigma > 0, sigma, 0.0) / (floored(values, eps) + eps)
     table = np.zeros((3,) + GRID_SHAPE, dtype=np.float32)
     table.reshape(3, -1)[:, cells] = spread.T
     return table

@@ -7,7 +7,8 @@ method: :data:`LOG_OFFSET_FRACTION` of the median) or, for ``fast``, that
 raised to a floor of :data:`LOW_PERCENTILE_FRACTION` of the
 :data:`LOW_PERCENTILE`-th percentile of the positive readings, so a few
 exact zeros do not dig holes in the log domain.  :func:`to_log` and
-:func:`from_log` map between the domains; :func:`dct_matrix` and
+:func:`from_log` map between the domains (a noisy reading below zero keeps
+its sign down to :data:`NEGATIVE_FLOOR` of ``-eps``); :func:`dct_matrix` and
 :func:`inverse_dct_basis` are the orthonormal DCT-II bases of the block
 solver.  Why the floor, and how its constants were chosen:
 docs/reconstruction.md.
@@ -26,6 +27,12 @@ LOG_OFFSET_FRACTION = 0.01
 #: channel's positive readings.
 LOW_PERCENTILE = 5.0
 LOW_PERCENTILE_FRACTION = 0.5
+#: A reading below zero (a dark cell's noise, after dark subtraction) enters the log domain as itself
+#: down to this fraction of ``-eps``, not clipped at 0: clipping would average a noise-only cell to about
+#: 0.4 of its noise above the truth.  On a near-mirror through the simulator (half the readings of its
+#: dark half below zero) 0.5 took the table from 38.95 to 40.47 dB and 0.9 to 40.57; readings that are
+#: never negative (every exact table) map as before.
+NEGATIVE_FLOOR = 0.5
 
 
 def log_offsets(values, robust=True):
@@ -46,9 +53,14 @@ def log_offsets(values, robust=True):
     return eps
 
 
+def floored(values, eps):
+    """``max(rho, -NEGATIVE_FLOOR * eps)``: the readings as the log domain takes them (:data:`NEGATIVE_FLOOR`)."""
+    return np.maximum(values, -NEGATIVE_FLOOR * np.asarray(eps))
+
+
 def to_log(values, eps):
-    """``log(max(rho, 0) + eps)``: the domain the reconstructors work in."""
-    return np.log(np.maximum(values, 0.0) + eps)
+    """``log(max(rho, -NEGATIVE_FLOOR * eps) + eps)``: the domain the reconstructors work in."""
+    return np.log(floored(values, eps) + eps)
 
 
 def from_log(logs, eps):
