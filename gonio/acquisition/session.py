@@ -138,10 +138,16 @@ class AcquireSession:
         Where to write the final table (MERL ``.binary``).
     prior : :class:`~gonio.reconstruction.prior.Prior`, optional
         Make the final table by method ``prior`` with it (default: ``fast``).
+    device_factory : callable, optional
+        ``device_factory(device)`` -> the run's unconnected Device (default a
+        SerialRig on the URL; :func:`gonio.devices.ophyd_rig.device_factory`
+        also opens ``ophyd:RIG.toml`` rigs).
+    rig : RigModel, optional
+        The engine's rig (its sensor gives the readings' sigma when the plan embeds none).
     """
 
     def __init__(self, store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY,
-                 reference=None, output=None, exposure_options=None, prior=None):
+                 reference=None, output=None, exposure_options=None, prior=None, device_factory=None, rig=None):
         if (plan is None) == (run_id is None):
             raise SessionError("give either a plan (a new run) or a run id (go on with one)")
         if exposure_ms is not None and not (isinstance(exposure_ms, (int, float)) and not isinstance(exposure_ms, bool)
@@ -157,6 +163,8 @@ class AcquireSession:
         self.reference = reference
         self.output = output
         self.prior = prior
+        self.device_factory = device_factory
+        self.rig = rig
         store.mark_interrupted()
         if run_id is None:
             options = {} if exposure_ms is None else {"exposure_ms": exposure_ms}
@@ -175,7 +183,7 @@ class AcquireSession:
     def run(self, on_progress=None) -> AcquireResult:
         """Measure the run to its end (or a pause), reconstructing online; how it ended."""
         store, run_id = self.store, self.run_id
-        engine = RunEngine(store)
+        engine = RunEngine(store, device_factory=self.device_factory, rig=self.rig)
         online = OnlineReconstruction(store, run_id, every=self.every, output=self.output,
                                       reference=self.reference, prior=self.prior).attach(engine).start()
         t0 = time.perf_counter()

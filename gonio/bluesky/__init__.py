@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import importlib
 
-from ..devices.ophyd_rig import BlueskyMissing, require_bluesky
+from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 
 #: Public names of the submodules, loaded on first use (each needs the extra).
 _LAZY = {

@@ -32,7 +32,7 @@ import math
 import time
 from abc import abstractmethod
 
-from ..devices.ophyd_rig import BlueskyMissing
+from ..devices.ophyd_config import BlueskyMissing
 
 try:
     from bluesky.protocols import Movable, Triggerable

@@ -54,7 +54,7 @@ from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 
-from ..devices.ophyd_rig import BlueskyMissing
+from ..devices.ophyd_config import BlueskyMissing
 
 try:
     from ophyd_async.core import (

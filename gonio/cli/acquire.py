@@ -68,7 +68,9 @@ def add_acquire(sub):
                                    "progress bar. Ctrl-C pauses the run; --run ID goes on with it later, at "
                                    "its first unmeasured entry.")
     p.add_argument("--device", required=True, metavar="URL",
-                   help="the rig's port: socket://HOST:PORT, rfc2217://HOST:PORT, /dev/ttyUSB0, a pty path")
+                   help="the rig's port: socket://HOST:PORT, rfc2217://HOST:PORT, /dev/ttyUSB0, a pty path; or "
+                        "ophyd:RIG.toml, a rig driven through ophyd-async devices that the rig file's [ophyd] "
+                        "table names (needs gonio[bluesky]; docs/bluesky.md)")
     p.add_argument("--plan", type=Path, metavar="PLAN.json", help="the plan to measure (gonio plan)")
     p.add_argument("--db", type=Path, required=True, metavar="FILE", help="SQLite sample store (created if new)")
     p.add_argument("--run", type=options.positive_int, metavar="ID",
@@ -93,9 +95,18 @@ def cmd_acquire(args):
     from ..acquisition.plan import Plan
     from ..acquisition.session import AcquireSession
     from ..acquisition.store import Store
+    from ..devices.ophyd_config import is_ophyd_device, load_ophyd_config, ophyd_device, require_bluesky
+    from ..devices.ophyd_rig import device_factory
     from ..devices.urls import check_device_url
 
-    check_device_url(args.device, allow_test_schemes=True)  # before the store is touched: a typo costs nothing
+    factory = rig = None
+    device = args.device
+    if is_ophyd_device(device):  # the CLI only: the API never takes a device that names code to import
+        require_bluesky()
+        device = ophyd_device(device)  # ophyd:/absolute/RIG.toml, checked: a run resumes from any folder
+        factory, rig = device_factory(), load_ophyd_config(device.partition(":")[2]).rig
+    else:
+        check_device_url(device, allow_test_schemes=True)  # before the store is touched: a typo costs nothing
     check_output(args.output)
     if (args.plan is None) == (args.run is None):
         raise UsageError("give either --plan PLAN.json (a new run) or --run ID (go on with one)")
@@ -108,9 +119,9 @@ def cmd_acquire(args):
                          "not --run (a run keeps its exposure policy)")
     prior = options.method_prior(args)
     favour_run_threads()
-    session = AcquireSession(Store(args.db), args.device, plan, args.run, exposure_ms=fixed,
+    session = AcquireSession(Store(args.db), device, plan, args.run, exposure_ms=fixed,
                              exposure_options=auto or None, every=args.every, reference=args.reference,
-                             output=args.output, prior=prior)
+                             output=args.output, prior=prior, device_factory=factory, rig=rig)
     run_id = session.run_id
     try:
         with RunBar(f"run {run_id}") as bar:

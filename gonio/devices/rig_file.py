@@ -18,6 +18,10 @@ without one, and plans written before the key existed must still load.
 Such a dict gets the reference rig's home pose, unchecked, as every rig
 had before the key existed (a rig whose ranges exclude it still loads).
 
+The optional ``[ophyd]`` table says how to reach the rig through ophyd-async
+devices (:mod:`gonio.devices.ophyd_rig`, ``gonio acquire --device
+ophyd:RIG.toml``); the geometry ignores it, that module checks it.
+
 The optional ``[sensor]`` table gives the sensor's noise figures
 (``read_noise``, ``electrons_per_count``; ``docs/sensor.md``) from which
 each reading's uncertainty is computed; left out, a rig has the
@@ -59,7 +63,9 @@ __all__ = [
 #: Name of the reference rig's geometry file inside the ``gonio.devices`` package.
 DEFAULT_RIG_FILE = "default_rig.toml"
 
-_TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "home", "axes", "sensor")
+# ``ophyd``: how gonio reaches the rig through ophyd-async (gonio.devices.ophyd_rig checks that table; the
+# geometry ignores it).
+_TOP_KEYS = ("name", "settle_time", "min_arm_angle", "azimuth_step", "home", "axes", "sensor", "ophyd")
 _AXIS_KEYS = ("min", "max", "speed", "accel")
 #: Bounds of the values a rig file may give: a larger or smaller value is a typo (or an attack), and
 #: the planner's memory and the simulator's sleeps grow with them.
