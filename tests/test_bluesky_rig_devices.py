@@ -57,10 +57,12 @@ def _count_moves(devices):
     return calls
 
 
-def test_axes_move_together_and_the_detector_reads_the_table(sim_url, table):
+@pytest.mark.parametrize("io", ["inline", "thread"])
+def test_axes_move_together_and_the_detector_reads_the_table(sim_url, table, io):
     async def main():
-        devices = await connect_rig(sim_url)
+        devices = await connect_rig(sim_url, io=io)
         try:
+            assert devices.link.io == io
             assert devices.identity["model"] == "gonio-sim" and devices.identity["protocol"] == 1
             la, le, sa, se = devices.axes
             assert [await a.readback.get_value() for a in devices.axes] == [0.0, 0.0, 0.0, 30.0]  # homed
@@ -92,6 +94,12 @@ def test_axes_move_together_and_the_detector_reads_the_table(sim_url, table):
             assert values["dark"] == 100.0 and values["full_well"] == 1e6 and values["gain"] == 1
             assert values["saturated"] is False
             assert det.last_reading.exposure_ms == 20.0
+            await se.stop()  # STOP on a settled rig: the next move asks where the axes are
+            assert devices.link.commanded is None
+            await la.set(-10.0)
+            assert [await a.readback.get_value() for a in devices.axes] == [-10.0, 20.0, -140.0, 35.0]
+            location = await la.locate()
+            assert location == {"setpoint": -10.0, "readback": -10.0}
         finally:
             devices.close()
 

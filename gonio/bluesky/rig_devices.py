@@ -19,7 +19,7 @@ and reconnections as ``gonio acquire``), identifies the rig, homes it and
 lights the lamp (both optional), and returns a :class:`RigDevices` whose
 devices share that link:
 
-- :class:`GonioAxis` (``StandardReadable`` + ``StandardMovable``, one per
+- :class:`GonioAxis` (``StandardReadable`` + bluesky ``Movable``, one per
   axis of :data:`gonio.devices.base.AXES`, in degrees): ``set(angle)`` moves
   that axis with the other three held at their last targets, and completes
   once the rig reports the move settled (``STATUS`` IDLE).  Sets of several
@@ -34,9 +34,11 @@ devices share that link:
   ``"reference"``) at ``exposure_ms``.
 - :class:`GonioLamp`: ``set(True)``/``set(False)`` lights or puts out the lamp.
 
-Every exchange runs in the link's one I/O thread (the serial driver blocks;
-the event loop never does), under a lock, so the link is shared safely by
-the devices and by other threads (:meth:`RigLink.sync`).  The driver is not
+Every exchange runs under the link's lock, so the link is shared safely by
+the devices and by other threads (:meth:`RigLink.sync`): on hardware in the
+link's one I/O thread (the serial driver blocks; the event loop does not),
+on the simulator (``poll_interval`` 0) in the event loop itself, where a
+hand-over to a thread would cost more than the exchange (``io``).  The driver is not
 re-entrant: a ``stop()`` during a move sends ``STOP`` once the move in
 progress has ended, as gonio's own engine does.  A device error surfaces as
 the exception ophyd-async users expect (:mod:`gonio.bluesky.errors`:
@@ -51,19 +53,13 @@ import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
-from functools import cached_property
 from pathlib import Path
 
 from ..devices.ophyd_config import BlueskyMissing
 
 try:
-    from ophyd_async.core import (
-        MovableLogic,
-        StandardMovable,
-        StandardReadable,
-        soft_signal_r_and_setter,
-        soft_signal_rw,
-    )
+    from bluesky.protocols import Checkable, Locatable, Location, Stoppable
+    from ophyd_async.core import AsyncStatus, StandardReadable, soft_signal_r_and_setter
     from ophyd_async.core import StandardReadableFormat as Format
 except ImportError as error:  # the optional extra is not installed
     raise BlueskyMissing(error) from error
@@ -102,19 +98,32 @@ class _Batch:
         self.task = None
 
 
+#: How a link runs its exchanges: in its I/O thread, or in the event loop itself.
+IO_MODES = ("thread", "inline")
+
+
 class RigLink:
     """One protocol link shared by a rig's devices: an I/O thread, a lock, the pose last commanded.
 
     ``driver`` is a :class:`~gonio.devices.serial_rig.SerialRig` (or any
     gonio Device); ``rig`` its geometry.  :meth:`call` runs a driver method
-    in the I/O thread from the event loop, :meth:`sync` from any thread.
+    from the event loop, :meth:`sync` from any thread.  ``io``: ``"thread"``
+    runs each exchange in the link's I/O thread, so the loop goes on while a
+    move settles or an exposure integrates (a rig's moves take seconds);
+    ``"inline"`` runs it in the loop's own thread, which then waits for it:
+    on the simulator at ``--speed 0``, where every exchange is a fraction of
+    a millisecond, the hand-over to a thread and back costs more than the
+    exchange (several times more on a loaded machine).
     """
 
-    def __init__(self, driver, rig: RigModel):
+    def __init__(self, driver, rig: RigModel, io="thread"):
+        if io not in IO_MODES:
+            raise ValueError(f"io {io!r} is not one of {', '.join(IO_MODES)}")
         self.driver = driver
         self.rig = rig
+        self.io = io
         self._lock = threading.Lock()
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="gonio-rig-io")
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="gonio-rig-io") if io == "thread" else None
         #: Degrees of the last settled target (None: unknown, ask the rig).
         self.commanded: list[float] | None = None
         self._readbacks: dict[int, object] = {}
@@ -128,12 +137,13 @@ class RigLink:
             return method(*args)
 
     async def call(self, method, *args):
-        """``method(*args)`` in the I/O thread; a DeviceError surfaces as :mod:`gonio.bluesky.errors` says."""
+        """``method(*args)`` as ``io`` says; a DeviceError surfaces as :mod:`gonio.bluesky.errors` says."""
         if self.closed:
             raise RuntimeError(f"the link to {self.driver!r} is closed")
-        loop = asyncio.get_running_loop()
         try:
-            return await loop.run_in_executor(self._executor, self.sync, method, *args)
+            if self._executor is None:
+                return self.sync(method, *args)
+            return await asyncio.get_running_loop().run_in_executor(self._executor, self.sync, method, *args)
         except DeviceError as error:
             raise surface(error) from error
 
@@ -227,34 +237,21 @@ class RigLink:
         try:
             self.sync(self.driver.close)
         finally:
-            self._executor.shutdown(wait=False)
+            if self._executor is not None:
+                self._executor.shutdown(wait=False)
 
 
-@dataclass
-class _AxisLogic(MovableLogic[float]):
-    """How a :class:`GonioAxis` moves: through its rig's shared link."""
+class GonioAxis(StandardReadable, Locatable[float], Stoppable, Checkable[float]):
+    """One axis of a protocol-v1 rig, in degrees (module docstring); ``axis_name`` one of ``AXES``.
 
-    link: RigLink = None
-    index: int = 0
-
-    async def check_move(self, new_position: float) -> None:
-        axis = self.link.rig.axes[self.index]
-        low, high = math.degrees(axis.minimum), math.degrees(axis.maximum)
-        value = float(new_position)
-        if not (math.isfinite(value) and low <= value <= high):
-            raise RigRejectedError(f"{axis.name} {value:g} degrees is outside the axis' travel "
-                                   f"{low:g}..{high:g} (RANGE)", reason="RANGE")
-
-    async def move(self, new_position: float, timeout) -> None:
-        await self.setpoint.set(float(new_position))
-        await self.link.move_axis(self.index, new_position)
-
-    async def ensure_stopped(self) -> None:
-        await self.link.stop()
-
-
-class GonioAxis(StandardReadable, StandardMovable[float]):
-    """One axis of a protocol-v1 rig, in degrees (module docstring); ``axis_name`` one of ``AXES``."""
+    A bluesky ``Movable`` (``Locatable``, ``Stoppable``, ``Checkable``):
+    ``set()`` returns an ophyd-async ``AsyncStatus`` that completes once the
+    rig has settled.  It is not built on ophyd-async's ``StandardMovable``,
+    whose per-move watcher (a subscription to the readback, a ``describe()``,
+    progress updates) costs several times the rig's own exchange on the
+    simulator: the rig reports no intermediate positions to watch, only BUSY
+    until settled.
+    """
 
     def __init__(self, link: RigLink, axis_name: str, name: str = ""):
         if axis_name not in AXES:
@@ -262,19 +259,51 @@ class GonioAxis(StandardReadable, StandardMovable[float]):
         self._link = link
         self._index = AXES.index(axis_name)
         axis = link.rig.axes[self._index]
+        self._low, self._high = math.degrees(axis.minimum), math.degrees(axis.maximum)
         start = float(link.commanded[self._index]) if link.commanded is not None else 0.0
         with self.add_children_as_readables(Format.HINTED_SIGNAL):
             self.readback, set_readback = soft_signal_r_and_setter(float, start, units="deg", precision=6)
         with self.add_children_as_readables(Format.CONFIG_SIGNAL):
-            self.low_limit, _ = soft_signal_r_and_setter(float, math.degrees(axis.minimum), units="deg")
-            self.high_limit, _ = soft_signal_r_and_setter(float, math.degrees(axis.maximum), units="deg")
-        self.setpoint = soft_signal_rw(float, start, units="deg", precision=6)
+            self.low_limit, _ = soft_signal_r_and_setter(float, self._low, units="deg")
+            self.high_limit, _ = soft_signal_r_and_setter(float, self._high, units="deg")
+        self.setpoint, self._set_setpoint = soft_signal_r_and_setter(float, start, units="deg", precision=6)
         link.add_readback(self._index, set_readback)
         super().__init__(name=name)
 
-    @cached_property
-    def logic(self) -> _AxisLogic:
-        return _AxisLogic(setpoint=self.setpoint, readback=self.readback, link=self._link, index=self._index)
+    def set_name(self, name: str, *, child_name_separator: str | None = None) -> None:
+        super().set_name(name, child_name_separator=child_name_separator)
+        self.readback.set_name(name)  # in read() and in documents the axis' value is under its own name
+
+    def _check(self, value):
+        try:
+            angle = float(value)
+        except (TypeError, ValueError):
+            raise RigRejectedError(f"{self.name}: {value!r} is not an angle in degrees", reason="BADARG") from None
+        if not (math.isfinite(angle) and self._low <= angle <= self._high):
+            raise RigRejectedError(f"{self.name} {angle:g} degrees is outside the axis' travel "
+                                   f"{self._low:g}..{self._high:g} (RANGE)", reason="RANGE")
+        return angle
+
+    async def check_value(self, value: float) -> None:
+        """Raise RigRejectedError (a ValueError) for a target outside the axis' travel."""
+        self._check(value)
+
+    def set(self, value: float, timeout=None) -> AsyncStatus:
+        """Move to ``value`` degrees (the other axes held); done once the rig has settled."""
+        return AsyncStatus(self._move(value), name=self.name)
+
+    async def _move(self, value):
+        angle = self._check(value)
+        self._set_setpoint(angle)
+        await self._link.move_axis(self._index, angle)
+
+    async def stop(self, *, success: bool = False) -> None:
+        """``STOP`` the rig (after a move in progress has ended: the driver is not re-entrant)."""
+        await self._link.stop()
+
+    async def locate(self) -> Location[float]:
+        setpoint, readback = await asyncio.gather(self.setpoint.get_value(), self.readback.get_value())
+        return Location(setpoint=setpoint, readback=readback)
 
 
 class GonioDetector(BrdfDetector):
@@ -345,7 +374,7 @@ class RigDevices:
 
 
 async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", poll_interval=0.0,
-                      reply_timeout=0.5, transcript=None) -> RigDevices:
+                      reply_timeout=0.5, transcript=None, io="auto") -> RigDevices:
     """Connect to the protocol-v1 rig at ``url`` and return its ophyd-async devices (module docstring).
 
     Parameters
@@ -362,6 +391,10 @@ async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", po
         Prefix of the device names (``light_azimuth``, ..., ``detector``, ``lamp``).
     poll_interval, reply_timeout, transcript
         :class:`~gonio.devices.serial_rig.SerialRig` options (0.01 s polling on hardware).
+    io : str
+        Where the exchanges run (:class:`RigLink`): ``"thread"``, ``"inline"``,
+        or ``"auto"`` (default): inline with ``poll_interval`` 0 (the
+        simulator, whose exchanges return at once), else in the I/O thread.
 
     Must be awaited in the event loop the devices will be used in (Bluesky's:
     ``call_in_bluesky_event_loop(connect_rig(url))``).  A URL that is not a
@@ -372,7 +405,9 @@ async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", po
     model = rig_model(rig)
     driver = SerialRig(url, rig=model, poll_interval=poll_interval, reply_timeout=reply_timeout,
                        transcript=transcript)
-    link = RigLink(driver, model)
+    if io == "auto":
+        io = "inline" if poll_interval == 0 else "thread"
+    link = RigLink(driver, model, io=io)
     try:
         await link.call(driver.connect)
         identity = await link.call(driver.identify)
