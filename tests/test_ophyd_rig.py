@@ -11,6 +11,9 @@ it.  The checks:
 - ``kill -9`` of a real ``gonio acquire --device ophyd:...`` process, then
   ``gonio acquire --run ID``: what was stored before is untouched, the rest
   measured once each, nothing twice;
+- the same plan on the same noise-free simulator stores the same readings
+  through an OphydRig on :func:`gonio.bluesky.rig_devices.connect_rig`'s
+  devices as through gonio's SerialRig;
 - a device error on the ophyd side (a stalling rig behind
   :func:`gonio.bluesky.rig_devices.connect_rig`) fails the run with the same
   DeviceFault and events as the same fault under a SerialRig;
@@ -176,6 +179,31 @@ def test_kill_9_of_gonio_acquire_on_an_ophyd_rig_then_resume_stores_nothing_twic
         assert sorted(new) == sorted({e["entry"] for e in plan["entries"]} - {v[0] for v in before.values()})
         states = [e["data"]["state"] for e in store.events(1) if e["kind"] == "state"]
         assert states == ["created", "running", "interrupted", "running", "completed"]
+
+
+def _completed_run(tmp_path, name, device, factory, plan, rig):
+    with Store(tmp_path / f"{name}.sqlite") as store:
+        run_id = store.create_run(store.add_plan(plan), device)
+        engine = RunEngine(store, device_factory=factory, rig=rig)
+        engine.start(run_id)
+        assert engine.wait(run_id, TIMEOUT) == "completed"
+        return store.reading_arrays(run_id)
+
+
+def test_an_ophyd_rig_over_the_wire_stores_what_a_serial_rig_stores(tmp_path, table_path, plan):
+    """The same plan on the same (noise-free) simulator: SerialRig and OphydRig on connect_rig's devices."""
+    rig = RigModel.default()
+    short = dict(plan, entries=plan["entries"][:60])
+    with simulator(table_path, "--speed", "0", "--no-noise") as (_, url):
+        serial = _completed_run(tmp_path, "serial", url, device_factory(rig), short, rig)
+    with simulator(table_path, "--speed", "0", "--no-noise") as (_, url):
+        ophyd = write_rig(tmp_path / "wire_rig.toml", '[ophyd]\nfactory = "gonio.bluesky.rig_devices:connect_rig"\n'
+                                                      f'[ophyd.args]\nurl = "{url}"\n')
+        wire = _completed_run(tmp_path, "ophyd", ophyd_device(f"ophyd:{ophyd}"), device_factory(), short, rig)
+    for key in ("entries", "cells", "pose_deg", "counts", "dark", "full_well", "exposure_ms", "gain", "flags"):
+        np.testing.assert_array_equal(wire[key], serial[key], err_msg=key)
+    for key in ("reflectance", "sigma"):
+        np.testing.assert_allclose(wire[key], serial[key], rtol=1e-12, err_msg=key)
 
 
 def _failed_run(tmp_path, name, device, factory, plan, rig):
