@@ -44,16 +44,16 @@ def run(coro):
 
 
 def _count_moves(devices):
-    """Wrap the link's driver's move_to to count the MOVEs sent (the real driver still moves the rig)."""
+    """Wrap the link's driver's start_move to count the MOVEs sent (the real driver still moves the rig)."""
     driver = devices.link.driver
-    real = driver.move_to
+    real = driver.start_move
     calls = []
 
-    def move_to(pose, timeout=None):
+    def start_move(pose):
         calls.append(pose)
-        return real(pose, timeout)
+        return real(pose)
 
-    driver.move_to = move_to
+    driver.start_move = start_move
     return calls
 
 
@@ -197,3 +197,37 @@ def test_a_bluesky_runengine_drives_the_devices(sim_url):
         assert isinstance(info.value.__cause__, RigRejectedError)
     finally:
         devices.close()
+
+
+def test_a_stop_during_a_move_ends_it_where_the_axes_stopped():
+    """A rig in real time (``--speed 1``), polled every 10 ms as on hardware: the STOP goes out mid-move."""
+    from ophyd_async.core import StoppedError
+
+    with simulator(MATERIAL, "--speed", "1", "--no-noise") as (_, url):
+        async def main():
+            devices = await connect_rig(url, poll_interval=0.01)  # homing takes 2 s in real time
+            try:
+                assert devices.link.io == "thread"
+                la = devices.axes.light_azimuth
+                t0 = asyncio.get_running_loop().time()
+                status = la.set(170.0)  # about 2.4 s at 90 degrees/s
+                await asyncio.sleep(0.4)
+                await la.stop()
+                with pytest.raises(StoppedError, match="was stopped"):
+                    await status
+                assert asyncio.get_running_loop().time() - t0 < 1.5, "the move was not cut short"
+                stopped_at = (await devices.link.position_deg())[0]
+                assert 0.0 < stopped_at < 170.0
+                assert await la.readback.get_value() == stopped_at
+                status = la.set(stopped_at - 5.0)  # a move after a STOP goes where asked
+                await status
+                assert await la.readback.get_value() == pytest.approx(stopped_at - 5.0)
+                status = la.set(-170.0)
+                await asyncio.sleep(0.3)
+                await la.stop(success=True)  # a planned stop: the set ends without an error
+                await status
+                assert -170.0 < await la.readback.get_value() < stopped_at - 5.0
+            finally:
+                devices.close()
+
+        run(main())

@@ -38,9 +38,10 @@ Every exchange runs under the link's lock, so the link is shared safely by
 the devices and by other threads (:meth:`RigLink.sync`): on hardware in the
 link's one I/O thread (the serial driver blocks; the event loop does not),
 on the simulator (``poll_interval`` 0) in the event loop itself, where a
-hand-over to a thread would cost more than the exchange (``io``).  The driver is not
-re-entrant: a ``stop()`` during a move sends ``STOP`` once the move in
-progress has ended, as gonio's own engine does.  A device error surfaces as
+hand-over to a thread would cost more than the exchange (``io``).  A
+``MOVE`` returns at once and the settling is polled with ``STATUS`` from the
+loop, so a ``stop()`` during a move sends ``STOP`` between two polls and
+ends the move where the axes stopped.  A device error surfaces as
 the exception ophyd-async users expect (:mod:`gonio.bluesky.errors`:
 ``TimeoutError``, ``ValueError``, ``RuntimeError`` kinds), with gonio's
 :class:`~gonio.devices.base.DeviceError` as its cause.
@@ -51,6 +52,7 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -59,12 +61,12 @@ from ..devices.ophyd_config import BlueskyMissing
 
 try:
     from bluesky.protocols import Checkable, Locatable, Location, Stoppable
-    from ophyd_async.core import AsyncStatus, StandardReadable, soft_signal_r_and_setter
+    from ophyd_async.core import AsyncStatus, StandardReadable, StoppedError, soft_signal_r_and_setter
     from ophyd_async.core import StandardReadableFormat as Format
 except ImportError as error:  # the optional extra is not installed
     raise BlueskyMissing(error) from error
 
-from ..devices.base import AXES, DeviceError, Pose
+from ..devices.base import AXES, DeviceError, DeviceTimeout, Pose
 from ..devices.rig_model import RigModel
 from ..devices.serial_rig import SerialRig
 from ..devices.urls import check_device_url
@@ -87,6 +89,13 @@ def rig_model(rig=None) -> RigModel:
     if isinstance(rig, (str, Path)):
         return RigModel.load(rig)
     raise TypeError(f"rig must be a RigModel, a rig TOML path or None, got {type(rig).__name__}")
+
+
+def shown_pose(degrees, names=False):
+    """A pose in degrees for messages: ``0 30 120 30``, or with ``names`` ``light_azimuth 0, ...``."""
+    if names:
+        return ", ".join(f"{a} {v:g}" for a, v in zip(AXES, degrees))
+    return " ".join(f"{v:g}" for v in degrees)
 
 
 class _Batch:
@@ -129,6 +138,8 @@ class RigLink:
         self._readbacks: dict[int, object] = {}
         self._batch: _Batch | None = None
         self._moving: asyncio.Lock | None = None
+        self._stops = 0  # STOPs sent: a move sees one arrive while it waits
+        self._stop_success = False
         self.closed = False
 
     def sync(self, method, *args):
@@ -193,20 +204,23 @@ class RigLink:
             if self._batch is batch:
                 self._batch = None  # later sets start the next MOVE
             try:
-                target = list(self.commanded) if self.commanded is not None else await self.position_deg()
+                start = list(self.commanded) if self.commanded is not None else await self.position_deg()
+                target = list(start)
                 for index, value in batch.targets.items():
                     target[index] = value
                 pose = Pose.from_degrees(target)
                 reason = self.rig.check_pose(pose)
                 if reason is not None:
-                    shown = ", ".join(f"{a} {v:g}" for a, v in zip(AXES, target))
-                    raise RigRejectedError(f"{self.rig.name} cannot drive to {shown} (degrees): {reason} "
+                    raise RigRejectedError(f"{self.rig.name} cannot drive to {shown_pose(target, True)} (degrees): "
+                                           f"{reason} "
                                            "(RANGE: an axis outside its travel; BLOCKED: the arms closer than "
                                            f"{math.degrees(self.rig.min_arm_angle):g} degrees)", reason=reason)
                 self.commanded = None  # unknown until the move has settled
-                await self.call(self.driver.move_to, pose)
-                self.commanded = target
-                self._publish(target)
+                if await self._move(pose, Pose.from_degrees(start), shown_pose(target)):
+                    self.commanded = target
+                    self._publish(target)
+                else:  # stopped short, and told to count that as done: the readbacks show where
+                    await self.position_deg()
             except BaseException as error:  # every waiting set fails with it
                 if not batch.done.done():
                     batch.done.set_exception(error)
@@ -216,8 +230,52 @@ class RigLink:
             else:
                 batch.done.set_result(None)
 
-    async def stop(self):
-        """``STOP`` (after the move in progress, if any); the position is asked again before the next move."""
+    async def _move(self, pose, previous, shown) -> bool:
+        """Drive to ``pose``: ``MOVE``, then ``STATUS`` polls with the loop free in between; True once settled.
+
+        Between polls a :meth:`stop` can go out, which ends the move: False
+        after ``stop(success=True)``, else ophyd-async's ``StoppedError``.  A
+        fault flag is the driver's DeviceFault; no IDLE within the rig model's
+        time-out (twice the predicted move plus a second) sends ``STOP`` and is
+        a DeviceTimeout, as :meth:`SerialRig.move_to
+        <gonio.devices.serial_rig.SerialRig.move_to>` does.  A driver without
+        ``start_move`` (another gonio Device) makes its blocking ``move_to``.
+        """
+        driver = self.driver
+        if not hasattr(driver, "start_move"):
+            await self.call(driver.move_to, pose)
+            return True
+        doing = f"moving to {shown} (degrees)"
+        stops = self._stops
+        timeout = self.rig.move_timeout(previous, pose)
+        deadline = time.monotonic() + timeout
+        status = await self.call(driver.start_move, pose)
+        first = True
+        while True:
+            if status.faults:
+                error = driver.fault_error(status.flags, doing)
+                raise surface(error) from error
+            if self._stops != stops:
+                if self._stop_success:
+                    return False
+                raise StoppedError(f"{self.rig.name}: {doing} was stopped")
+            if not first and not status.busy:
+                driver.settled(pose)
+                return True
+            if time.monotonic() > deadline:
+                await self.call(driver.stop)
+                error = DeviceTimeout(f"{driver.url}: {doing} did not end in time ({timeout:.3g} s); the axes were "
+                                      "stopped", driver.transcript_lines())
+                raise surface(error) from error
+            await asyncio.sleep(getattr(driver, "poll_interval", 0.0))
+            status = await self.call(driver.status)
+            first = False
+
+    async def stop(self, success: bool = False):
+        """``STOP`` now (a move in progress ends: ``StoppedError``, or done with ``success``); the position
+        is asked again before the next move."""
+        self._stops += 1
+        self._stop_success = bool(success)
         await self.call(self.driver.stop)
         self.commanded = None
 
@@ -298,8 +356,9 @@ class GonioAxis(StandardReadable, Locatable[float], Stoppable, Checkable[float])
         await self._link.move_axis(self._index, angle)
 
     async def stop(self, *, success: bool = False) -> None:
-        """``STOP`` the rig (after a move in progress has ended: the driver is not re-entrant)."""
-        await self._link.stop()
+        """``STOP`` the rig now: a move in progress ends where the axes stop (``StoppedError``, or done with
+        ``success``)."""
+        await self._link.stop(success)
 
     async def locate(self) -> Location[float]:
         setpoint, readback = await asyncio.gather(self.setpoint.get_value(), self.readback.get_value())

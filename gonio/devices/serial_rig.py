@@ -245,6 +245,10 @@ class SerialRig(Device):
         _, self._info = self._exchange("ID", parse=_parse_id)
         return dict(self._info)
 
+    def fault_error(self, flags, doing) -> DeviceFault:
+        """The DeviceFault a latched fault in ``flags`` means while ``doing`` (for a host polling by itself)."""
+        return self._fault(flags, doing)
+
     def _fault(self, flags, doing):
         faults = flags & Flag.faults()
         names = "|".join(Flag(faults).names())
@@ -309,6 +313,27 @@ class SerialRig(Device):
         first, _ = self._exchange("MOVE", *args)  # a refused move leaves the axes (and _position) as they were
         self._position = None
         self._wait_idle(t0 + float(timeout), f"moving to {' '.join(args)} (degrees)", first)
+        self._position = pose
+        self.link.flush()
+
+    def start_move(self, pose: Pose) -> Status:
+        """Send the ``MOVE`` to ``pose`` (radians) and return at once, the rig BUSY: the first half of :meth:`move_to`.
+
+        For a host that waits elsewhere (an event loop polling :meth:`status`
+        between other work, so that a ``STOP`` can go out mid-move): the move
+        has settled at the first ``status()`` after this one that is not busy;
+        a fault flag there is :meth:`fault_error`; the time-out to apply is the
+        rig model's ``move_timeout``.  A refused move raises DeviceRejected and
+        leaves the axes where they were.
+        """
+        if not isinstance(pose, Pose):
+            raise TypeError(f"start_move needs a Pose, got {pose!r}")
+        first, _ = self._exchange("MOVE", *(format_number(a) for a in pose.degrees()))
+        self._position = None
+        return Status(first.busy, first.flags)
+
+    def settled(self, pose: Pose):
+        """Note that a move started by :meth:`start_move` has settled at ``pose`` (what ``move_to`` remembers)."""
         self._position = pose
         self.link.flush()
 
