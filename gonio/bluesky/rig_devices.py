@@ -3,6 +3,7 @@
 ::
 
     from bluesky import RunEngine
+    from bluesky import plans as bp
     from bluesky.run_engine import call_in_bluesky_event_loop
     from gonio.bluesky.rig_devices import connect_rig
 
@@ -23,7 +24,7 @@ devices share that link:
   axis of :data:`gonio.devices.base.AXES`, in degrees): ``set(angle)`` moves
   that axis with the other three held at their last targets, and completes
   once the rig reports the move settled (``STATUS`` IDLE).  Sets of several
-  axes issued together (``bps.mv(la, 0, le, 30, sa, 180, se, 30)``, which
+  axes issued together (``bps.mv(la, 0, le, 30, sa, 120, se, 30)``, which
   sets all four before waiting) are sent as **one** ``MOVE``, as the rig
   moves its axes together.  The readback is the position the rig settled at;
   ``low_limit``/``high_limit`` (configuration) are the axis' travel from the
