@@ -61,42 +61,14 @@ from .rig_devices import RigAxes, RigDevices, rig_model
 
 __all__ = ["OpticsDetector", "sim_motor_class", "sim_optics_rig"]
 
-#: Where :func:`sim_motor_class` loads ophyd-async's motor modules when ``ophyd_async.sim`` cannot import.
-_MOTOR_PACKAGE = __name__ + "._ophyd_async_sim"
-
 
 def sim_motor_class():
-    """``ophyd_async.sim.SimMotor``, even where ``ophyd_async.sim`` cannot be imported for want of h5py.
-
-    ``ophyd_async/sim/__init__.py`` imports its pattern generator, which needs
-    h5py (ophyd-async's ``sim`` extra); the simulated motor does not.  Where
-    h5py is missing, ophyd-async's own ``sim/_motor.py`` (and the
-    ``_motor_hardware.py`` it imports) are loaded, unchanged, as submodules of
-    a private package whose path is ``ophyd_async/sim``, without running that
-    ``__init__``; ``ophyd_async.sim`` itself is left alone in ``sys.modules``.
-    Installing ``ophyd-async[sim]`` makes this the plain import.
-    """
+    """``ophyd_async.sim.SimMotor`` (the ``bluesky`` extra installs ``ophyd-async[sim]``, which it needs)."""
     try:
         from ophyd_async.sim import SimMotor
-
-        return SimMotor
     except ImportError as error:
-        if getattr(error, "name", None) != "h5py":
-            raise BlueskyMissing(error) from error
-    import importlib
-    import importlib.util
-    import sys
-    import types
-
-    package = sys.modules.get(_MOTOR_PACKAGE)
-    if package is None:
-        spec = importlib.util.find_spec("ophyd_async.sim")
-        if spec is None or not spec.submodule_search_locations:
-            raise BlueskyMissing("ophyd_async.sim is not installed")
-        package = types.ModuleType(_MOTOR_PACKAGE)
-        package.__path__ = list(spec.submodule_search_locations)
-        sys.modules[_MOTOR_PACKAGE] = package
-    return importlib.import_module(f"{_MOTOR_PACKAGE}._motor").SimMotor
+        raise BlueskyMissing(error) from error
+    return SimMotor
 
 
 class OpticsDetector(BrdfDetector):
