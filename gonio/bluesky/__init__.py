@@ -1,0 +1,1 @@
+"""gonio on Bluesky (issue 15); see gonio.bluesky.plans and gonio.bluesky.callback."""

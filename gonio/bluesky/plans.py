@@ -1,0 +1,378 @@
+"""gonio plans as Bluesky plans: :func:`brdf_scan` measures a gonio plan on any ophyd-async rig.
+
+A lab that runs its hardware with Bluesky keeps its ``RunEngine``, its
+devices and its document consumers, and gets gonio's sparse BRDF plan::
+
+    from bluesky import RunEngine
+    from gonio.acquisition.plan import Plan
+    from gonio.bluesky.callback import GonioCallback
+    from gonio.bluesky.plans import brdf_scan
+
+    RE = RunEngine(context_managers=[])
+    rig = ...                                   # four Movables (degrees) and a detector, e.g. connect_rig(url)
+    callback = GonioCallback("runs.sqlite", reference="glossy-plastic", output="table.binary")
+    RE(brdf_scan(Plan.load("plan.json"), rig.axes, rig.detector), callback)
+    print(callback.result.metrics)
+
+The plan does what gonio's own run loop (:mod:`gonio.acquisition.run_loop`)
+does, with gonio's plain functions, so the readings are the same:
+
+1. opens a run whose start document carries the gonio plan (``md["gonio"]``:
+   the plan file's dict, the exposure policy, the sensor model, the data
+   keys of every value a consumer needs), so a consumer needs nothing else;
+2. takes a white reference (the detector's ``mode`` ``"reference"``) into the
+   stream ``"reference"``, again every ``references_every`` readings and
+   after the scan was held more than :data:`REFERENCE_GAP_S` (a pause: the
+   lamp may have drifted meanwhile);
+3. for every entry in plan (tour) order, unless in ``skip``: a
+   ``checkpoint``, then the axes that change are set together (one
+   :class:`~gonio.bluesky.scan_point.ArmPose` set, waited for), then the detector is exposed as gonio's
+   :class:`~gonio.acquisition.exposure.ExposurePolicy` chooses (fixed, or
+   auto: pre-exposure, longer when dark, a quarter when saturated, within
+   the plan's time budget); only the kept exposure becomes an event of the
+   stream ``"primary"``: the detector's counts, dark, full well, gain and
+   saturation, the axes' readbacks, and a soft device (:class:`~gonio.bluesky.scan_point.ScanPoint`)
+   with the entry, its cell, the exposure, the status flags, the
+   calibrated reflectance (:func:`gonio.devices.calibration.reflectance`)
+   and its standard deviation (:func:`gonio.devices.sensor.reflectance_sigma`);
+4. closes the run.
+
+Pause and resume are the RunEngine's: ``RE.request_pause()`` (deferred:
+at the next entry's checkpoint), Ctrl-C, then ``RE.resume()``.  A pause in
+the middle of an entry rewinds to its checkpoint and measures that entry
+again, so a consumer may see an entry twice;
+:class:`~gonio.bluesky.callback.GonioCallback` keeps the first and the
+store never holds a reading twice.  To go on with a run after the process
+died: ``brdf_scan(plan, ..., skip=callback.measured_entries())`` with a
+callback opened on that run (``GonioCallback(store, run_id=ID)``).
+
+What the devices must offer (H4's :func:`gonio.bluesky.rig_devices.connect_rig`
+gives both; any ophyd-async devices with these names work):
+
+- ``axes``: four ``Movable`` s taking degrees, as a mapping or an object
+  with the attributes ``light_azimuth``, ``light_elevation``,
+  ``sensor_azimuth``, ``sensor_elevation``, or a sequence in that order.
+  Axes set in one group must end up at the pose together (a rig that moves
+  its arms with one command, as protocol v1 does, gathers them).
+- ``detector``: ``Triggerable`` and ``Readable``, with signals
+  ``exposure_ms`` and ``mode`` (``"sample"`` / ``"reference"``) to set, and
+  ``counts_r``, ``counts_g``, ``counts_b``, ``dark``, ``full_well``,
+  ``gain`` and ``saturated`` in its reading.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
+from ..acquisition.exposure import ExposurePolicy, exposure_options
+from ..acquisition.plan import Plan
+from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
+from ..devices.base import AXES, Pose, Reading
+from ..devices.calibration import Calibration, reflectance
+from ..devices.kinematics import cos_theta_i
+from ..devices.protocol import Flag
+from ..devices.rig_model import RigModel
+from ..devices.sensor import SensorModel, reflectance_sigma
+from ..errors import GonioError
+
+__all__ = ["DETECTOR_READINGS", "DETECTOR_SIGNALS", "PRIMARY", "REFERENCE", "REFERENCE_GAP_S", "BlueskyMissing",
+           "ScanError", "brdf_scan", "require_bluesky"]
+
+#: The stream of the readings, and the stream of the white references.
+PRIMARY = "primary"
+REFERENCE = "reference"
+#: A fresh white reference before an entry when this many seconds passed since the last reading (a pause).
+REFERENCE_GAP_S = 30.0
+#: The detector's signals the plan sets, and those its reading must hold.
+DETECTOR_SIGNALS = ("exposure_ms", "mode")
+DETECTOR_READINGS = ("counts_r", "counts_g", "counts_b", "dark", "full_well", "gain", "saturated")
+#: The detector's ``mode`` values.
+SAMPLE_MODE, REFERENCE_MODE = "sample", "reference"
+#: The version of the start document's ``md["gonio"]`` layout.
+MD_VERSION = 1
+
+
+class BlueskyMissing(GonioError, ImportError):
+    """bluesky or ophyd-async is not installed; the message says how to install them."""
+
+
+class ScanError(GonioError, ValueError):
+    """A ``brdf_scan`` argument that cannot be used; the message names it and what is accepted."""
+
+
+def require_bluesky():
+    """Check that bluesky and ophyd-async can be imported; :class:`BlueskyMissing` naming the extra if not."""
+    try:
+        import bluesky  # noqa: F401
+        import ophyd_async  # noqa: F401
+    except ImportError as error:
+        raise BlueskyMissing(f"gonio's Bluesky plans need bluesky and ophyd-async ({error}); install them with "
+                             "pip install gonio[bluesky]") from None
+
+
+require_bluesky()
+from bluesky.utils import Msg  # noqa: E402  (after the check: a missing extra is one clear GonioError)
+
+
+def _as_plan(plan):
+    if isinstance(plan, Plan):
+        return plan
+    if isinstance(plan, (str, Path)):
+        return Plan.load(plan)
+    if isinstance(plan, Mapping):
+        return Plan.from_dict(dict(plan), source="given to brdf_scan")
+    raise ScanError(f"plan {type(plan).__name__} is not a gonio plan; give a Plan, a plan file's path or its dict")
+
+
+def four_axes(axes):
+    """The four axes in :data:`~gonio.devices.base.AXES` order from a mapping, an object or a sequence."""
+    if isinstance(axes, Mapping):
+        missing = [name for name in AXES if name not in axes]
+        if missing:
+            raise ScanError(f"axes: no {', '.join(missing)}; give the four axes {', '.join(AXES)}")
+        found = [axes[name] for name in AXES]
+    elif isinstance(axes, Sequence) and not isinstance(axes, str):
+        if len(axes) != 4:
+            raise ScanError(f"axes: {len(axes)} given; give the four axes in the order {', '.join(AXES)}")
+        found = list(axes)
+    else:
+        missing = [name for name in AXES if not hasattr(axes, name)]
+        if missing:
+            raise ScanError(f"axes {type(axes).__name__} has no {', '.join(missing)}; give the four axes "
+                            f"{', '.join(AXES)} as a mapping, an object with those attributes or a sequence")
+        found = [getattr(axes, name) for name in AXES]
+    for name, axis in zip(AXES, found):
+        if not callable(getattr(axis, "set", None)):
+            raise ScanError(f"axis {name} ({type(axis).__name__}) is not Movable: it has no set()")
+    return found
+
+
+def _check_detector(detector):
+    missing = [name for name in DETECTOR_SIGNALS + DETECTOR_READINGS if not hasattr(detector, name)]
+    if not callable(getattr(detector, "trigger", None)):
+        missing.append("trigger()")
+    if missing:
+        raise ScanError(f"detector {type(detector).__name__} has no {', '.join(missing)}; a brdf_scan detector "
+                        f"sets {', '.join(DETECTOR_SIGNALS)} and reads {', '.join(DETECTOR_READINGS)}")
+
+
+def _sensor(plan):
+    table = (plan.rig or {}).get("sensor")
+    return RigModel.default().sensor if table is None else SensorModel.from_dict(table)
+
+
+def _positive_int(value, name, minimum):
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ScanError(f"{name} {value!r} is not a whole number >= {minimum}")
+    return value
+
+
+#: The status groups of the scan's moves, its other settings and its triggers.
+_MOVE, _SETUP, _TRIGGER = "gonio-move", "gonio-setup", "gonio-trigger"
+
+
+class _Scan:
+    """What one ``brdf_scan`` knows: its plan, devices and settings, and the state of its readings."""
+
+    def __init__(self, plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor,
+                 name):
+        self.plan = plan
+        self.axes = axes
+        self.detector = detector
+        head = {key: value for key, value in plan.to_dict().items() if key != "entries"}
+        self.spec = exposure_options({} if exposure is None else {"exposure": exposure}, head, DEFAULT_EXPOSURE_MS)
+        self.references_every = references_every
+        self.retries = saturation_retries
+        self.sensor = sensor
+        self.name = name
+        self.todo = [entry for entry in plan.entries if entry["entry"] not in skip]
+        self.skipped = len(plan) - len(self.todo)
+        self.user_md = dict(md or {})
+        self.keys = {name: getattr(detector, name).name for name in DETECTOR_READINGS}
+        self.readable_axes = [axis for axis in axes if callable(getattr(axis, "read", None))]
+
+    # ------------------------------------------------------------------ documents
+
+    def start_md(self, point, reference_point):
+        """The start document's metadata: the user's over the scan's, ``md["gonio"]`` for consumers."""
+        keys = {"detector": dict(self.keys), "point": point.keys(), "reference": reference_point.keys()}
+        md = {
+            "plan_name": "brdf_scan",
+            "plan_args": {"rate": float(self.plan.rate), "seed": int(self.plan.seed), "entries": len(self.plan),
+                          "skip": self.skipped, "references_every": self.references_every,
+                          "exposure": self.spec.describe()},
+            "num_points": len(self.todo),
+            "num_intervals": max(len(self.todo) - 1, 0),
+            "motors": [axis.name for axis in self.axes],
+            "detectors": [self.detector.name],
+            "hints": {"dimensions": [([point.entry.name], PRIMARY)]},
+            "gonio": {"version": MD_VERSION, "plan": self.plan.to_dict(), "sensor": self.sensor.as_dict(),
+                      "exposure": self.spec.describe(), "references_every": self.references_every,
+                      "saturation_retries": self.retries, "keys": keys, "axes": list(AXES)},
+        }
+        md.update(self.user_md)
+        return md
+
+    def reading(self, values):
+        """A gonio :class:`~gonio.devices.base.Reading` from the detector's reading dict."""
+        k = self.keys
+        saturated = bool(values[k["saturated"]]["value"])
+        return Reading(counts=tuple(float(values[k[f"counts_{c}"]]["value"]) for c in "rgb"),
+                       dark=float(values[k["dark"]]["value"]), full_well=float(values[k["full_well"]]["value"]),
+                       exposure_ms=self.exposure, gain=int(values[k["gain"]]["value"]),
+                       flags=Flag.SATURATED if saturated else Flag.NONE,
+                       time=float(values[k["counts_r"]].get("timestamp", time.time())))
+
+    # ------------------------------------------------------------------ the plan
+    #
+    # Messages are yielded as they are, not through bluesky.plan_stubs: each stub call formats the
+    # Python stack (to warn of a stub never iterated), which costs more than the RunEngine's own
+    # handling of the message and would halve the readings per second.
+
+    def run(self):
+        from ophyd_async.plan_stubs import ensure_connected
+
+        from .scan_point import ArmPose, ReferencePoint, ScanPoint
+
+        point, reference_point = ScanPoint(name=self.name), ReferencePoint(name=f"{self.name}_reference")
+        pose = ArmPose(self.axes, name=f"{self.name}_pose")
+        yield from ensure_connected(point, reference_point)
+        self.exposure = None
+        yield Msg("open_run", **self.start_md(point, reference_point))
+        self.references = 0
+        calibration = yield from self.take_reference(reference_point)
+        policy = ExposurePolicy(self.spec, len(self.todo))
+        since = 0
+        last = time.monotonic()
+        readables = [self.detector, *self.readable_axes]
+        for entry in self.todo:
+            yield Msg("checkpoint")
+            if (self.references_every and since >= self.references_every) or time.monotonic() - last > REFERENCE_GAP_S:
+                calibration = yield from self.take_reference(reference_point)
+                policy.forget()
+                since = 0
+            pose_deg = [float(a) for a in entry["pose_deg"]]
+            policy.begin_entry(pose_deg)
+            exposure = policy.first()
+            yield Msg("set", pose, pose_deg, group=_MOVE)
+            yield from self.set_exposure(exposure, _MOVE)
+            yield Msg("wait", None, group=_MOVE)
+            reading = yield from self.measure(policy, exposure, readables)
+            rho = sigma = None
+            if not reading.saturated:
+                cos = cos_theta_i(Pose.from_degrees(pose_deg))
+                values = reflectance(reading, calibration, cos, rescale=True)
+                sigma = [float(x) for x in reflectance_sigma(reading, calibration, cos, self.sensor, rho=values)]
+                rho = [float(x) for x in values]
+            point.put(entry=entry["entry"], cell=entry["cell"], exposure_ms=reading.exposure_ms,
+                      flags=int(reading.flags), reflectance=rho, sigma=sigma)
+            yield Msg("read", point)
+            yield Msg("save")
+            since += 1
+            last = time.monotonic()
+        yield Msg("close_run")
+
+    def set_exposure(self, exposure, group):
+        """Set the detector's exposure (in ``group``, not waited for) unless it is set already."""
+        if exposure != self.exposure:
+            yield Msg("set", self.detector.exposure_ms, exposure, group=group)
+            self.exposure = exposure
+
+    def take_reference(self, reference_point):
+        """A white reference into the stream ``"reference"``; its :class:`Calibration`."""
+        detector = self.detector
+        yield Msg("set", detector.mode, REFERENCE_MODE, group=_SETUP)
+        yield from self.set_exposure(self.spec.exposure_ms, _SETUP)
+        yield Msg("wait", None, group=_SETUP)
+        yield Msg("trigger", detector, group=_TRIGGER)
+        yield Msg("wait", None, group=_TRIGGER)
+        reference_point.put(exposure_ms=self.exposure, index=self.references)
+        yield Msg("create", name=REFERENCE)
+        values = yield Msg("read", detector)
+        yield Msg("read", reference_point)
+        yield Msg("save")
+        yield Msg("set", detector.mode, SAMPLE_MODE, group=_SETUP)
+        yield Msg("wait", None, group=_SETUP)
+        self.references += 1
+        return Calibration(self.reading(values))  # CalibrationError if saturated or dark: the run fails
+
+    def measure(self, policy, exposure, readables):
+        """The entry's kept reading at ``exposure`` (set already) and after; its event bundle left open
+        with the detector and the axes read (a re-measure drops its bundle)."""
+        tries = 0
+        while True:
+            yield Msg("trigger", self.detector, group=_TRIGGER)
+            yield Msg("wait", None, group=_TRIGGER)
+            yield Msg("create", name=PRIMARY)
+            reading = self.reading((yield Msg("read", *readables)))
+            exposure = policy.next(reading, tries < self.retries)
+            if exposure is None:
+                policy.keep(reading)
+                return reading
+            if reading.saturated:
+                tries += 1
+            yield Msg("drop")
+            yield from self.set_exposure(exposure, _SETUP)
+            yield Msg("wait", None, group=_SETUP)
+
+
+def brdf_scan(plan, axes, detector, *, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None, skip=(),
+              saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio"):
+    """A Bluesky plan measuring gonio ``plan`` on ``axes`` and ``detector`` (see the module's docstring).
+
+    Parameters
+    ----------
+    plan : Plan, path or dict
+        The gonio plan (``gonio plan -o PLAN.json``), its entries in measurement order.
+    axes
+        The four axes (degrees): a mapping or an object with ``light_azimuth``, ``light_elevation``,
+        ``sensor_azimuth``, ``sensor_elevation``, or a sequence in that order.
+    detector
+        A triggerable detector with the signals :data:`DETECTOR_SIGNALS` and :data:`DETECTOR_READINGS`.
+    md : dict, optional
+        Metadata for the start document (over the scan's own).
+    references_every : int
+        A fresh white reference after this many readings (0: only at the start and after a pause).
+    exposure : "auto" or float, optional
+        Overrides the plan's exposure policy (a fixed exposure in ms, or ``"auto"``).
+    skip : iterable of int
+        Plan entry numbers not to measure (those a store already holds, to go on with a run).
+    saturation_retries : int
+        How many times a saturated reading is taken again at a quarter of the exposure.
+    sensor : :class:`~gonio.devices.sensor.SensorModel`, optional
+        The sensor's noise figures for each reading's sigma (default: the plan's rig's).
+    name : str
+        Name of the soft device of the scan's own values (the data keys ``NAME-entry``, ...).
+
+    Returns
+    -------
+    generator
+        The plan: ``RE(brdf_scan(...), callback)``.  The arguments are checked now
+        (:class:`ScanError`, :class:`~gonio.acquisition.plan_file.PlanError`), not when the RunEngine runs it.
+    """
+    require_bluesky()
+    plan = _as_plan(plan)
+    axes = four_axes(axes)
+    _check_detector(detector)
+    references_every = _positive_int(references_every, "references_every", 0)
+    saturation_retries = _positive_int(saturation_retries, "saturation_retries", 0)
+    try:
+        skip = {int(e) for e in skip}
+    except (TypeError, ValueError):
+        raise ScanError(f"skip {skip!r} is not a collection of plan entry numbers") from None
+    if sensor is None:
+        sensor = _sensor(plan)
+    elif not isinstance(sensor, SensorModel):
+        raise ScanError(f"sensor {type(sensor).__name__} is not a gonio SensorModel")
+    if md is not None and not isinstance(md, Mapping):
+        raise ScanError(f"md {type(md).__name__} is not a mapping of metadata")
+    if exposure is not None and not (isinstance(exposure, str) or
+                                     (isinstance(exposure, (int, float)) and not isinstance(exposure, bool)
+                                      and math.isfinite(exposure))):
+        raise ScanError(f"exposure {exposure!r} is neither 'auto' nor a number of ms")
+    scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name)
+    return scan.run()
