@@ -17,7 +17,7 @@ devices and its document consumers, and gets gonio's sparse BRDF plan::
 The plan does what gonio's own run loop (:mod:`gonio.acquisition.run_loop`)
 does, with gonio's plain functions, so the readings are the same:
 
-1. opens a run whose start document carries the gonio plan (``md["gonio"]``:
+1. opens a run (and lights the ``lamp`` when one is given) whose start document carries the gonio plan (``md["gonio"]``:
    the plan file's dict, the exposure policy, the sensor model, the data
    keys of every value a consumer needs), so a consumer needs nothing else;
 2. takes a white reference (the detector's ``mode`` ``"reference"``) into the
@@ -74,6 +74,7 @@ from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_R
 from ..devices.base import AXES, Pose, Reading
 from ..devices.calibration import Calibration, reflectance
 from ..devices.kinematics import cos_theta_i
+from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
 from ..devices.rig_model import RigModel
 from ..devices.sensor import SensorModel, reflectance_sigma
@@ -96,26 +97,14 @@ SAMPLE_MODE, REFERENCE_MODE = "sample", "reference"
 MD_VERSION = 1
 
 
-class BlueskyMissing(GonioError, ImportError):
-    """bluesky or ophyd-async is not installed; the message says how to install them."""
-
-
 class ScanError(GonioError, ValueError):
     """A ``brdf_scan`` argument that cannot be used; the message names it and what is accepted."""
 
 
-def require_bluesky():
-    """Check that bluesky and ophyd-async can be imported; :class:`BlueskyMissing` naming the extra if not."""
-    try:
-        import bluesky  # noqa: F401
-        import ophyd_async  # noqa: F401
-    except ImportError as error:
-        raise BlueskyMissing(f"gonio's Bluesky plans need bluesky and ophyd-async ({error}); install them with "
-                             "pip install gonio[bluesky]") from None
-
-
-require_bluesky()
-from bluesky.utils import Msg  # noqa: E402  (after the check: a missing extra is one clear GonioError)
+try:
+    from bluesky.utils import Msg
+except ImportError as _error:  # the optional extra is not installed
+    raise BlueskyMissing(_error) from _error
 
 
 def _as_plan(plan):
@@ -179,8 +168,9 @@ class _Scan:
     """What one ``brdf_scan`` knows: its plan, devices and settings, and the state of its readings."""
 
     def __init__(self, plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor,
-                 name):
+                 name, lamp):
         self.plan = plan
+        self.lamp = lamp
         self.axes = axes
         self.detector = detector
         head = {key: value for key, value in plan.to_dict().items() if key != "entries"}
@@ -243,6 +233,9 @@ class _Scan:
         yield from ensure_connected(point, reference_point)
         self.exposure = None
         yield Msg("open_run", **self.start_md(point, reference_point))
+        if self.lamp is not None:
+            yield Msg("set", self.lamp, True, group=_SETUP)
+            yield Msg("wait", None, group=_SETUP)
         self.references = 0
         calibration = yield from self.take_reference(reference_point)
         policy = ExposurePolicy(self.spec, len(self.todo))
@@ -320,8 +313,8 @@ class _Scan:
             yield Msg("wait", None, group=_SETUP)
 
 
-def brdf_scan(plan, axes, detector, *, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None, skip=(),
-              saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio"):
+def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None,
+              skip=(), saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio"):
     """A Bluesky plan measuring gonio ``plan`` on ``axes`` and ``detector`` (see the module's docstring).
 
     Parameters
@@ -333,6 +326,8 @@ def brdf_scan(plan, axes, detector, *, md=None, references_every=DEFAULT_REFEREN
         ``sensor_azimuth``, ``sensor_elevation``, or a sequence in that order.
     detector
         A triggerable detector with the signals :data:`DETECTOR_SIGNALS` and :data:`DETECTOR_READINGS`.
+    lamp : Movable, optional
+        The rig's lamp (``RigDevices.lamp``): set ``True`` once the run is open, before the first reference.
     md : dict, optional
         Metadata for the start document (over the scan's own).
     references_every : int
@@ -374,5 +369,7 @@ def brdf_scan(plan, axes, detector, *, md=None, references_every=DEFAULT_REFEREN
                                      (isinstance(exposure, (int, float)) and not isinstance(exposure, bool)
                                       and math.isfinite(exposure))):
         raise ScanError(f"exposure {exposure!r} is neither 'auto' nor a number of ms")
-    scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name)
+    if lamp is not None and not callable(getattr(lamp, "set", None)):
+        raise ScanError(f"lamp {type(lamp).__name__} is not Movable: it has no set()")
+    scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name, lamp)
     return scan.run()
