@@ -25,7 +25,7 @@ def add_bench(sub):
     from .bench_prior import add_bench_prior
 
     for add in (add_bench_paper_table, add_bench_generalisation, add_bench_paper_blocks, add_bench_rig,
-                add_bench_service, add_bench_sim_quality, add_bench_prior):
+                add_bench_service, add_bench_sim_quality, add_bench_prior, add_bench_bluesky):
         add(benches)
 
 
@@ -278,3 +278,48 @@ def cmd_bench_service(args):
           f"{'PASS' if data['poll_passed'] else 'FAIL'} (<= {service.TARGET_POLL_P99_MS:.0f} ms); streams "
           f"{'PASS' if data['streams_passed'] else 'FAIL'}; all targets {'PASS' if data['target_passed'] else 'FAIL'}")
     _print_outputs(args.out, service.NAME)
+
+
+def add_bench_bluesky(benches):
+    from ..bench import bluesky
+
+    p = benches.add_parser(
+        "bluesky", help="readings per second through a Bluesky RunEngine (brdf_scan) vs gonio acquire",
+        description="Measure one plan --pairs times by gonio acquire and by a bluesky RunEngine running "
+                    "gonio.bluesky.plans.brdf_scan on connect_rig's ophyd-async devices (documents into "
+                    "GonioCallback), alternating, each on a fresh gonio sim --speed 0 --no-noise over a socket. "
+                    f"Target: the RunEngine path at least {bluesky.TARGET_RATIO:.0%} of gonio acquire's readings "
+                    "per second (medians), every trial complete with the same readings. Needs gonio[bluesky].")
+    p.add_argument("--rate", type=options.rate, default=bluesky.DEFAULT_RATE,
+                   help=f"the plan's rate (default {bluesky.DEFAULT_RATE:g})")
+    p.add_argument("--seed", type=options.non_negative_int, default=0, help="the plan's seed (default 0)")
+    p.add_argument("--pairs", type=options.positive_int, default=bluesky.DEFAULT_PAIRS, metavar="N",
+                   help=f"alternating acquire / bluesky pairs (default {bluesky.DEFAULT_PAIRS})")
+    p.add_argument("--material", default=bluesky.DEFAULT_MATERIAL, metavar="NAME|PATH",
+                   help=f"the simulator's material (default {bluesky.DEFAULT_MATERIAL})")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object {acquire_readings_per_s, bluesky_readings_per_s, ratio, "
+                        "target_passed, trials}")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=cmd_bench_bluesky)
+
+
+def cmd_bench_bluesky(args):
+    from ..bench import bluesky
+    from ..reconstruction.materials import check_material
+
+    check_material(args.material)  # before simulators start for it
+    data = bluesky.run(rate=args.rate, seed=args.seed, pairs=args.pairs, material=args.material, out=args.out,
+                       command=args.command)
+    if args.json:
+        print_json({key: data[key] for key in ("acquire_readings_per_s", "bluesky_readings_per_s", "ratio",
+                                                "target_passed", "trials")})
+        return
+    for t in data["trials"]:
+        print(f"pair {t['pair']} {t['path']}: {t['readings']:,} readings in {t['seconds']:.1f} s = "
+              f"{common.fmt(t['readings_per_s'], '.0f')} readings/s")
+    print(f"medians: acquire {common.fmt(data['acquire_readings_per_s'], '.0f')}/s, bluesky "
+          f"{common.fmt(data['bluesky_readings_per_s'], '.0f')}/s = {common.fmt(data['ratio'], '.1%')} "
+          f"({common.verdict(data['target_passed'])}: >= {bluesky.TARGET_RATIO:.0%})")
+    _print_outputs(args.out, bluesky.NAME)
