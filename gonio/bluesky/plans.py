@@ -11,28 +11,30 @@ devices and its document consumers, and gets gonio's sparse BRDF plan::
     RE = RunEngine(context_managers=[])
     rig = ...                                   # four Movables (degrees) and a detector, e.g. connect_rig(url)
     callback = GonioCallback("runs.sqlite", reference="glossy-plastic", output="table.binary")
-    RE(brdf_scan(Plan.load("plan.json"), rig.axes, rig.detector), callback)
+    RE(brdf_scan(Plan.load("plan.json"), rig.axes, rig.detector, lamp=rig.lamp), callback)
     print(callback.result.metrics)
 
 The plan does what gonio's own run loop (:mod:`gonio.acquisition.run_loop`)
 does, with gonio's plain functions, so the readings are the same:
 
-1. opens a run (and lights the ``lamp`` when one is given) whose start document carries the gonio plan (``md["gonio"]``:
-   the plan file's dict, the exposure policy, the sensor model, the data
-   keys of every value a consumer needs), so a consumer needs nothing else;
+1. opens a run whose start document carries the gonio plan
+   (``md["gonio"]``: the plan file's dict, the exposure policy, the sensor
+   model, the data keys of every value a consumer needs), so a consumer
+   needs nothing else, and lights the ``lamp`` when one is given;
 2. takes a white reference (the detector's ``mode`` ``"reference"``) into the
    stream ``"reference"``, again every ``references_every`` readings and
    after the scan was held more than :data:`REFERENCE_GAP_S` (a pause: the
    lamp may have drifted meanwhile);
 3. for every entry in plan (tour) order, unless in ``skip``: a
    ``checkpoint``, then the axes that change are set together (one
-   :class:`~gonio.bluesky.scan_point.ArmPose` set, waited for), then the detector is exposed as gonio's
+   :class:`~gonio.bluesky.scan_point.ArmPose` set, with the exposure,
+   waited for), then the detector is exposed as gonio's
    :class:`~gonio.acquisition.exposure.ExposurePolicy` chooses (fixed, or
    auto: pre-exposure, longer when dark, a quarter when saturated, within
    the plan's time budget); only the kept exposure becomes an event of the
    stream ``"primary"``: the detector's counts, dark, full well, gain and
-   saturation, the axes' readbacks, and a soft device (:class:`~gonio.bluesky.scan_point.ScanPoint`)
-   with the entry, its cell, the exposure, the status flags, the
+   saturation, the axes' readbacks, and a soft device
+   (:class:`~gonio.bluesky.scan_point.ScanPoint`) with the entry, its cell, the exposure, the status flags, the
    calibrated reflectance (:func:`gonio.devices.calibration.reflectance`)
    and its standard deviation (:func:`gonio.devices.sensor.reflectance_sigma`);
 4. closes the run.
@@ -52,8 +54,9 @@ gives both; any ophyd-async devices with these names work):
 - ``axes``: four ``Movable`` s taking degrees, as a mapping or an object
   with the attributes ``light_azimuth``, ``light_elevation``,
   ``sensor_azimuth``, ``sensor_elevation``, or a sequence in that order.
-  Axes set in one group must end up at the pose together (a rig that moves
-  its arms with one command, as protocol v1 does, gathers them).
+  The axes that change are set in the same step of the event loop and
+  waited for together, so a rig that moves its arms with one command (as
+  protocol v1 does) can gather them into one move.
 - ``detector``: ``Triggerable`` and ``Readable``, with signals
   ``exposure_ms`` and ``mode`` (``"sample"`` / ``"reference"``) to set, and
   ``counts_r``, ``counts_g``, ``counts_b``, ``dark``, ``full_well``,
