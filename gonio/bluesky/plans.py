@@ -227,13 +227,10 @@ class _Scan:
     # handling of the message and would halve the readings per second.
 
     def run(self):
-        from ophyd_async.plan_stubs import ensure_connected
-
         from .scan_point import ArmPose, ReferencePoint, ScanPoint
 
         point, reference_point = ScanPoint(name=self.name), ReferencePoint(name=f"{self.name}_reference")
-        pose = ArmPose(self.axes, name=f"{self.name}_pose")
-        yield from ensure_connected(point, reference_point)
+        pose = ArmPose(self.axes, name=f"{self.name}_pose", exposure=self.detector.exposure_ms)
         self.exposure = None
         yield Msg("open_run", **self.start_md(point, reference_point))
         if self.lamp is not None:
@@ -254,8 +251,11 @@ class _Scan:
             pose_deg = [float(a) for a in entry["pose_deg"]]
             policy.begin_entry(pose_deg)
             exposure = policy.first()
-            yield Msg("set", pose, pose_deg, group=_MOVE)
-            yield from self.set_exposure(exposure, _MOVE)
+            if exposure != self.exposure:  # the exposure is set with the move, in one message
+                yield Msg("set", pose, [*pose_deg, exposure], group=_MOVE)
+                self.exposure = exposure
+            else:
+                yield Msg("set", pose, pose_deg, group=_MOVE)
             yield Msg("wait", None, group=_MOVE)
             reading = yield from self.measure(policy, exposure, readables)
             rho = sigma = None
