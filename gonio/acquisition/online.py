@@ -39,9 +39,9 @@ store has it), give ``estimated_render_psnr``: the predicted Metric 1 of
 the version's table against the truth, unmeasured and unreachable cells
 included (:mod:`gonio.acquisition.error_model`); the final table gets one
 from the last version's residuals.  Each version is stored as an event
-``estimate``, the final table as an event ``reconstruction``.  Readings
-are corrected for lamp drift (:mod:`gonio.acquisition.drift`) before every
-reconstruction; a lamp out of range is an event ``lamp``, once.
+``estimate``, the final table as an event ``reconstruction`` (with its method, prior and noise, which
+its provenance record names).  Readings are corrected for lamp drift (:mod:`gonio.acquisition.drift`)
+before every reconstruction; a lamp out of range is an event ``lamp``, once.
 
 Held-out readings still go into every published table (written over the
 estimate at their cells); the **final** table is a fresh cold ``fast``
@@ -51,17 +51,15 @@ held-out estimate, written as MERL ``.binary`` when ``output`` is given and
 scored with :func:`gonio.reconstruction.metrics.evaluate` when a reference
 is known (``reference=`` or the run's: a built-in name or a ``.binary``).
 
-**Cost**: an intermediate reconstruction is a *preview*, the cold ``fast``
-solve cut to :data:`PREVIEW_SETTINGS` (fewer iterations), and while the run is still measuring it runs on
-one core and at a lower priority in a worker process
-(:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and
+**Cost**: an intermediate reconstruction is a *preview*, the cold ``fast`` solve cut to :data:`PREVIEW_SETTINGS`
+(fewer iterations), and while the run is still measuring it runs on one core and at a lower priority in a
+worker process (:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and
 the whole GIL to the acquisition and the service (why previews are cold
 solves: docs/reconstruction.md).
 
-The held-out cells lie where readings are, so with a tour-ordered plan an
-early version is scored on the part of the table measured so far; how well
-the cells the rig cannot reach are filled in is extrapolated from the edge
-blocks (and a floor calibrated on tuning materials), never measured.
+The held-out cells lie where readings are, so with a tour-ordered plan an early version is scored on the part
+of the table measured so far; how well the cells the rig cannot reach are filled in is extrapolated from the
+edge blocks (and a floor calibrated on tuning materials), never measured.
 """
 
 from __future__ import annotations
@@ -75,6 +73,7 @@ import numpy as np
 
 from ..jsonable import jsonable
 from ..reconstruction.geometry import geometric_valid_mask
+from ..reconstruction.prior_store import describe as describe_prior
 from ..reconstruction.readings import combine_readings
 from ..reconstruction.reconstruct import reconstruct, table_from_log
 from .drift import correct_drift, lamp_check
@@ -485,8 +484,9 @@ class OnlineReconstruction:
             self._readings_in_estimate = count
             if self._history:
                 self._history[-1]["final_version"] = self._version
-        self._record(EventKind.RECONSTRUCTION, {"version": self._version, "readings": count,
-                                        "seconds": self.final_seconds, "method": self.method,
+        self._record(EventKind.RECONSTRUCTION, {"version": self._version, "readings": count, "noise": self.noise,
+                                        "seconds": self.final_seconds, "method": self.method, "prior": None
+                                        if self.prior is None else describe_prior(self.prior),  # for provenance
                                         "path": None if path is None else str(path), "metrics": metrics,
                                         "estimated_render_psnr": estimated})
         return table

@@ -3,7 +3,7 @@
 Each command group is one module: :mod:`~gonio.cli.tables` (``render``,
 ``eval``, ``trial``), :mod:`~gonio.cli.materials`, :mod:`~gonio.cli.bench`, :mod:`~gonio.cli.rig`
 (``sim``, ``rig``, ``plan``), :mod:`~gonio.cli.acquire` (``acquire``,
-``demo``) and :mod:`~gonio.cli.serve`.  Each subcommand is one ``add_<name>``
+``demo``), :mod:`~gonio.cli.serve` and :mod:`~gonio.cli.export`.  Each subcommand is one ``add_<name>``
 function that registers its parser and one ``cmd_<name>`` function that
 calls the library and prints; the work itself lives in library functions the
 API calls too (:func:`gonio.reconstruction.trial.run_trial`,
@@ -31,6 +31,7 @@ from .. import __version__
 from ..errors import GonioError, one_line
 from .acquire import add_acquire, add_demo
 from .bench import add_bench
+from .export import add_export
 from .materials import add_materials
 from .options import PROG, Parser, UsageError
 from .prior import add_prior
@@ -55,7 +56,7 @@ ERROR_STATUS = (
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
 COMMANDS = (add_render, add_eval, add_trial, add_materials, add_prior, add_bench, add_sim, add_rig, add_plan,
-            add_acquire, add_demo, add_serve)
+            add_acquire, add_demo, add_serve, add_export)
 
 
 def build_parser() -> argparse.ArgumentParser:

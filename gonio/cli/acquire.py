@@ -56,6 +56,13 @@ class RunBar:
         self.close()
 
 
+def _sidecar(db, run_id, table):
+    """Write the provenance record of the run's table beside it (``TABLE.provenance.json``); its path."""
+    from ..export.provenance import write_run_sidecar
+
+    return write_run_sidecar(db, run_id, table)
+
+
 # --------------------------------------------------------------------------- acquire
 
 
@@ -119,8 +126,9 @@ def cmd_acquire(args):
         print(f"{options.PROG}: run {run_id} paused; go on with: gonio acquire --device {args.device} "
               f"--db {args.db} --run {run_id}", file=sys.stderr)
         raise
+    sidecar = _sidecar(args.db, run_id, result.table) if result.completed and result.table else None
     if args.json:
-        print_json(result.as_dict())
+        print_json({**result.as_dict(), "provenance": None if sidecar is None else str(sidecar)})
     else:
         print(f"run {run_id}: {result.state}, {result.readings:,} of {result.planned:,} readings in "
               f"{result.seconds:.1f} s")
@@ -135,6 +143,7 @@ def cmd_acquire(args):
             print_metrics(result.metrics)
         if result.table:
             print(f"wrote {result.table}")
+            print(f"wrote {sidecar}")
     if not result.completed:
         raise UsageError(f"run {run_id} ended {result.state}" + (f": {result.reason}" if result.reason else ""))
 
@@ -180,13 +189,14 @@ def cmd_demo(args):
     with RunBar(f"demo {material_name(args.material)}") as bar:
         result = run_demo(args.material, args.rate, args.seed, every=args.every, **options.exposure_arguments(args),
                           out_dir=args.out, on_progress=bar, command=args.command, drift=args.drift, prior=prior)
+    sidecar = _sidecar(result.db, result.run, result.table)
     if args.json:
-        print_json(result.as_dict())
+        print_json({**result.as_dict(), "provenance": str(sidecar)})
         return
     print(f"{result.material}: {result.readings:,} readings ({percent(args.rate)} plan) in "
           f"{result.acquisition_seconds:.1f} s ({result.readings_per_s:.0f}/s), total {result.seconds:.1f} s")
     print_metrics(result.metrics)
     if result.estimated_render_psnr is not None:
         print(f"estimated render PSNR (online, no truth used): {result.estimated_render_psnr:.2f} dB")
-    for path in (result.table, result.png, result.report):
+    for path in (result.table, sidecar, result.png, result.report):
         print(f"wrote {path}")
