@@ -41,6 +41,7 @@ ERROR_DESCRIPTIONS = {
          "table yet",
     422: "a body or parameter that is not accepted (detail names the field and what is accepted; errors has "
          "pydantic's list)",
+    501: "a format whose writer this gonio does not have (detail names it)",
 }
 
 

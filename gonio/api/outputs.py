@@ -1,4 +1,4 @@
-"""The files a service sends for a run: readings exports, the reconstructed table and its pictures.
+"""The files a service sends for a run: readings exports, the reconstructed table, its pictures and its exports.
 
 Everything lives in ``DB.d/`` next to the store: the final table of each
 run (``run-ID.binary``, written by its online reconstruction), the estimate
@@ -7,11 +7,16 @@ table and renders of the latest two estimate versions
 ``run-ID-comparison-VERSION.png``), and exports while they are sent.  Each
 method answers ``(path, info)``, ``info`` saying which estimate the file
 is of (``version``, ``readings``, ``final``); a run with no estimate yet
-raises :class:`~gonio.api.errors.NoEstimate` (409)::
+raises :class:`~gonio.api.errors.NoEstimate` (409).  The table in a
+renderer's format (:mod:`gonio.export`) is one more file per estimate, with
+its provenance record beside it (``....provenance.json``), and the record
+itself is :meth:`Outputs.provenance`::
 
     outputs = Outputs(store, data_dir, reconstructions)
     path, info = outputs.table_file(run_id)
     path, info = outputs.render_file(run_id)
+    path, info = outputs.export_file(run_id, "mitsuba")      # run-ID-export-mitsuba-....bsdf
+    record = outputs.provenance(run_id)
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import threading
 from pathlib import Path
 
 from ..acquisition.states import RunState
+from ..export.provenance import sidecar_path
 from .errors import NoEstimate, ServiceError
 
 
@@ -44,6 +50,9 @@ class Outputs:
         self._lock = threading.Lock()
         self._artifacts: dict[tuple, tuple] = {}
         self._artifact_locks: dict[tuple, threading.Lock] = {}
+        self._records: dict[int, tuple] = {}  # run -> (estimate key, provenance record of that estimate)
+        self._fits: dict[tuple, tuple] = {}  # (run, model) -> (estimate key, fit of that estimate)
+        self._fit_lock = threading.Lock()
 
     def export(self, run_id, kind):
         """Write run's readings as ``csv`` or ``npz`` to a scratch file; the caller sends and deletes it."""
@@ -76,7 +85,7 @@ class Outputs:
                    f"({run['readings']:,} so far)") if run["state"] != RunState.ABORTED else "it was aborted"
         raise NoEstimate(f"run {run_id} ({run['state']}) has no reconstructed table yet: {waiting}")
 
-    def _artifact(self, run_id, kind, key, make):
+    def _artifact(self, run_id, kind, key, make, suffix=None):
         """The file of ``kind`` for estimate ``key``, made by ``make(path)`` once per estimate.
 
         Each version gets its own file name, published only once complete,
@@ -90,13 +99,14 @@ class Outputs:
             history = self._artifacts.get(slot, ())
             if history and history[-1][0] == key and history[-1][1].is_file():
                 return history[-1][1]
-            suffix = "binary" if kind == "estimate" else "png"
+            suffix = suffix or ("binary" if kind == "estimate" else "png")
             tag = "-".join(str(part) for part in key)
             path = self.data_dir / f"run-{run_id}-{kind}-{tag}.{suffix}"
             make(path)
             history = [*history, (key, path)]
             for _, old in history[:-2]:
                 old.unlink(missing_ok=True)
+                sidecar_path(old).unlink(missing_ok=True)  # an export's provenance record goes with it
             self._artifacts[slot] = history[-2:]
             return path
 
@@ -142,6 +152,75 @@ class Outputs:
                            title=title)
 
         return self._artifact(run_id, "comparison", key, make), info
+
+
+    # ----------------------------------------------------------------- exports and their provenance
+
+    def _record(self, run_id, key, table, info):
+        """The run's provenance record for the estimate ``key`` (made once per estimate: it reads every reading)."""
+        from ..export.provenance import run_record
+
+        with self._lock:
+            cached = self._records.get(run_id)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        record = run_record(self.store, run_id, table=table, estimate=info)
+        with self._lock:
+            self._records[run_id] = (key, record)
+        return record
+
+    def _fit(self, run_id, key, table, model):
+        """The analytic ``model`` fitted to the estimate ``key`` (one fit serves the three fitted formats)."""
+        from ..export import fit_table
+
+        with self._fit_lock:  # one fit at a time: two formats asked at once share the first one's
+            cached = self._fits.get((run_id, model))
+            if cached is not None and cached[0] == key:
+                return cached[1]
+            fit = fit_table(table, model)
+            self._fits[(run_id, model)] = (key, fit)
+            return fit
+
+    def export_file(self, run_id, format_name, model="principled"):
+        """``(path, info)`` of the latest table exported as ``format_name`` (:data:`gonio.export.FORMATS`), with its
+        provenance sidecar beside it (``path`` + ``.provenance.json``); made once per estimate version and model.
+
+        A format whose writer this gonio lacks is a 501.
+        """
+        from ..export import ExportError, export_table, get_format
+
+        spec = get_format(format_name)
+        key, table, path, info = self._estimate(run_id)
+
+        def make(p):
+            candidate = self._table_of(table, path)
+            record = self._record(run_id, key, candidate, info)
+            try:
+                export_table(candidate, spec.name, p, record, model=model,
+                             fit=self._fit(run_id, key, candidate, model) if spec.fitted else None)
+            except ExportError as error:
+                p.unlink(missing_ok=True)
+                raise ServiceError(501, str(error)) from None
+
+        kind = f"export-{spec.name}" + (f"-{model}" if spec.fitted else "")
+        return self._artifact(run_id, kind, key, make, suffix=spec.suffix.lstrip(".")), info
+
+    def provenance(self, run_id, format_name=None, model="principled"):
+        """The provenance record of the run's latest table: of the export as ``format_name`` (its sidecar, with the
+        file's size and SHA-256) when given, else of the table ``table_file`` sends; a run without a table yet
+        gets the record of its readings, plan and rig (no ``table``, ``reconstruction`` null)."""
+        import json
+
+        from ..export.provenance import run_record
+
+        if format_name is not None:
+            path, _ = self.export_file(run_id, format_name, model)
+            return json.loads(sidecar_path(path).read_text(encoding="utf-8"))
+        try:
+            key, table, path, info = self._estimate(run_id)
+        except NoEstimate:
+            return run_record(self.store, run_id)
+        return self._record(run_id, key, self._table_of(table, path), info)
 
 
 __all__ = ["Outputs"]

@@ -41,6 +41,7 @@ from .deps import (
 )
 from .errors import ServiceError
 from .events import event_stream, parse_cursor
+from .export_schemas import FORMAT_DESCRIPTION, ExportFormatName, ExportModel, ProvenanceOut
 from .schemas import (
     AbortRequest,
     DeviceCreate,
@@ -319,6 +320,41 @@ def get_render(run_id: RunId, service: ServiceDep):
 def get_comparison(run_id: RunId, service: ServiceDep):
     path, info = service.comparison_file(run_id)
     return FileResponse(path, media_type="image/png", headers=_estimate_headers(info))
+
+
+# --------------------------------------------------------------------------- exports for renderers
+
+
+FormatQuery = Annotated[ExportFormatName, Query(alias="format", description=FORMAT_DESCRIPTION)]
+OptionalFormatQuery = Annotated[ExportFormatName | None, Query(alias="format", description=FORMAT_DESCRIPTION)]
+ModelQuery = Annotated[ExportModel, Query(description="the analytic model of materialx, gltf and mitsuba-scene")]
+
+
+@router.get("/runs/{run_id}/export", tags=["tables"], response_class=FileResponse,
+            responses=errors(404, 409, 422, 501),
+            summary="the latest table in a renderer's format (merl, mitsuba .bsdf, or a fitted materialx, gltf, "
+                    "mitsuba-scene), its provenance record inside where the format has room; the record at "
+                    "GET /runs/{id}/provenance?format=")
+def export_run(run_id: RunId, service: ServiceDep, export_format: FormatQuery = "merl",
+               model: ModelQuery = "principled"):
+    from ..export import get_format
+
+    spec = get_format(export_format)
+    path, info = service.export_file(run_id, export_format, model)
+    query = f"format={export_format}" + (f"&model={model}" if spec.fitted else "")
+    headers = {**_estimate_headers(info), "Link": f'</runs/{run_id}/provenance?{query}>; rel="describedby"'}
+    return FileResponse(path, media_type=spec.media_type, headers=headers,
+                        filename=f"run-{run_id}{'' if info['final'] else '-estimate'}{spec.suffix}")
+
+
+@router.get("/runs/{run_id}/provenance", tags=["tables"], response_model=ProvenanceOut,
+            responses=errors(404, 409, 422, 501),
+            summary="the provenance record of the run's latest table: BRDF in 1/sr, white reference, rig and reach, "
+                    "plan, reconstruction, corrections, uncertainty, software; with ?format= the record of that "
+                    "export (its file's size and sha256)")
+def get_provenance(run_id: RunId, service: ServiceDep, export_format: OptionalFormatQuery = None,
+                   model: ModelQuery = "principled"):
+    return service.provenance(run_id, export_format, model)
 
 
 __all__ = ["router"]

@@ -386,5 +386,13 @@ class Service:
         """``(path, info)`` of the reference / estimate / error picture (run with a reference only)."""
         return self.outputs.comparison_file(run_id)
 
+    def export_file(self, run_id, format_name, model="principled"):
+        """``(path, info)`` of the latest table in a renderer's format (:mod:`gonio.export`), its record beside it."""
+        return self.outputs.export_file(run_id, format_name, model)
+
+    def provenance(self, run_id, format_name=None, model="principled"):
+        """The provenance record of the run's latest table (of its export as ``format_name`` when given)."""
+        return self.outputs.provenance(run_id, format_name, model)
+
 
 __all__ = ["ABORT_WAIT_S", "PAUSE_WAIT_S", "Service", "plan_summary"]
