@@ -20,12 +20,15 @@ without running it.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
 from pathlib import Path
 
 import pytest
+
+from gonio.export import FORMATS
 
 from api_support import TOKEN, ServeProcess, client
 
@@ -214,6 +217,17 @@ def test_a_run_through_the_dashboard(chromium, service, tmp_path):
         assert table.stat().st_size == TABLE_BYTES
         for name in ("Readings (CSV)", "Readings (.npz)", "Render (PNG)", "Comparison with the reference (PNG)"):
             assert page.get_by_role("link", name=name).get_attribute("href")
+        # The provenance record, and a link per renderer format with its own record.
+        with page.expect_download(timeout=60_000) as download:
+            page.get_by_role("link", name="Provenance record (JSON)").click()
+        assert download.value.suggested_filename == "run-1.provenance.json"
+        record = json.loads(Path(download.value.path()).read_text(encoding="utf-8"))
+        assert record["format"] == "gonio-provenance" and record["source"]["run"] == 1
+        assert record["quantity"]["unit"] == "1/sr" and record["reconstruction"]["final"] is True
+        for name in FORMATS:
+            assert page.locator(f"a[data-format='{name}']").get_attribute("href").endswith(f"export?format={name}")
+            assert page.locator(f"a[data-format-record='{name}']").get_attribute("href").endswith(
+                f"provenance?format={name}")
 
         assert page.evaluate("window.__sameDocument") is True, "the page was reloaded"
         expect(page.locator("#alert")).to_be_empty()  # nothing refused since the token was right

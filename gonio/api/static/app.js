@@ -658,6 +658,22 @@ function renderDownloads(run) {
   if (key) render.download = `run-${run.id}-render.png`;
   if (key) comparison.download = `run-${run.id}-comparison.png`;
   ref("dl-comparison-item").hidden = !run.reference;
+  const provenance = ref("dl-provenance");  // the record of the readings, plan and rig exists before any estimate
+  provenance.href = url(`${base}/provenance`);
+  provenance.download = `run-${run.id}.provenance.json`;
+  const suffix = key === "final" ? "" : "-estimate";
+  for (const link of ref("dl-formats").querySelectorAll("a")) {
+    const format = link.dataset.format || link.dataset.formatRecord;
+    const path = link.dataset.format ? `${base}/export?format=${format}` : `${base}/provenance?format=${format}`;
+    if (key) {
+      link.href = url(path);
+      link.removeAttribute("aria-disabled");
+      if (link.dataset.formatRecord) link.download = `run-${run.id}${suffix}-${format}.provenance.json`;
+    } else {
+      link.removeAttribute("href");
+      link.setAttribute("aria-disabled", "true");
+    }
+  }
   ref("dl-table-note").textContent = !key ? "(after the first estimate)"
     : key === "final" ? "(the final table)" : "(the current estimate; the final table once the run completes)";
 }
