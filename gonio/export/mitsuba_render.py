@@ -45,6 +45,7 @@ __all__ = [
     "MitsubaLoadError",
     "load_mitsuba",
     "load_bsdf",
+    "sphere_directions",
     "render_sphere_mitsuba",
     "render_all_mitsuba",
     "render_psnr_of_images",
@@ -122,13 +123,19 @@ def load_bsdf(bsdf):
     return loaded
 
 
-def _local_directions(light_index):
-    """View and light directions in each lit pixel's local frame, and the lit pixels.
+def sphere_directions(light_index: int):
+    """The lit pixels of light ``light_index`` and their view and light directions in local frames.
+
+    Returns ``(pixels, view, light)``: flat pixel indices (C order over
+    256 x 256) and two (n, 3) arrays of unit vectors, normal +z.  What a
+    BSDF is evaluated at to make :func:`render_sphere_mitsuba`'s image (our
+    reader of ``.bsdf`` files renders through it without Mitsuba).
 
     The frame is the one :func:`metrics.sphere_geometry` reads the table in
     (``t = normalize(x x n)``, ``b = n x t``), so that even an anisotropic
     BSDF would be evaluated alike.
     """
+    light_index = _check_light(light_index)
     geom = metrics.sphere_geometry()
     pixels = geom.lit_pixels[light_index]
     n = geom.normals.reshape(-1, 3)[pixels]
@@ -171,7 +178,7 @@ def render_sphere_mitsuba(bsdf, light_index: int) -> np.ndarray:
     light_index = _check_light(light_index)
     mi = load_mitsuba()
     plugin = load_bsdf(bsdf)
-    pixels, wi, wo = _local_directions(light_index)
+    pixels, wi, wo = sphere_directions(light_index)
     ctx = mi.BSDFContext()
     si = mi.SurfaceInteraction3f()
     vector = mi.Vector3f

@@ -1,0 +1,502 @@
+"""A MERL table as an RGL ``.bsdf`` file for Mitsuba 3's ``measured`` plugin, and back.
+
+Mitsuba 3 renders measured materials in the format of Dupuy & Jakob, *An
+Adaptive Parameterization for Efficient Material Acquisition and Rendering*
+(SIGGRAPH Asia 2018): a Mitsuba tensor file (:mod:`.tensor_file`) whose
+fields the plugin (``src/bsdfs/measured.cpp``) reads as
+
+==============  ==========================  ==================================================
+field           shape, dtype                meaning (what :func:`write_bsdf` puts there)
+==============  ==========================  ==================================================
+``description`` (n,) uint8                  free text: here the provenance record as JSON
+``phi_i``       (1,) float32                incident azimuths: one, the table is isotropic
+``theta_i``     (T,) float32                incident elevations of the slices, 0..pi/2
+``ndf``         (2, 91) float32             microfacet distribution D over (u_phi, u_theta)
+``sigma``       (2, 91) float32             projected area of the microfacets over u(theta_i)
+``vndf``        (1, T, 64, 64) float32      visible-normal density per slice: the warp
+``luminance``   (1, T, S, S) float32        luminance of ``rgb``, to importance-sample it
+``rgb``         (1, T, 3, S, S) float32     reflectance on the warped grid (see below)
+``jacobian``    (1,) uint8                  1: ``rgb`` is divided by D(m) / (4 sigma(wi))
+``valid``       packed bits of (1, T, S, S) sample above the horizon and on a measured cell
+==============  ==========================  ==================================================
+
+with ``u(theta) = sqrt(theta / (pi/2))`` (the MERL theta_h warp) and
+``u(phi) = (phi + pi) / (2 pi)``.  The plugin evaluates ``f * cos(theta_o)``
+at ``(wi, wo)`` so: half vector ``m``; ``u_m = (u(theta_m), u(phi_m -
+phi_i))``; the point ``s`` of the unit square the ``vndf`` warp maps to
+``u_m`` (its inverse); ``rgb`` interpolated bilinearly at ``s`` and linearly
+between the two nearest ``theta_i`` slices; times ``D(u_m) / (4
+sigma(u(theta_i)))``.  Storing the ratio to the VNDF pdf makes the stored
+values smooth (near the Fresnel albedo) even for a mirror-like peak, and the
+warp puts the samples where the distribution is.
+
+How we build it from a MERL table (our own numpy code):
+
+* ``D`` from the retro-reflection slice ``theta_d = 0`` (``wi = wo = m``,
+  where a microfacet model gives ``f = F G D / (4 cos^2)``), so ``D(theta_m)
+  ~ Y(rho(theta_h = theta_m, theta_d = 0)) cos^2(theta_m)``, floored at 1e-4
+  of its peak so that it is positive, and normalised to ``int D cos = 1``;
+* ``sigma(theta_i) = int D(m) max(0, m . wi) dm`` by quadrature;
+* per slice, the ``vndf`` density ``D(m) max(0, m . wi) / sigma`` on the
+  ``u`` square (times the Jacobian ``2 pi^2 u sin theta_m``), floored;
+* per slice, the ``rgb`` value at each node ``s`` of an S x S grid: ``u_m =``
+  warp(``s``) by :class:`.warp2d.MarginalWarp` (Mitsuba's map), ``wo`` the
+  reflection of ``wi`` about ``m``, ``rho(wi, wo)`` by the official MERL
+  reader's nearest cell (as the protocol renders), times ``cos theta_o``,
+  divided by ``D / (4 sigma)`` as the plugin will evaluate them.
+
+The format has no free field besides ``description``, so the provenance
+``metadata`` goes there as JSON (:func:`read_bsdf_description` reads it);
+the plugin only logs it.
+
+:func:`read_bsdf` is the reverse: it evaluates a stored file at every MERL
+cell's directions exactly as the plugin's ``eval`` does, in numpy and
+without Mitsuba, and divides by ``cos theta_o``.  Where the format loses: the
+table is resampled on T incident elevations and an S x S warped grid and
+interpolated between them, so a round trip is not lossless; the loss is
+largest for near-mirror materials (chrome-steel), whose peak is narrower
+than the grid, and at grazing light (L3).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from ..errors import GonioError
+from ..reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
+from ..reconstruction.grid import TABLE_SHAPE, cell_angles
+from .tensor_file import TensorFileError, read_tensor_file, write_tensor_file
+from .warp2d import MarginalWarp, eval_bilinear, slice_weights
+
+__all__ = [
+    "BsdfFormatError",
+    "THETA_I_COUNT",
+    "SAMPLE_RESOLUTION",
+    "write_bsdf",
+    "read_bsdf",
+    "read_bsdf_description",
+    "eval_bsdf",
+    "bsdf_check",
+]
+
+#: Incident elevations tabulated (uniform over 0..pi/2, 2 degrees apart).  Measured on chrome-steel:
+#: 46, 91 or 181 slices render alike (35.7 dB at 64 samples), so the sample grid is where bytes pay.
+THETA_I_COUNT = 46
+#: Side of the warped sample grid of ``rgb`` per incident elevation.  chrome-steel renders at
+#: 35.7 dB with 64, 41.1 dB with 128, 43.1 dB with 192 (28 MB); 128 gives 12 MB files.
+SAMPLE_RESOLUTION = 128
+#: Nodes of the NDF and sigma tables in u(theta): the MERL theta_h rows and the pole.
+NDF_RESOLUTION = 91
+#: Grid of the VNDF warp density, (u_phi, u_theta) nodes.
+VNDF_SHAPE = (64, 64)
+#: Rec. 709 luminance weights of (R, G, B), for the NDF and the ``luminance`` table.
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+_NDF_FLOOR = 1e-4
+_DENSITY_FLOOR = 1e-3
+_CHUNK = 131072
+
+
+class BsdfFormatError(GonioError, ValueError):
+    """A ``.bsdf`` file cannot be read as an RGB isotropic material, or a table cannot be written as one."""
+
+
+def _theta_to_u(theta):
+    return np.sqrt(np.maximum(theta, 0.0) * (2.0 / math.pi))
+
+
+def _u_to_theta(u):
+    return u * u * (math.pi / 2.0)
+
+
+def _elevation(d):
+    """``acos(d_z)`` computed the plugin's stable way, ``2 asin(|d - z| / 2)``."""
+    dist = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + (d[..., 2] - 1.0) ** 2)
+    return 2.0 * np.arcsin(np.clip(0.5 * dist, 0.0, 1.0))
+
+
+def _f32(array):
+    """Values as float32 would hold them, in float64: what the plugin computes with."""
+    return np.asarray(array, dtype=np.float32).astype(float)
+
+
+def _check_table(table):
+    try:
+        table = np.asarray(table, dtype=float)
+    except (TypeError, ValueError):
+        raise BsdfFormatError(f"a table must be a numeric array of shape {TABLE_SHAPE}") from None
+    if table.shape != TABLE_SHAPE:
+        raise BsdfFormatError(
+            f"a table must have shape {TABLE_SHAPE} (theta_h, theta_d, phi_d, RGB), got {table.shape}"
+        )
+    if not np.all(np.isfinite(table)):
+        raise BsdfFormatError(
+            "the table holds NaN or infinite values; only finite values (negative = missing) can be exported"
+        )
+    if not np.any(table > 0):
+        raise BsdfFormatError("the table has no positive value: there is nothing to export")
+    return table
+
+
+def _description(metadata):
+    record = {"written_by": "gonio", "quantity": "BRDF (1/sr), RGB, from a MERL table", "metadata": metadata}
+    try:
+        return json.dumps(record, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise BsdfFormatError(
+            f"metadata must be a JSON-able dict (it is stored as the file's description): {error}"
+        ) from None
+
+
+def _ndf_nodes(rho):
+    """D at the NDF nodes ``u = k / 90`` from the retro-reflection slice, normalised to int D cos = 1."""
+    u = np.linspace(0.0, 1.0, NDF_RESOLUTION)
+    theta = _u_to_theta(u)
+    rows = np.minimum(np.floor(u * TABLE_SHAPE[0]).astype(int), TABLE_SHAPE[0] - 1)
+    retro = rho[rows, 0, 0] @ LUMINANCE
+    d = np.maximum(retro, 0.0) * np.cos(theta) ** 2
+    peak = float(d.max())
+    d = np.maximum(d, _NDF_FLOOR * peak if peak > 0 else 1.0)
+    # int D(m) cos(theta_m) dm with D linear in u (as the plugin interpolates it): dm = 2 pi sin(theta) pi u du.
+    fine = np.linspace(0.0, 1.0, 4001)
+    theta_f = _u_to_theta(fine)
+    integrand = np.interp(fine, u, d) * np.cos(theta_f) * np.sin(theta_f) * 2.0 * math.pi ** 2 * fine
+    return d / np.trapezoid(integrand, fine)
+
+
+def _sigma_nodes(ndf_u):
+    """Projected area ``int D(m) max(0, m . wi) dm`` at the sigma nodes ``u(theta_i) = k / 90``."""
+    nodes = np.linspace(0.0, 1.0, NDF_RESOLUTION)
+    u = np.linspace(0.0, 1.0, 721)
+    phi = np.linspace(-math.pi, math.pi, 361)
+    theta_m = _u_to_theta(u)[:, None]
+    d = np.interp(u, nodes, ndf_u)[:, None]
+    weight = d * np.sin(theta_m) * 2.0 * math.pi ** 2 * u[:, None] * 0.5  # du dphi/(2 pi) -> dm, half from 2pi du dv
+    sigma = np.empty(NDF_RESOLUTION)
+    for k, theta_i in enumerate(_u_to_theta(nodes)):
+        cos = np.sin(theta_m) * math.sin(theta_i) * np.cos(phi)[None, :] + np.cos(theta_m) * math.cos(theta_i)
+        sigma[k] = np.trapezoid(np.trapezoid(weight * np.maximum(cos, 0.0), phi, axis=1), u) / math.pi
+    return sigma
+
+
+def _m_of_u(u_m, phi_i=0.0):
+    theta = _u_to_theta(u_m[..., 0])
+    phi = (2.0 * u_m[..., 1] - 1.0) * math.pi + phi_i
+    s = np.sin(theta)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int = THETA_I_COUNT,
+               sample_resolution: int = SAMPLE_RESOLUTION) -> None:
+    """Write a MERL table as an RGB ``.bsdf`` file that Mitsuba 3's ``measured`` plugin renders.
+
+    Parameters
+    ----------
+    table : array_like, shape (90, 90, 180, 3)
+        BRDF in 1/sr, MERL order; negative (missing) cells are read as 0.
+    path : str or os.PathLike
+        Output file, written atomically (conventionally ``*.bsdf``).
+    metadata : dict, optional
+        Provenance record (JSON-able); stored as JSON in the file's
+        ``description``, the format's only free field.
+    theta_i_count, sample_resolution : int
+        Resolution of the resampling (defaults: 91 elevations, 64 x 64
+        warped samples, about 6 MB); larger is closer to the table.
+
+    Raises
+    ------
+    BsdfFormatError
+        Wrong shape, non-finite or all-missing table, metadata not JSON-able.
+    """
+    table = _check_table(table)
+    if not (2 <= int(theta_i_count) <= 1024 and 2 <= int(sample_resolution) <= 1024):
+        raise BsdfFormatError("theta_i_count and sample_resolution must be between 2 and 1024")
+    description = _description(metadata)
+    rho = np.maximum(table, 0.0)
+    flat = rho.reshape(-1, 3)
+    measured = np.all(table >= 0, axis=-1).reshape(-1)
+
+    ndf_u = _f32(_ndf_nodes(rho))
+    sigma_u = _f32(_sigma_nodes(ndf_u))
+    ndf = np.stack([ndf_u, ndf_u])
+    sigma = np.stack([sigma_u, sigma_u])
+    thetas = _f32(np.linspace(0.0, math.pi / 2.0, int(theta_i_count)))
+
+    # The VNDF density of every slice on the (u_phi, u_theta) nodes.
+    vy, vx = VNDF_SHAPE
+    grid_u = np.linspace(0.0, 1.0, vx)
+    grid_v = np.linspace(0.0, 1.0, vy)
+    m_nodes = _m_of_u(np.stack(np.broadcast_arrays(grid_u[None, :], grid_v[:, None]), axis=-1))
+    d_nodes = np.interp(grid_u, np.linspace(0.0, 1.0, NDF_RESOLUTION), ndf_u)[None, :]
+    jacobian = 2.0 * math.pi ** 2 * grid_u[None, :] * np.sin(_u_to_theta(grid_u))[None, :]
+    vndf = np.empty((len(thetas), vy, vx))
+    for t, theta_i in enumerate(thetas):
+        wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
+        density = d_nodes * np.maximum(m_nodes @ wi, 0.0) * jacobian
+        vndf[t] = density + _DENSITY_FLOOR * density.mean() + 1e-12
+    vndf = _f32(vndf)
+    warp = MarginalWarp(vndf)
+
+    n = int(sample_resolution)
+    nodes = np.linspace(0.0, 1.0, n)
+    square = np.stack(np.broadcast_arrays(nodes[None, :], nodes[:, None]), axis=-1).reshape(-1, 2)
+    rgb = np.empty((len(thetas), 3, n, n))
+    valid = np.empty((len(thetas), n, n), dtype=bool)
+    sigma_pairs = [(np.zeros(1, dtype=np.intp), np.ones(1))]
+    for t, theta_i in enumerate(thetas):
+        wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
+        pairs = [(np.full(len(square), t), np.ones(len(square)))]
+        u_m = warp.sample(square, pairs)
+        m = _m_of_u(u_m)
+        wo = 2.0 * (m @ wi)[:, None] * m - wi
+        cos_o = wo[:, 2]
+        above = cos_o > 0.0
+        wi_all = np.broadcast_to(wi, wo.shape)
+        cells = cell_of_directions(wi_all, np.where(above[:, None], wo, [0.0, 0.0, 1.0]))
+        f = np.where(above[:, None], flat[cells], 0.0) * np.maximum(cos_o, 0.0)[:, None]
+        d = eval_bilinear(ndf[None], u_m, [(np.zeros(len(square), dtype=np.intp), np.ones(len(square)))])
+        s = eval_bilinear(sigma[None], np.array([[float(_theta_to_u(theta_i)), 0.5]]), sigma_pairs)[0]
+        rgb[t] = (f * (4.0 * s) / d[:, None]).T.reshape(3, n, n)
+        valid[t] = (above & measured[cells]).reshape(n, n)
+    luminance = np.einsum("tcyx,c->tyx", rgb, LUMINANCE)
+    luminance = np.maximum(luminance, 0.0) + _DENSITY_FLOOR * max(float(luminance.mean()), 1e-12)
+
+    write_tensor_file(path, {
+        "description": description,
+        "phi_i": np.zeros(1, dtype=np.float32),
+        "theta_i": thetas.astype(np.float32),
+        "ndf": ndf.astype(np.float32),
+        "sigma": sigma.astype(np.float32),
+        "vndf": vndf[None].astype(np.float32),
+        "luminance": luminance[None].astype(np.float32),
+        "rgb": rgb[None].astype(np.float32),
+        "jacobian": np.ones(1, dtype=np.uint8),
+        "valid": np.packbits(valid[None].reshape(-1)),
+    })
+
+
+_REQUIRED = ("description", "phi_i", "theta_i", "ndf", "sigma", "vndf", "luminance", "rgb", "jacobian")
+
+
+def _load_fields(path):
+    try:
+        fields = read_tensor_file(path)
+    except TensorFileError as error:
+        raise BsdfFormatError(str(error)) from None
+    if "wavelengths" in fields:
+        raise BsdfFormatError(
+            f"{path}: is a spectral .bsdf file; only RGB files (an 'rgb' field) can be read as a table"
+        )
+    missing = [name for name in _REQUIRED if name not in fields]
+    if missing:
+        raise BsdfFormatError(f"{path}: is a tensor file but not a measured BSDF: no field {', '.join(missing)}")
+    f = fields
+    expect = {
+        "description": (1, np.uint8), "phi_i": (1, np.float32), "theta_i": (1, np.float32), "ndf": (2, np.float32),
+        "sigma": (2, np.float32), "vndf": (4, np.float32), "luminance": (4, np.float32), "rgb": (5, np.float32),
+        "jacobian": (1, np.uint8),
+    }
+    for name, (ndim, dtype) in expect.items():
+        if f[name].ndim != ndim or f[name].dtype != dtype:
+            raise BsdfFormatError(
+                f"{path}: field {name!r} is {f[name].dtype} of shape {f[name].shape}; the measured plugin needs "
+                f"{np.dtype(dtype)} with {ndim} dimension(s)"
+            )
+    n_phi, n_theta = len(f["phi_i"]), len(f["theta_i"])
+    rgb, vndf, lum = f["rgb"], f["vndf"], f["luminance"]
+    consistent = (
+        vndf.shape[:2] == (n_phi, n_theta) and lum.shape[:2] == (n_phi, n_theta)
+        and rgb.shape[:3] == (n_phi, n_theta, 3)
+        and rgb.shape[3:] == lum.shape[2:] and lum.shape[2] == lum.shape[3] and f["jacobian"].shape == (1,)
+        and min(f["ndf"].shape + f["sigma"].shape + vndf.shape[2:] + rgb.shape[3:]) >= 2
+    )
+    if not consistent:
+        raise BsdfFormatError(
+            f"{path}: the shapes of its fields do not fit together (phi_i {n_phi}, theta_i {n_theta}, "
+            f"vndf {vndf.shape}, luminance {lum.shape}, rgb {rgb.shape})"
+        )
+    if n_phi > 2:
+        raise BsdfFormatError(
+            f"{path}: is an anisotropic material ({n_phi} incident azimuths); a MERL table is isotropic"
+        )
+    for name in ("theta_i", "phi_i", "ndf", "sigma", "vndf", "rgb"):
+        if not np.all(np.isfinite(f[name])):
+            raise BsdfFormatError(f"{path}: field {name!r} holds NaN or infinite values")
+    if np.any(np.diff(f["theta_i"]) <= 0) or f["theta_i"][0] < 0 or f["theta_i"][-1] > math.pi / 2 + 1e-6:
+        raise BsdfFormatError(f"{path}: theta_i must rise strictly within [0, pi/2]")
+    if np.any(f["sigma"] <= 0) or np.any(vndf < 0):
+        raise BsdfFormatError(f"{path}: sigma must be positive and vndf non-negative")
+    return fields
+
+
+class _Bsdf:
+    """A loaded file, ready to evaluate like the plugin."""
+
+    def __init__(self, fields, path):
+        self.fields = fields
+        self.params = (fields["phi_i"].astype(float), fields["theta_i"].astype(float))
+        vndf = fields["vndf"].astype(float)
+        try:
+            self.warp = MarginalWarp(vndf.reshape((-1,) + vndf.shape[2:]))
+        except ValueError:
+            raise BsdfFormatError(f"{path}: a slice of vndf integrates to zero, so it is no warp") from None
+        self.rgb = fields["rgb"].astype(float).reshape((-1,) + fields["rgb"].shape[2:])
+        self.ndf = fields["ndf"].astype(float)[None]
+        self.sigma = fields["sigma"].astype(float)[None]
+        self.jacobian = bool(fields["jacobian"][0])
+
+    def eval(self, wi, wo):
+        """``f * cos(theta_o)`` (..., 3) at local directions, as ``Measured::eval`` computes it."""
+        wi = np.asarray(wi, dtype=float)
+        wo = np.asarray(wo, dtype=float)
+        active = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+        m = wi + wo
+        m = m / np.linalg.norm(m, axis=-1, keepdims=True)
+        theta_i, phi_i = _elevation(wi), np.arctan2(wi[..., 1], wi[..., 0])
+        theta_m, phi_m = _elevation(m), np.arctan2(m[..., 1], m[..., 0])
+        u_wi = np.stack([_theta_to_u(theta_i), (phi_i + math.pi) / (2 * math.pi)], axis=-1)
+        rel = phi_m - phi_i if len(self.params[0]) <= 2 else phi_m
+        u_phi = (rel + math.pi) / (2 * math.pi)
+        u_m = np.stack([_theta_to_u(theta_m), u_phi - np.floor(u_phi)], axis=-1)
+        pairs = slice_weights(self.params, (phi_i, theta_i))
+        sample = self.warp.invert(u_m, pairs)
+        spec = eval_bilinear(self.rgb, sample, pairs)
+        if self.jacobian:
+            zero = [(np.zeros(theta_i.shape, dtype=np.intp), np.ones(theta_i.shape))]
+            scale = eval_bilinear(self.ndf, u_m, zero) / (4.0 * eval_bilinear(self.sigma, u_wi, zero))
+            spec = spec * scale[..., None]
+        return np.where(active[..., None], spec, 0.0)
+
+
+def eval_bsdf(path, wi, wo) -> np.ndarray:
+    """``f * cos(theta_o)`` of a ``.bsdf`` file at local directions ``wi``, ``wo`` (..., 3), without Mitsuba.
+
+    The value Mitsuba's ``measured`` plugin ``eval`` returns (``wi`` its
+    ``si.wi``), computed in float64 from the file's float32 tables.
+    """
+    return _Bsdf(_load_fields(path), path).eval(wi, wo)
+
+
+def read_bsdf(path) -> np.ndarray:
+    """A ``.bsdf`` file (RGB, isotropic) as a MERL table, by evaluating it at every cell.
+
+    Each cell measured in a MERL file (both directions above the horizon at
+    its grid angles, ``phi_h = 0``) gets the file's ``f = eval / cos theta_o``
+    at those directions; the others are -1, as in MERL files.
+
+    Returns
+    -------
+    ndarray, shape (90, 90, 180, 3)
+
+    Raises
+    ------
+    BsdfFormatError
+        The file is missing, truncated, not a tensor file, spectral,
+        anisotropic, or its fields do not fit together.
+    """
+    bsdf = _Bsdf(_load_fields(path), path)
+    valid = geometric_valid_mask().reshape(-1)
+    index = np.flatnonzero(valid)
+    table = np.full((valid.size, 3), -1.0)
+    for start in range(0, len(index), _CHUNK):
+        chunk = index[start:start + _CHUNK]
+        theta_h, theta_d, phi_d = cell_angles(chunk)
+        wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
+        table[chunk] = bsdf.eval(wi, wo) / wo[:, 2:3]
+    return table.reshape(TABLE_SHAPE)
+
+
+def read_bsdf_description(path) -> dict:
+    """The JSON record :func:`write_bsdf` stored in a file's ``description`` (``metadata`` under its key).
+
+    A file written elsewhere (the RGL database) has plain text there; it is
+    returned as ``{"text": ...}``.
+    """
+    text = bytes(_load_fields(path)["description"]).decode("utf-8", errors="replace")
+    try:
+        record = json.loads(text)
+    except ValueError:
+        return {"text": text}
+    return record if isinstance(record, dict) else {"text": text}
+
+
+def _reader_images(bsdf):
+    """The three sphere images our reader makes of a loaded file (no Mitsuba): the plugin's render, in numpy."""
+    from .mitsuba_render import sphere_directions
+
+    images = []
+    for light in range(3):
+        pixels, view, light_dir = sphere_directions(light)
+        image = np.zeros((256 * 256, 3))
+        image[pixels] = bsdf.eval(view, light_dir)
+        images.append(image.reshape(256, 256, 3))
+    return images
+
+
+def bsdf_check(table, workdir, *, name: str = "material", metadata: dict | None = None) -> dict:
+    """One bench row for the ``.bsdf`` export of a table: write it, render it in Mitsuba, read it back.
+
+    Targets (a) and (d) of issue 14: Mitsuba 3 loads the file and renders
+    the protocol's sphere (Metric 1 against gonio's render of the table),
+    and our reader re-imports it (Metric 1 of the re-imported table, and of
+    our reader's own render against Mitsuba's, which shows the reader *is*
+    the plugin).
+
+    Parameters
+    ----------
+    table : array_like, shape (90, 90, 180, 3)
+    workdir : str or os.PathLike
+        Folder for the file (created if missing); the file is kept.
+    name : str
+        File stem (``NAME.bsdf``).
+    metadata : dict, optional
+        Provenance stored in the file.
+
+    Returns
+    -------
+    dict
+        ``file``, ``bytes``; ``render_psnr`` (Mitsuba vs gonio, mean over
+        the lights, dB) and ``render_psnr_per_light``; ``roundtrip_psnr``
+        (the re-imported table vs the table) and its per-light list;
+        ``reader_vs_mitsuba_psnr`` (our reader's render vs Mitsuba's);
+        ``seconds_write``, ``seconds_mitsuba`` (load and three renders),
+        ``seconds_read`` and ``seconds`` in all.
+    """
+    import time
+    from pathlib import Path
+
+    from ..reconstruction import metrics
+    from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images
+
+    start = time.perf_counter()
+    folder = Path(workdir)
+    folder.mkdir(parents=True, exist_ok=True)
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name)) or "material"
+    path = folder / f"{safe}.bsdf"
+    table = _check_table(table)
+    write_bsdf(table, path, metadata=metadata)
+    written = time.perf_counter()
+    images = render_all_mitsuba(load_bsdf({"type": "measured", "filename": str(path)}))
+    rendered = time.perf_counter()
+    reference = metrics.render_all(table)
+    per_light = render_psnr_of_images(reference, images)
+    back = read_bsdf(path)
+    read = time.perf_counter()
+    roundtrip = render_psnr_of_images(reference, metrics.render_all(back))
+    reader = render_psnr_of_images(images, _reader_images(_Bsdf(_load_fields(path), path)))
+    return {
+        "file": str(path),
+        "bytes": path.stat().st_size,
+        "render_psnr": float(np.mean(per_light)),
+        "render_psnr_per_light": [float(v) for v in per_light],
+        "roundtrip_psnr": float(np.mean(roundtrip)),
+        "roundtrip_psnr_per_light": [float(v) for v in roundtrip],
+        "reader_vs_mitsuba_psnr": float(np.mean(reader)),
+        "seconds_write": written - start,
+        "seconds_mitsuba": rendered - written,
+        "seconds_read": read - rendered,
+        "seconds": time.perf_counter() - start,
+    }
