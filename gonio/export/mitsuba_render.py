@@ -33,11 +33,13 @@ a :class:`MitsubaUnavailableError` that names ``pip install gonio[mitsuba]``.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
 from ..errors import GonioError, one_line
 from ..reconstruction import metrics
+from .tensor_file import TensorFileError, read_tensor_file
 
 __all__ = [
     "MITSUBA_VARIANT",
@@ -94,6 +96,21 @@ def load_mitsuba():
     return mi
 
 
+def _check_tensor_file(filename):
+    """Refuse a truncated or garbled ``.bsdf`` before Mitsuba maps it.
+
+    Mitsuba memory-maps a tensor file and does not check that each field's
+    data lies inside it, so a truncated file is read out of bounds (garbage
+    or a crash) instead of refused.  A name that is not a file here is left
+    to Mitsuba's file resolver and its own error.
+    """
+    if os.path.isfile(filename):
+        try:
+            read_tensor_file(filename)
+        except TensorFileError as error:
+            raise MitsubaLoadError(f"Mitsuba's measured plugin cannot use {error}") from None
+
+
 def load_bsdf(bsdf):
     """A loaded Mitsuba BSDF from a plugin dict (``{"type": "measured", "filename": ...}``).
 
@@ -114,6 +131,8 @@ def load_bsdf(bsdf):
             f"a Mitsuba BSDF must be given as a plugin dict with a 'type' (e.g. {{'type': 'measured', "
             f"'filename': 'x.bsdf'}}), got {bsdf!r:.200}"
         )
+    if bsdf["type"] == "measured" and isinstance(bsdf.get("filename"), (str, os.PathLike)):
+        _check_tensor_file(bsdf["filename"])
     try:
         loaded = mi.load_dict(dict(bsdf))
     except Exception as error:  # Mitsuba raises RuntimeError/TypeError/ValueError with its reason
