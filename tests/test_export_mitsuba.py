@@ -55,6 +55,21 @@ def test_render_psnr_sees_a_wrong_colour():
     assert 5.0 < db < 30.0
 
 
+def test_principled_renders_for_the_fit_check():
+    """H2's fitted model goes through the same renderer: it must give a lit, finite, sharper-when-smoother image."""
+    def principled(roughness):
+        return {"type": "principled", "base_color": {"type": "rgb", "value": [0.6, 0.2, 0.1]}, "roughness": roughness}
+
+    smooth = render_sphere_mitsuba(principled(0.1), 0)
+    rough = render_sphere_mitsuba(principled(0.6), 0)
+    lit = np.zeros(256 * 256, dtype=bool)
+    lit[metrics.sphere_geometry().lit_pixels[0]] = True
+    lit = lit.reshape(256, 256)
+    for image in (smooth, rough):
+        assert np.all(np.isfinite(image)) and np.all(image[~lit] == 0) and np.all(image[lit].sum(axis=-1) > 0)
+    assert smooth.max() > 3 * rough.max()
+
+
 def test_light_index_and_bad_bsdf_are_clear_errors():
     with pytest.raises(ValueError, match="light_index"):
         render_sphere_mitsuba(_diffuse_bsdf(), 3)
