@@ -239,3 +239,21 @@ def test_gonio_export_errors_are_one_line(tmp_path, demo, capsys):
     assert_one_line_error(_in_process(capsys, "export", str(truncated), "--format", "merl", "-o",
                                       str(tmp_path / "y")), "short.binary")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_gonio_export_mitsuba_carries_the_record_and_mitsuba_renders_it(demo, tmp_path):
+    from gonio.export.mitsuba_bsdf import read_bsdf_description
+    from gonio.export.mitsuba_render import mitsuba_render_psnr
+
+    out, result = demo
+    bsdf = tmp_path / "plastic.bsdf"
+    assert main(["export", result["table"], "--format", "mitsuba", "-o", str(bsdf)]) == 0
+    sidecar = read_sidecar(sidecar_path(bsdf))
+    inside = read_bsdf_description(bsdf)["metadata"]
+    assert inside == {key: value for key, value in sidecar.items() if key != "output"}
+    assert inside["quantity"]["unit"] == "1/sr" and inside["source"]["upstream"]["source"]["run"] == result["run"]
+    assert sidecar["output"] == {**sidecar["output"], "format": "mitsuba", "record_embedded": True,
+                                 "lossless": False, "sha256": file_digest(bsdf)}
+    # Mitsuba 3 loads the file and renders the protocol's sphere close to gonio's render of the table
+    psnr = mitsuba_render_psnr(read_merl(result["table"]), {"type": "measured", "filename": str(bsdf)})
+    assert psnr >= 35
