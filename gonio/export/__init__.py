@@ -1,0 +1,1 @@
+"""Exports of a table to renderers and interchange formats (issue 14)."""

@@ -1,0 +1,555 @@
+"""Analytic materials fitted to a MERL table: the parameters renderers share.
+
+Production renderers and interchange formats (MaterialX standard_surface,
+glTF 2.0 metallic-roughness, Mitsuba 3's ``principled`` plugin) take a handful
+of artist parameters, not a table.  This module evaluates two such models
+into MERL tables with our own numpy code and fits their parameters to a
+measured table:
+
+``principled``
+    Mitsuba 3's ``principled`` BSDF (Burley's Disney BRDF as Mitsuba 3.9
+    implements it) restricted to opaque isotropic reflection: Burley diffuse
+    with its retro-reflection term, a GGX specular lobe whose Fresnel blends
+    the exact dielectric Fresnel of ``eta(specular)`` with Schlick's towards
+    ``base_color`` by ``metallic``, an untinted sheen, and a GTR1 clearcoat.
+    :func:`principled_brdf` reproduces the plugin's ``eval`` divided by
+    ``cos theta_o`` term by term, including where Mitsuba departs from the
+    Disney notes (its clearcoat has no ``1 / (4 cos_i cos_o)``; its sheen is
+    not divided by pi), because a parameter set must mean the same picture
+    in our render and in Mitsuba's (tested against ``mi.load_dict(...).eval``).
+``ggx``
+    The glTF 2.0 core BRDF (appendix B of the specification): Lambert diffuse
+    and a height-correlated Smith GGX lobe with Schlick Fresnel, mixed by
+    ``metallic``; dielectric ``F0 = 0.08 * specular`` as in the principled
+    model (``specular = 0.5`` is glTF's default ``F0 = 0.04``).
+
+Both use ``alpha = roughness**2``.  The fit (:func:`fit_table`) minimises
+the EVALUATION.md Metric 3 loss, ``log(1 + rho_hat cos_i) - log(1 + rho
+cos_i)`` over the table's valid cells, on a random subsample of them (30,000
+cells by default: a fit takes a few seconds), by bounded least squares from
+a few starting points, and reports the fitted model's Metric 1 and Metric 3
+against the whole table::
+
+    from gonio.export.analytic import fit_table, model_table
+    from gonio.reconstruction.materials import material_table
+
+    table = material_table("merl/dark-red-paint")
+    fit = fit_table(table, model="principled")
+    print(fit.params, fit.render_psnr)       # MaterialParams(...), dB
+    approx = model_table(fit.params)         # (90, 90, 180, 3), the fitted model as a table
+
+An analytic model cannot represent what is not in it: anisotropy (MERL is
+isotropic, so no loss there), retro-reflection beyond Burley's term, the
+asymmetric or multi-lobe highlights of pearlescent and metallic-flake paints,
+the colour shift of a highlight with angle, and the sharp grazing peaks of
+satins and velvets.  The bench (``gonio bench export``) lists the worst
+materials by Metric 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import numpy as np
+
+from ..errors import GonioError
+from ..reconstruction.geometry import geometric_valid_mask, io_from_half_diff, valid_mask
+from ..reconstruction.grid import CHANNEL_SCALE, TABLE_SHAPE, cell_angles
+from ..reconstruction.metrics import log_rmse, render_psnr, sphere_geometry
+
+__all__ = ["MODELS", "FitError", "FitResult", "MaterialParams", "fit_table", "ggx_brdf", "model_brdf",
+           "model_table", "principled_brdf", "specular_to_eta"]
+
+#: The models :func:`fit_table` and :func:`model_table` know.
+MODELS = ("principled", "ggx")
+
+#: Parameters each model fits, in the fit's vector order after the three ``base_color`` channels.
+_FITTED = {
+    "principled": ("metallic", "roughness", "specular", "sheen", "clearcoat", "clearcoat_gloss"),
+    "ggx": ("metallic", "roughness", "specular"),
+}
+
+#: Bounds of the fitted parameters.  ``specular`` stays above 0 because Mitsuba's principled plugin turns
+#: its whole specular lobe (metallic part included) off at ``eta = 1``; ``roughness`` has a floor where
+#: Mitsuba clamps ``alpha`` to 0.001 anyway.
+_BOUNDS = {
+    "base_color": (0.0, 1.0),
+    "metallic": (0.0, 1.0),
+    "roughness": (0.0316, 1.0),
+    "specular": (0.01, 1.0),
+    "sheen": (0.0, 1.0),
+    "clearcoat": (0.0, 1.0),
+    "clearcoat_gloss": (0.0, 1.0),
+}
+
+#: Loss evaluations of each starting point before the best one is refined.
+SCOUT_EVALUATIONS = 12
+
+#: Cells of the table the fit looks at, drawn among its valid cells.
+DEFAULT_CELLS = 8_000
+
+
+class FitError(GonioError, ValueError):
+    """A fit or a model evaluation cannot run as asked (unknown model, out-of-range parameter, bad table)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MaterialParams:
+    """Parameters of an analytic material, in the units MaterialX, glTF and Mitsuba share.
+
+    Attributes
+    ----------
+    base_color : tuple of 3 floats
+        Linear RGB in [0, 1]: the diffuse albedo of a dielectric, the normal-incidence
+        reflectance of a metal.
+    metallic : float
+        0 dielectric, 1 metal, in between a blend.
+    roughness : float
+        Perceptual roughness; the GGX width is ``alpha = roughness**2``.
+    specular : float
+        Dielectric reflectance at normal incidence is ``0.08 * specular``
+        (0.5 is ``F0 = 0.04``, index of refraction 1.5; :func:`specular_to_eta`).
+    sheen, clearcoat, clearcoat_gloss : float
+        Principled model only (0 for ``ggx``): weight of the grazing sheen lobe, weight of the second
+        (GTR1) specular lobe, and its glossiness (GTR1 ``alpha`` from 0.1 at 0 to 0.001 at 1).
+    model : str
+        ``"principled"`` or ``"ggx"``: which BRDF the numbers are for.
+    """
+
+    base_color: tuple = (0.5, 0.5, 0.5)
+    metallic: float = 0.0
+    roughness: float = 0.5
+    specular: float = 0.5
+    sheen: float = 0.0
+    clearcoat: float = 0.0
+    clearcoat_gloss: float = 0.0
+    model: str = "principled"
+
+    def __post_init__(self):
+        if self.model not in MODELS:
+            raise FitError(f"unknown model {self.model!r}; choose from {', '.join(MODELS)}")
+        color = tuple(float(c) for c in np.ravel(self.base_color))
+        if len(color) != 3:
+            raise FitError(f"base_color must have 3 channels (linear RGB), got {len(color)}")
+        object.__setattr__(self, "base_color", color)
+        for name in ("metallic", "roughness", "specular", "sheen", "clearcoat", "clearcoat_gloss"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        for name, value in [("base_color", c) for c in color] + [
+                (n, getattr(self, n)) for n in ("metallic", "roughness", "specular", "sheen", "clearcoat",
+                                                "clearcoat_gloss")]:
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise FitError(f"{name} must be a number in [0, 1], got {value!r}")
+        if self.model == "ggx" and (self.sheen or self.clearcoat):
+            raise FitError("the ggx model has no sheen or clearcoat; use model='principled'")
+
+    @property
+    def eta(self) -> float:
+        """Index of refraction the ``specular`` value stands for (:func:`specular_to_eta`)."""
+        return specular_to_eta(self.specular)
+
+    def to_dict(self) -> dict:
+        """A JSON-able dict (``base_color`` as a list), the form ``gonio fit --json`` prints."""
+        data = dataclasses.asdict(self)
+        data["base_color"] = list(self.base_color)
+        data["eta"] = self.eta
+        return data
+
+    @classmethod
+    def from_dict(cls, data) -> MaterialParams:
+        """The inverse of :meth:`to_dict` (``eta`` is derived, so ignored)."""
+        try:
+            fields = {f.name for f in dataclasses.fields(cls)}
+            return cls(**{k: v for k, v in dict(data).items() if k in fields})
+        except (TypeError, ValueError) as error:
+            if isinstance(error, FitError):
+                raise
+            raise FitError(f"bad material parameters: {error}") from None
+
+
+def specular_to_eta(specular: float) -> float:
+    """Index of refraction of a ``specular`` value: ``((eta - 1) / (eta + 1))**2 = 0.08 specular``.
+
+    The Disney convention, as Mitsuba's principled plugin converts it
+    (``eta = 2 / (1 - sqrt(0.08 specular)) - 1``); MaterialX ``specular_IOR``
+    and glTF ``KHR_materials_ior`` take this ``eta``.
+    """
+    return 2.0 / (1.0 - math.sqrt(0.08 * float(specular))) - 1.0
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+class _Geometry:
+    """The four cosines an isotropic BRDF of these models depends on, per direction pair.
+
+    ``cos_i``, ``cos_o`` (directions against the normal), ``cos_h`` (half
+    vector against the normal) and ``cos_d`` (half vector against either
+    direction), each of shape (N,).
+    """
+
+    def __init__(self, wi, wo):
+        wi = np.asarray(wi, dtype=float)
+        wo = np.asarray(wo, dtype=float)
+        h = wi + wo
+        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
+        self.cos_i = wi[..., 2]
+        self.cos_o = wo[..., 2]
+        self.cos_h = h[..., 2]
+        self.cos_d = np.sum(wi * h, axis=-1)
+
+
+@functools.lru_cache(maxsize=1)
+def _valid_cells_geometry():
+    """Geometry of every geometrically valid cell, kept: :func:`model_table` of many fits reuses it."""
+    cells = np.flatnonzero(geometric_valid_mask().reshape(-1))
+    return cells, _cells_geometry(cells)
+
+
+def _cells_geometry(flat_index):
+    theta_h, theta_d, phi_d = cell_angles(flat_index)
+    wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
+    return _Geometry(wi, wo)
+
+
+def _schlick_weight(cos):
+    m = np.clip(1.0 - cos, 0.0, 1.0)
+    return m ** 5
+
+
+def _ggx_d(cos_h, alpha):
+    cos2 = cos_h * cos_h
+    denom = cos2 * (alpha * alpha - 1.0) + 1.0
+    return alpha * alpha / (np.pi * denom * denom)
+
+
+def _smith_g1(cos_v, cos_vm, alpha):
+    """Separable Smith G1 of GGX as Mitsuba's microfacet class: ``2 / (1 + sqrt(1 + alpha^2 tan^2))``."""
+    cos2 = np.maximum(cos_v * cos_v, 1e-300)
+    tan2 = np.maximum(1.0 - cos2, 0.0) / cos2
+    g = 2.0 / (1.0 + np.sqrt(1.0 + alpha * alpha * tan2))
+    return np.where(cos_vm * cos_v <= 0.0, 0.0, g)
+
+
+def _fresnel_dielectric(cos, eta):
+    """Unpolarised Fresnel reflectance of light from outside onto a dielectric of index ``eta`` (> 1)."""
+    cos = np.abs(cos)
+    sin_t2 = (1.0 - cos * cos) / (eta * eta)
+    cos_t = np.sqrt(np.maximum(1.0 - sin_t2, 0.0))
+    a_s = (cos - eta * cos_t) / (cos + eta * cos_t)
+    a_p = (cos_t - eta * cos) / (cos_t + eta * cos)
+    r = 0.5 * (a_s * a_s + a_p * a_p)
+    return np.where(cos == 0.0, 1.0, r)
+
+
+def _gtr1_d(cos_h, alpha):
+    a2 = alpha * alpha
+    d = (a2 - 1.0) / (np.pi * np.log(a2) * (1.0 + (a2 - 1.0) * cos_h * cos_h))
+    return np.where(d * cos_h > 1e-20, d, 0.0)
+
+
+def _as_arrays(params):
+    """The parameter fields as numbers; ``base_color`` an array of shape (3,)."""
+    return np.asarray(params.base_color, dtype=float), params
+
+
+def principled_brdf(params: MaterialParams, geometry) -> np.ndarray:
+    """Mitsuba 3's ``principled`` BRDF (opaque, isotropic) at direction pairs, in 1/sr, shape (N, 3).
+
+    Term by term the plugin's ``eval`` over ``cos theta_o`` with
+    ``spec_trans = anisotropic = flatness = spec_tint = sheen_tint = 0``.
+    Zero where either direction is at or below the horizon.
+    """
+    base, p = _as_arrays(params)
+    g = geometry
+    cos_i, cos_o, cos_h, cos_d = g.cos_i, g.cos_o, g.cos_h, g.cos_d
+    above = (cos_i > 0.0) & (cos_o > 0.0)
+    eta = specular_to_eta(p.specular)
+    alpha = max(0.001, p.roughness ** 2)
+    metallic = p.metallic
+
+    # Main specular lobe: F D G / (4 cos_i cos_o).
+    f_diel = _fresnel_dielectric(cos_d, eta)
+    fresnel = (1.0 - metallic) * f_diel[:, None]
+    if metallic > 0.0:
+        w = _schlick_weight(np.abs(cos_d))[:, None]
+        fresnel = fresnel + metallic * (base + (1.0 - base) * w)
+    d = _ggx_d(cos_h, alpha)
+    d = np.where(d * cos_h > 1e-20, d, 0.0)
+    gg = _smith_g1(cos_i, cos_d, alpha) * _smith_g1(cos_o, cos_d, alpha)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spec = np.where(above & (f_diel > 0.0), d * gg / (4.0 * cos_i * cos_o), 0.0)
+    value = fresnel * spec[:, None]
+
+    # Diffuse with retro-reflection (Burley), and the untinted sheen.
+    diffuse_weight = 1.0 - metallic
+    if diffuse_weight > 0.0:
+        fo = _schlick_weight(np.abs(cos_o))
+        fi = _schlick_weight(np.abs(cos_i))
+        f_diff = (1.0 - 0.5 * fi) * (1.0 - 0.5 * fo)
+        rr = 2.0 * p.roughness * cos_d * cos_d
+        f_retro = rr * (fo + fi + fo * fi * (rr - 1.0))
+        lobe = np.where(above, diffuse_weight * (f_diff + f_retro) / np.pi, 0.0)
+        value = value + lobe[:, None] * base
+        if p.sheen > 0.0:
+            sheen = np.where(above, p.sheen * diffuse_weight * _schlick_weight(np.abs(cos_d)), 0.0)
+            value = value + sheen[:, None]
+
+    # Clearcoat: Mitsuba's eval is 0.25 clearcoat F D G |cos_o|, so the BRDF has no 1/(4 cos_i cos_o).
+    if p.clearcoat > 0.0:
+        alpha_cc = 0.1 + (0.001 - 0.1) * p.clearcoat_gloss
+        f_cc = 0.04 + 0.96 * _schlick_weight(np.abs(cos_d))
+        d_cc = _gtr1_d(cos_h, alpha_cc)
+        g_cc = _smith_g1(cos_i, cos_d, 0.25) * _smith_g1(cos_o, cos_d, 0.25)
+        coat = np.where(above, 0.25 * p.clearcoat * f_cc * d_cc * g_cc, 0.0)
+        value = value + coat[:, None]
+    return value
+
+
+def ggx_brdf(params: MaterialParams, geometry) -> np.ndarray:
+    """The glTF 2.0 metallic-roughness BRDF at direction pairs, in 1/sr, shape (N, 3).
+
+    ``mix(dielectric, metal, metallic)`` with ``metal = F(base_color) * V * D``
+    and ``dielectric = (1 - F(F0)) * base_color / pi + F(F0) * V * D``,
+    ``F0 = 0.08 specular``, Schlick ``F`` at ``cos_d``, GGX ``D`` and the
+    height-correlated Smith visibility ``V`` (which includes ``1 / (4 cos_i cos_o)``).
+    """
+    base, p = _as_arrays(params)
+    g = geometry
+    cos_i, cos_o, cos_h, cos_d = g.cos_i, g.cos_o, g.cos_h, g.cos_d
+    above = (cos_i > 0.0) & (cos_o > 0.0)
+    alpha = max(0.001, p.roughness ** 2)
+    a2 = alpha * alpha
+    ci, co = np.maximum(cos_i, 0.0), np.maximum(cos_o, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vis = 0.5 / (ci * np.sqrt(co * co * (1.0 - a2) + a2) + co * np.sqrt(ci * ci * (1.0 - a2) + a2))
+    spec = np.where(above, vis * _ggx_d(cos_h, alpha), 0.0)
+    w = _schlick_weight(np.abs(cos_d))
+    f0 = 0.08 * p.specular
+    f_diel = f0 + (1.0 - f0) * w
+    dielectric = (1.0 - f_diel)[:, None] * base / np.pi + (f_diel * spec)[:, None]
+    metal = (base + (1.0 - base) * w[:, None]) * spec[:, None]
+    value = (1.0 - p.metallic) * dielectric + p.metallic * metal
+    return np.where(above[:, None], value, 0.0)
+
+
+_BRDF = {"principled": principled_brdf, "ggx": ggx_brdf}
+
+
+def model_brdf(params: MaterialParams, wi, wo) -> np.ndarray:
+    """The BRDF of ``params.model`` at unit directions ``wi``, ``wo`` (N, 3) in the local frame (normal +z).
+
+    Returns an array (N, 3) in 1/sr (not multiplied by any cosine).
+    """
+    wi = np.atleast_2d(np.asarray(wi, dtype=float))
+    wo = np.atleast_2d(np.asarray(wo, dtype=float))
+    return _BRDF[params.model](params, _Geometry(wi, wo))
+
+
+def _model_cells(params, flat_index):
+    geometry = _cells_geometry(flat_index)
+    return _BRDF[params.model](params, geometry)
+
+
+def model_table(params: MaterialParams) -> np.ndarray:
+    """The model evaluated on the MERL grid: a (90, 90, 180, 3) table, cells below the horizon missing.
+
+    Each cell holds the BRDF at the cell's grid angles (``phi_h = 0``), as
+    the MERL files sample it; missing cells hold ``-CHANNEL_SCALE`` (what
+    reading a ``-1`` of a MERL file gives), so the table writes and renders
+    like a measured one.
+    """
+    if not isinstance(params, MaterialParams):
+        raise FitError(f"model_table takes MaterialParams, got {type(params).__name__}")
+    cells, geometry = _valid_cells_geometry()
+    table = np.empty((int(np.prod(TABLE_SHAPE[:3])), 3))
+    table[:] = -CHANNEL_SCALE
+    table[cells] = _BRDF[params.model](params, geometry)
+    return table.reshape(TABLE_SHAPE)
+
+
+@functools.lru_cache(maxsize=1)
+def _render_cells():
+    """Every cell the three protocol renders read (what Metric 1 of a candidate depends on)."""
+    geom = sphere_geometry()
+    cells = np.unique(np.concatenate(geom.cells))
+    cells.setflags(write=False)
+    return cells
+
+
+def _render_table(params) -> np.ndarray:
+    """A table holding the model only at the cells the renders read: Metric 1 of it is the full table's."""
+    cells = _render_cells()
+    table = np.zeros((int(np.prod(TABLE_SHAPE[:3])), 3))
+    table[cells] = _model_cells(params, cells)
+    return table.reshape(TABLE_SHAPE)
+
+
+# --------------------------------------------------------------------------- fit
+
+
+@dataclasses.dataclass
+class FitResult:
+    """What :func:`fit_table` found.
+
+    Attributes
+    ----------
+    params : MaterialParams
+    render_psnr : float
+        Metric 1 (dB) of the model's table against the fitted table (the reference).
+    log_rmse : float
+        Metric 3 of the model's table against the fitted table, over all its valid cells:
+        the loss the fit minimises (on a subsample).
+    seconds : float
+        Wall time of the fit (subsample, optimisation and the two metrics).
+    cells : int
+        Valid cells the fit looked at.
+    """
+
+    params: MaterialParams
+    render_psnr: float
+    log_rmse: float
+    seconds: float
+    cells: int
+
+    def to_dict(self) -> dict:
+        """JSON-able: ``{"model", "params", "render_psnr", "log_rmse", "seconds", "cells"}``."""
+        return {"model": self.params.model, "params": self.params.to_dict(), "render_psnr": self.render_psnr,
+                "log_rmse": self.log_rmse, "seconds": self.seconds, "cells": self.cells}
+
+
+def _check_table(table):
+    try:
+        table = np.asarray(table, dtype=float)
+    except (TypeError, ValueError):
+        raise FitError("the table must be a numeric array of shape (90, 90, 180, 3)") from None
+    if table.shape != TABLE_SHAPE:
+        raise FitError(f"the table must have shape {TABLE_SHAPE}, got {table.shape}")
+    if not np.all(np.isfinite(table)):
+        raise FitError("the table holds NaN or infinite values; a measured table has finite values "
+                       "(missing cells negative)")
+    return table
+
+
+def _vector_to_params(x, model):
+    names = _FITTED[model]
+    values = dict(zip(names, (float(v) for v in x[3:])))
+    return MaterialParams(base_color=tuple(float(v) for v in x[:3]), model=model, **values)
+
+
+def _starts(model, albedo):
+    """Starting points: dielectric and metal, rough and glossy, coated (the loss has several basins)."""
+    base = np.clip(albedo, 0.02, 0.95)
+    starts = []
+    for metallic, roughness, clearcoat in ((0.0, 0.5, 0.0), (0.0, 0.2, 0.0), (1.0, 0.4, 0.0), (1.0, 0.1, 0.0),
+                                           (0.0, 0.5, 0.5)):
+        if clearcoat and model != "principled":
+            continue
+        x = {"metallic": metallic, "roughness": roughness, "specular": 0.5, "sheen": 0.0, "clearcoat": clearcoat,
+             "clearcoat_gloss": 0.7}
+        color = np.clip(base * (3.0 if metallic else 1.0), 0.02, 0.98)
+        starts.append(np.concatenate([color, [x[n] for n in _FITTED[model]]]))
+    return starts
+
+
+def loss_scale(values) -> float:
+    """The brightness ``s`` the fit's loss ``log(1 + rho cos / s)`` divides by (``s = 1`` is Metric 3 exactly).
+
+    Metric 3's ``log(1 + x)`` is logarithmic only where ``x = rho cos`` is
+    well above 1, so on a dark material (most of MERL: diffuse ``rho cos``
+    about 0.01-0.1) it is a linear loss that the highlight dominates and
+    the body colour hardly counts.  Dividing by a scale tied to the
+    material's own body brightness (a fifth of the median of ``rho cos``
+    over the valid cells) makes the loss relative (logarithmic) for
+    everything but the darkest cells, as the tone-mapped renders of Metric 1
+    judge it, and keeps the highlight compressed.  A high percentile would
+    not do: some measured metals (chrome-steel) hold huge grazing values in
+    a tenth of their cells.
+    """
+    values = np.asarray(values, dtype=float)
+    middle = float(np.median(values)) if values.size else 0.0
+    return max(middle * LOSS_SCALE_FRACTION, 1e-6)
+
+
+#: :func:`loss_scale` is this share of the median of ``rho cos``.
+LOSS_SCALE_FRACTION = 0.2
+
+
+def fit_table(table, model: str = "principled", *, cells: int = DEFAULT_CELLS, seed: int = 0,
+              max_evaluations: int = 100) -> FitResult:
+    """Fit an analytic model to a MERL table in the log domain, cosine-weighted (Metric 3's loss).
+
+    Parameters
+    ----------
+    table : array_like, shape (90, 90, 180, 3)
+        Reflectance in 1/sr, missing cells negative.
+    model : {"principled", "ggx"}
+    cells : int
+        Valid cells drawn (without replacement, ``seed``) for the loss; the
+        fit's cost is linear in it.  All valid cells when the table has fewer.
+    seed : int
+        Seed of the subsample.
+    max_evaluations : int
+        Budget of loss evaluations of the refinement of the best start (each start first gets
+        :data:`SCOUT_EVALUATIONS`).
+
+    Returns
+    -------
+    FitResult
+        The parameters of the best of a few starts, with Metric 1 and Metric 3
+        of the fitted model against the whole table.
+
+    Raises
+    ------
+    FitError
+        Unknown model, a table of the wrong shape or with NaN, or a table
+        with no valid (non-negative) cell.
+    """
+    from scipy.optimize import least_squares
+
+    start_time = time.perf_counter()
+    if model not in MODELS:
+        raise FitError(f"unknown model {model!r}; choose from {', '.join(MODELS)}")
+    if int(cells) < 100:
+        raise FitError(f"cells must be at least 100, got {cells}")
+    table = _check_table(table)
+    flat = table.reshape(-1, 3)
+    valid = np.flatnonzero(valid_mask(flat) & geometric_valid_mask().reshape(-1))
+    if valid.size == 0:
+        raise FitError("the table has no valid cell (every cell negative): nothing to fit")
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(valid, size=min(int(cells), valid.size), replace=False))
+    geometry = _cells_geometry(chosen)
+    cos = np.clip(geometry.cos_i, 0.0, 1.0)[:, None]
+    scale = loss_scale(flat[chosen] * cos)
+    cos = cos / scale
+    target = np.log1p(flat[chosen] * cos)
+    brdf = _BRDF[model]
+
+    names = ("base_color",) * 3 + _FITTED[model]
+    lower = np.array([_BOUNDS[n][0] for n in names])
+    upper = np.array([_BOUNDS[n][1] for n in names])
+
+    def residuals(x):
+        value = brdf(_vector_to_params(np.clip(x, lower, upper), model), geometry)
+        return (np.log1p(value * cos) - target).ravel()
+
+    # A diffuse albedo guess from the cells far from the highlight (theta_h > 40 degrees).
+    far = geometry.cos_h < math.cos(math.radians(40.0))
+    albedo = np.median(flat[chosen][far], axis=0) * np.pi if np.any(far) else np.full(3, 0.3)
+    # A short run from every start, then the best one refined: most of the time goes to the one basin kept.
+    def solve(x0, budget):
+        return least_squares(residuals, np.clip(x0, lower, upper), bounds=(lower, upper), method="trf",
+                             x_scale="jac", max_nfev=budget, diff_step=1e-4, tr_solver="lsmr")
+
+    scouts = [solve(x0, SCOUT_EVALUATIONS) for x0 in _starts(model, albedo)]
+    best = min(scouts, key=lambda r: r.cost)
+    refined = solve(best.x, max_evaluations)
+    best = refined if refined.cost <= best.cost else best
+    params = _vector_to_params(np.clip(best.x, lower, upper), model)
+    psnr = render_psnr(table, _render_table(params))
+    metric3 = log_rmse(table, model_table(params))
+    return FitResult(params=params, render_psnr=psnr, log_rmse=metric3,
+                     seconds=time.perf_counter() - start_time, cells=int(chosen.size))
