@@ -1,1 +1,1 @@
-"""Exports of a table to renderers and interchange formats (issue 14)."""
+"""Take a table to the renderer: writers of measured and analytic formats (issue 14)."""
