@@ -548,7 +548,9 @@ def fit_table(table, model: str = "principled", *, cells: int = DEFAULT_CELLS, s
     best = min(scouts, key=lambda r: r.cost)
     refined = solve(best.x, max_evaluations)
     best = refined if refined.cost <= best.cost else best
-    params = _vector_to_params(np.clip(best.x, lower, upper), model)
+    x = np.clip(best.x, lower, upper)
+    x = np.where(np.abs(x) < 1e-6, 0.0, x)  # an unused lobe's 1e-11 is a 0 in every format
+    params = _vector_to_params(np.clip(x, lower, upper), model)
     psnr = render_psnr(table, _render_table(params))
     metric3 = log_rmse(table, model_table(params))
     return FitResult(params=params, render_psnr=psnr, log_rmse=metric3,
