@@ -75,17 +75,53 @@ def test_the_merl_export_is_the_table_with_its_record(finished):
     assert record["output"]["bytes"] == len(export.content)
 
 
-def test_every_format_is_offered_and_a_bad_one_is_refused(finished, tmp_path):
+def _loads(name, path):
+    """The format's own consumer takes the file: Mitsuba 3, MaterialX's validation, pygltflib, our MERL reader."""
+    if name == "merl":
+        return np.isfinite(read_merl(path)).all()
+    if name == "materialx":
+        from gonio.export.materialx_doc import validate_materialx
+
+        validate_materialx(path.read_text())
+        return True
+    if name == "gltf":
+        import pygltflib
+
+        return len(pygltflib.GLTF2().load(str(path)).materials) == 1
+    import mitsuba as mi
+
+    mi.set_variant("scalar_rgb")
+    if name == "mitsuba":
+        return mi.load_dict({"type": "measured", "filename": str(path)}) is not None
+    return mi.load_string(path.read_text()) is not None
+
+
+def test_every_format_is_offered_and_its_consumer_takes_it(finished, tmp_path):
+    url, run, _, _ = finished
+    with client(url, token=None) as http:
+        for name, spec in FORMATS.items():
+            response = http.get(f"/runs/{run}/export", params={"format": name})
+            assert response.status_code == 200, (name, response.text)
+            assert response.headers["content-type"].startswith(spec.media_type)
+            assert f'filename="run-{run}{spec.suffix}"' in response.headers["content-disposition"]
+            path = tmp_path / f"run{spec.suffix}"
+            path.write_bytes(response.content)
+            assert _loads(name, path), name
+            record = http.get(f"/runs/{run}/provenance", params={"format": name}).json()
+            assert record["output"]["format"] == name
+            assert record["output"]["sha256"] == hashlib.sha256(response.content).hexdigest()
+            assert (record.get("fit") is not None) == spec.fitted
+            if spec.fitted:
+                assert record["fit"]["model"] == "principled" and record["fit"]["render_psnr_against_table"] > 20
+                assert "&model=principled" in response.headers["link"]
+        fits = {http.get(f"/runs/{run}/provenance", params={"format": name}).json()["fit"]["seconds"]
+                for name in ("materialx", "gltf", "mitsuba-scene")}
+        assert len(fits) == 1  # one fit of the estimate serves the three fitted formats
+
+
+def test_bad_formats_models_and_runs_are_refused(finished):
     url, run, created, _ = finished
     with client(url, token=None) as http:
-        for name in FORMATS:
-            response = http.get(f"/runs/{run}/export", params={"format": name})
-            assert response.status_code in (200, 501), (name, response.text)
-            if response.status_code == 200:
-                assert response.headers["content-type"].startswith(FORMATS[name].media_type)
-                assert response.content
-            else:  # a writer of issue 14 that is not merged in this build
-                assert "not available" in response.json()["detail"]
         for params, named in (({"format": "obj"}, "format"), ({"format": "merl", "model": "phong"}, "model")):
             bad = http.get(f"/runs/{run}/export", params=params)
             assert bad.status_code == 422 and named in bad.json()["detail"], bad.text
@@ -95,13 +131,10 @@ def test_every_format_is_offered_and_a_bad_one_is_refused(finished, tmp_path):
         # a run never started: no table to export (409), but its record of plan and rig is there
         no_table = http.get(f"/runs/{created}/export")
         assert no_table.status_code == 409 and "no reconstructed table yet" in no_table.json()["detail"]
+        assert http.get(f"/runs/{created}/provenance", params={"format": "gltf"}).status_code == 409
         early = http.get(f"/runs/{created}/provenance")
         assert early.status_code == 200, early.text
         assert early.json()["reconstruction"] is None and early.json()["source"]["readings"] == 0
-        merl = http.get(f"/runs/{run}/export", params={"format": "merl"})
-    path = tmp_path / "run.binary"
-    path.write_bytes(merl.content)
-    assert np.isfinite(read_merl(path)).all()
 
 
 def test_exports_are_made_once_per_estimate(finished):

@@ -257,3 +257,75 @@ def test_gonio_export_mitsuba_carries_the_record_and_mitsuba_renders_it(demo, tm
     # Mitsuba 3 loads the file and renders the protocol's sphere close to gonio's render of the table
     psnr = mitsuba_render_psnr(read_merl(result["table"]), {"type": "measured", "filename": str(bsdf)})
     assert psnr >= 35
+
+
+@pytest.fixture(scope="module")
+def plastic_fit():
+    """A small principled fit of the glossy plastic (2,000 cells: a few seconds), shared by the fitted formats."""
+    from gonio.export.analytic import fit_table
+
+    return fit_table(builtin_table("glossy-plastic"), "principled", cells=2000, max_evaluations=40)
+
+
+def _without_output(record):
+    return {key: value for key, value in record.items() if key != "output"}
+
+
+def _without_nulls(value):
+    if isinstance(value, dict):
+        return {key: _without_nulls(item) for key, item in value.items() if item is not None}
+    if isinstance(value, list):
+        return [_without_nulls(item) for item in value]
+    return value
+
+
+def test_the_fitted_formats_carry_the_record_and_their_consumers_take_them(tmp_path, plastic_fit):
+    import dataclasses
+
+    import MaterialX as mx
+    import mitsuba as mi
+    import pygltflib
+
+    from gonio.export.materialx_doc import validate_materialx
+
+    mi.set_variant("scalar_rgb")
+    table = builtin_table("glossy-plastic")
+    record = table_record("glossy-plastic", table=table)
+    written = {}
+    for name in ("materialx", "gltf", "mitsuba-scene"):
+        path = tmp_path / f"plastic{FORMATS[name].suffix}"
+        written[name] = (path, export_table(table, name, path, record, fit=plastic_fit))
+        sidecar = read_sidecar(sidecar_path(path))
+        assert sidecar == json.loads(json.dumps(written[name][1]))  # what export_table returned is the sidecar
+        assert sidecar["fit"]["params"] == json.loads(json.dumps(dataclasses.asdict(plastic_fit.params)))
+        assert sidecar["fit"]["render_psnr_against_table"] == pytest.approx(plastic_fit.render_psnr)
+        assert sidecar["output"]["record_embedded"] and sidecar["output"]["sha256"] == file_digest(path)
+    # MaterialX: the library validates it; the record is the root's gonio_provenance attribute
+    path, sidecar = written["materialx"]
+    text = path.read_text()
+    validate_materialx(text)
+    doc = mx.createDocument()
+    mx.readFromXmlString(doc, text)
+    assert json.loads(doc.getAttribute("gonio_provenance")) == json.loads(json.dumps(_without_output(sidecar)))
+    # glTF: pygltflib loads it; the record is in the material's extras
+    path, sidecar = written["gltf"]
+    gltf = pygltflib.GLTF2().load(str(path))
+    assert len(gltf.materials) == 1
+    # (pygltflib leaves out null values when it writes, so the glTF copy lacks the record's nulls)
+    assert gltf.materials[0].extras["gonio"]["provenance"] == _without_nulls(_without_output(sidecar))
+    # Mitsuba scene: Mitsuba 3 loads the fragment; the record is the JSON of its comment
+    path, sidecar = written["mitsuba-scene"]
+    text = path.read_text()
+    assert mi.load_string(text) is not None
+    comment = text.split("gonio provenance (JSON):\n", 1)[1].split("\n-->", 1)[0]
+    assert json.loads(comment)["quantity"] == sidecar["quantity"]
+
+
+def test_gonio_export_fits_a_model_for_the_fitted_formats(tmp_path, capsys):
+    out = tmp_path / "metal.gltf"
+    assert main(["export", "rough-metal", "--format", "gltf", "--model", "ggx", "-o", str(out), "--json"]) == 0
+    printed = strict_json(capsys.readouterr().out)
+    assert printed["fit"]["model"] == "ggx" and printed["fit"]["params"]["model"] == "ggx"
+    assert printed["fit"]["render_psnr_against_table"] > 25  # rough-metal is a GGX conductor: the model fits it
+    assert printed["sha256"] == file_digest(out) and printed["sidecar"] == str(sidecar_path(out))
+    assert read_sidecar(sidecar_path(out))["fit"] == printed["fit"]
