@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gonio.acquisition.store import Store
+from gonio.export.provenance import file_digest, read_sidecar, sidecar_path
 from gonio.reconstruction.merl import read_merl
 from gonio.sim.launch import simulator
 
@@ -35,7 +36,7 @@ def test_plan_acquire_and_refuse_to_redo_a_completed_run(device, tmp_path):
     assert "Traceback" not in result.stderr
     record = strict_json(result.stdout)  # stdout is pure JSON
     assert list(record) == ["run", "state", "reason", "readings", "planned", "seconds", "readings_per_s",
-                            "error_estimate", "estimated_render_psnr", "metrics", "table", "method"]
+                            "error_estimate", "estimated_render_psnr", "metrics", "table", "method", "provenance"]
     assert record["state"] == "completed" and record["reason"] is None
     assert record["readings"] == record["planned"] == entries
     assert record["seconds"] > 0 and record["readings_per_s"] > 0
@@ -47,6 +48,12 @@ def test_plan_acquire_and_refuse_to_redo_a_completed_run(device, tmp_path):
 
     merl = read_merl(table)  # a valid MERL file: header and size checked by the reader
     assert merl.shape == (90, 90, 180, 3) and np.isfinite(merl).all()
+    # its provenance record beside it: the run's, tied to this very file
+    sidecar = read_sidecar(record["provenance"])
+    assert record["provenance"] == str(sidecar_path(table))
+    assert sidecar["source"]["run"] == record["run"] and sidecar["source"]["readings"] == entries
+    assert sidecar["output"]["sha256"] == file_digest(table) and sidecar["quantity"]["unit"] == "1/sr"
+    assert sidecar["reconstruction"]["method"] == record["method"]
 
     store = Store(db)
     run = store.get_run(record["run"])

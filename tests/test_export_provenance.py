@@ -228,7 +228,7 @@ def test_gonio_export_errors_are_one_line(tmp_path, demo, capsys):
         (("export", "--db", str(out / "demo.sqlite"), "--format", "merl", "-o", str(tmp_path / "x")),
          ("--db and --run go together",)),
         (("export", "--db", str(tmp_path / "none.sqlite"), "--run", "1", "--format", "merl", "-o",
-          str(tmp_path / "x")), ("no such file",)),
+          str(tmp_path / "x")), ("cannot be read (no such file)",)),
         (("export", "--db", str(out / "demo.sqlite"), "--run", "5", "--format", "merl", "-o", str(tmp_path / "x")),
          ("no run with id 5",)),
     ]
@@ -329,3 +329,16 @@ def test_gonio_export_fits_a_model_for_the_fitted_formats(tmp_path, capsys):
     assert printed["fit"]["render_psnr_against_table"] > 25  # rough-metal is a GGX conductor: the model fits it
     assert printed["sha256"] == file_digest(out) and printed["sidecar"] == str(sidecar_path(out))
     assert read_sidecar(sidecar_path(out))["fit"] == printed["fit"]
+
+
+def test_export_needs_no_mitsuba(tmp_path):
+    """The .bsdf writer is our numpy code: with mitsuba not importable, gonio export --format mitsuba still works."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['mitsuba'] = None\n"  # import mitsuba now raises ImportError
+            "from gonio.cli import main\n"
+            f"sys.exit(main(['export', 'fabric', '--format', 'mitsuba', '-o', {str(tmp_path / 'f.bsdf')!r}]))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert read_sidecar(sidecar_path(tmp_path / "f.bsdf"))["output"]["format"] == "mitsuba"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..files import check_path
 from . import options
 from .options import JSON_NOTE, UsageError, check_output, print_json
 
@@ -57,8 +58,7 @@ def _run_table(args):
     from ..export.provenance import final_table_path, run_record
     from ..reconstruction.merl import read_merl
 
-    if not args.db.is_file():
-        raise UsageError(f"store {args.db}: no such file")
+    check_path(args.db, lambda problem: UsageError(f"store {args.db}: {problem}"))
     with Store(args.db, read_only=True) as store:
         path = final_table_path(store, args.run)
         table = read_merl(path)
