@@ -211,6 +211,38 @@ def test_our_reader_evaluates_a_file_as_mitsubas_plugin_does(small_file):
     np.testing.assert_allclose(ours, theirs, rtol=2e-3, atol=1e-6 * theirs.max())
 
 
+def test_mitsuba_importance_sampling_of_a_file_is_unbiased(small_file):
+    """A path tracer samples the file (luminance and VNDF tables), not only evaluates it.
+
+    The albedo ``int f cos dwo`` from Mitsuba's ``sample`` weights must equal the integral of our
+    evaluation over the half-vector square (``dwo = 4 (wi . m) 2 pi^2 u sin(theta_m) du dv``): it
+    fails if the sampler cannot reach part of the hemisphere where f > 0 (a zero in the written
+    ``vndf`` or ``luminance`` densities), which eval-only renders would never show.
+    """
+    mi = mitsuba_render.load_mitsuba()
+    plugin = mitsuba_render.load_bsdf({"type": "measured", "filename": str(small_file)})
+    ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
+    rng = np.random.default_rng(5)
+    n = 500
+    u = (np.arange(n) + 0.5) / n
+    grid_u, grid_v = (a.reshape(-1) for a in np.meshgrid(u, u))
+    theta_m, phi_m = grid_u ** 2 * math.pi / 2, (2 * grid_v - 1) * math.pi
+    m = np.stack([np.sin(theta_m) * np.cos(phi_m), np.sin(theta_m) * np.sin(phi_m), np.cos(theta_m)], axis=-1)
+    for theta_i in (0.4, 1.2):
+        wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
+        si.wi = mi.Vector3f(*wi)
+        sampled = np.mean([np.array(plugin.sample(ctx, si, 0.5, mi.Point2f(*rng.random(2)))[1]) for _ in range(4000)],
+                          axis=0)
+        cos_m = m @ wi
+        wo = 2 * cos_m[:, None] * m - wi
+        ok = (cos_m > 0) & (wo[:, 2] > 0)
+        values = np.zeros((len(m), 3))
+        values[ok] = eval_bsdf(small_file, np.broadcast_to(wi, (ok.sum(), 3)), wo[ok])
+        jacobian = 4 * cos_m * 2 * math.pi ** 2 * grid_u * np.sin(theta_m)
+        quadrature = np.mean(values * jacobian[:, None], axis=0)
+        np.testing.assert_allclose(sampled, quadrature, rtol=0.03)
+
+
 def test_metadata_travels_in_the_description(small_file):
     record = read_bsdf_description(small_file)
     assert record["metadata"] == {"source": "merl/dark-red-paint", "n": 1}
