@@ -79,7 +79,8 @@ __all__ = [
     "read_bsdf",
     "read_bsdf_description",
     "eval_bsdf",
-    "bsdf_check",
+    "MeasuredBsdf",
+    "open_bsdf",
 ]
 
 #: Incident elevations tabulated (uniform over 0..pi/2, 2 degrees apart).  Measured on chrome-steel:
@@ -123,7 +124,8 @@ def _f32(array):
     return np.asarray(array, dtype=np.float32).astype(float)
 
 
-def _check_table(table):
+def check_table(table):
+    """``table`` as a float (90, 90, 180, 3) array, or a :class:`BsdfFormatError` saying why it cannot be exported."""
     try:
         table = np.asarray(table, dtype=float)
     except (TypeError, ValueError):
@@ -211,7 +213,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     BsdfFormatError
         Wrong shape, non-finite or all-missing table, metadata not JSON-able.
     """
-    table = _check_table(table)
+    table = check_table(table)
     if not (2 <= int(theta_i_count) <= 1024 and 2 <= int(sample_resolution) <= 1024):
         raise BsdfFormatError("theta_i_count and sample_resolution must be between 2 and 1024")
     description = _description(metadata)
@@ -332,8 +334,8 @@ def _load_fields(path):
     return fields
 
 
-class _Bsdf:
-    """A loaded file, ready to evaluate like the plugin."""
+class MeasuredBsdf:
+    """A ``.bsdf`` file loaded for evaluation as the plugin evaluates it (:func:`open_bsdf`)."""
 
     def __init__(self, fields, path):
         self.fields = fields
@@ -371,13 +373,18 @@ class _Bsdf:
         return np.where(active[..., None], spec, 0.0)
 
 
+def open_bsdf(path) -> MeasuredBsdf:
+    """A checked, loaded ``.bsdf`` file whose ``eval(wi, wo)`` is :func:`eval_bsdf` without reloading it."""
+    return MeasuredBsdf(_load_fields(path), path)
+
+
 def eval_bsdf(path, wi, wo) -> np.ndarray:
     """``f * cos(theta_o)`` of a ``.bsdf`` file at local directions ``wi``, ``wo`` (..., 3), without Mitsuba.
 
     The value Mitsuba's ``measured`` plugin ``eval`` returns (``wi`` its
     ``si.wi``), computed in float64 from the file's float32 tables.
     """
-    return _Bsdf(_load_fields(path), path).eval(wi, wo)
+    return open_bsdf(path).eval(wi, wo)
 
 
 def read_bsdf(path) -> np.ndarray:
@@ -397,7 +404,7 @@ def read_bsdf(path) -> np.ndarray:
         The file is missing, truncated, not a tensor file, spectral,
         anisotropic, or its fields do not fit together.
     """
-    bsdf = _Bsdf(_load_fields(path), path)
+    bsdf = open_bsdf(path)
     valid = geometric_valid_mask().reshape(-1)
     index = np.flatnonzero(valid)
     table = np.full((valid.size, 3), -1.0)
@@ -422,81 +429,3 @@ def read_bsdf_description(path) -> dict:
         return {"text": text}
     return record if isinstance(record, dict) else {"text": text}
 
-
-def _reader_images(bsdf):
-    """The three sphere images our reader makes of a loaded file (no Mitsuba): the plugin's render, in numpy."""
-    from .mitsuba_render import sphere_directions
-
-    images = []
-    for light in range(3):
-        pixels, view, light_dir = sphere_directions(light)
-        image = np.zeros((256 * 256, 3))
-        image[pixels] = bsdf.eval(view, light_dir)
-        images.append(image.reshape(256, 256, 3))
-    return images
-
-
-def bsdf_check(table, workdir, *, name: str = "material", metadata: dict | None = None) -> dict:
-    """One bench row for the ``.bsdf`` export of a table: write it, render it in Mitsuba, read it back.
-
-    Targets (a) and (d) of issue 14: Mitsuba 3 loads the file and renders
-    the protocol's sphere (Metric 1 against gonio's render of the table),
-    and our reader re-imports it (Metric 1 of the re-imported table, and of
-    our reader's own render against Mitsuba's, which shows the reader *is*
-    the plugin).
-
-    Parameters
-    ----------
-    table : array_like, shape (90, 90, 180, 3)
-    workdir : str or os.PathLike
-        Folder for the file (created if missing); the file is kept.
-    name : str
-        File stem (``NAME.bsdf``).
-    metadata : dict, optional
-        Provenance stored in the file.
-
-    Returns
-    -------
-    dict
-        ``file``, ``bytes``; ``render_psnr`` (Mitsuba vs gonio, mean over
-        the lights, dB) and ``render_psnr_per_light``; ``roundtrip_psnr``
-        (the re-imported table vs the table) and its per-light list;
-        ``reader_vs_mitsuba_psnr`` (our reader's render vs Mitsuba's);
-        ``seconds_write``, ``seconds_mitsuba`` (load and three renders),
-        ``seconds_read`` and ``seconds`` in all.
-    """
-    import time
-    from pathlib import Path
-
-    from ..reconstruction import metrics
-    from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images
-
-    start = time.perf_counter()
-    folder = Path(workdir)
-    folder.mkdir(parents=True, exist_ok=True)
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name)) or "material"
-    path = folder / f"{safe}.bsdf"
-    table = _check_table(table)
-    write_bsdf(table, path, metadata=metadata)
-    written = time.perf_counter()
-    images = render_all_mitsuba(load_bsdf({"type": "measured", "filename": str(path)}))
-    rendered = time.perf_counter()
-    reference = metrics.render_all(table)
-    per_light = render_psnr_of_images(reference, images)
-    back = read_bsdf(path)
-    read = time.perf_counter()
-    roundtrip = render_psnr_of_images(reference, metrics.render_all(back))
-    reader = render_psnr_of_images(images, _reader_images(_Bsdf(_load_fields(path), path)))
-    return {
-        "file": str(path),
-        "bytes": path.stat().st_size,
-        "render_psnr": float(np.mean(per_light)),
-        "render_psnr_per_light": [float(v) for v in per_light],
-        "roundtrip_psnr": float(np.mean(roundtrip)),
-        "roundtrip_psnr_per_light": [float(v) for v in roundtrip],
-        "reader_vs_mitsuba_psnr": float(np.mean(reader)),
-        "seconds_write": written - start,
-        "seconds_mitsuba": rendered - written,
-        "seconds_read": read - rendered,
-        "seconds": time.perf_counter() - start,
-    }
