@@ -308,7 +308,12 @@ def test_write_bsdf_refuses_bad_tables_and_metadata(tmp_path):
         write_bsdf(-np.ones((90, 90, 180, 3)), tmp_path / "x.bsdf")
     with pytest.raises(BsdfFormatError, match="JSON"):
         write_bsdf(good, tmp_path / "x.bsdf", metadata={"when": object()})
+    with pytest.raises(BsdfFormatError, match="must be a dict"):
+        write_bsdf(good, tmp_path / "x.bsdf", metadata=["not", "a", "record"])
     assert not (tmp_path / "x.bsdf").exists()
+    # numpy scalars and an infinite PSNR are made JSON-safe, as everywhere in gonio
+    write_bsdf(good, tmp_path / "ok.bsdf", metadata={"psnr": math.inf, "n": np.int64(3)}, **SMALL)
+    assert read_bsdf_description(tmp_path / "ok.bsdf")["metadata"] == {"psnr": None, "n": 3}
 
 
 def _rewrite(small_file, tmp_path, **changes):

@@ -66,6 +66,7 @@ import math
 import numpy as np
 
 from ..errors import GonioError
+from ..jsonable import jsonable
 from ..reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
 from ..reconstruction.grid import TABLE_SHAPE, cell_angles
 from .tensor_file import TensorFileError, read_tensor_file, write_tensor_file
@@ -144,7 +145,10 @@ def check_table(table):
 
 
 def _description(metadata):
-    record = {"written_by": "gonio", "quantity": "BRDF (1/sr), RGB, from a MERL table", "metadata": metadata}
+    """The ``description`` text: JSON, numpy scalars and non-finite floats made JSON-safe as everywhere in gonio."""
+    if metadata is not None and not isinstance(metadata, dict):
+        raise BsdfFormatError(f"metadata must be a dict (the provenance record) or None, got {type(metadata).__name__}")
+    record = {"written_by": "gonio", "quantity": "BRDF (1/sr), RGB, from a MERL table", "metadata": jsonable(metadata)}
     try:
         return json.dumps(record, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as error:
