@@ -31,6 +31,7 @@ from .. import __version__
 from ..errors import GonioError, one_line
 from .acquire import add_acquire, add_demo
 from .bench import add_bench
+from .fit import add_fit
 from .materials import add_materials
 from .options import PROG, Parser, UsageError
 from .prior import add_prior
@@ -54,7 +55,7 @@ ERROR_STATUS = (
 )
 
 #: Registration functions of the subcommands, in the order ``gonio --help`` lists them.
-COMMANDS = (add_render, add_eval, add_trial, add_materials, add_prior, add_bench, add_sim, add_rig, add_plan,
+COMMANDS = (add_render, add_eval, add_trial, add_fit, add_materials, add_prior, add_bench, add_sim, add_rig, add_plan,
             add_acquire, add_demo, add_serve)
 
 

@@ -25,7 +25,7 @@ def add_bench(sub):
     from .bench_prior import add_bench_prior
 
     for add in (add_bench_paper_table, add_bench_generalisation, add_bench_paper_blocks, add_bench_rig,
-                add_bench_service, add_bench_sim_quality, add_bench_prior):
+                add_bench_service, add_bench_sim_quality, add_bench_prior, add_bench_export):
         add(benches)
 
 
@@ -278,3 +278,48 @@ def cmd_bench_service(args):
           f"{'PASS' if data['poll_passed'] else 'FAIL'} (<= {service.TARGET_POLL_P99_MS:.0f} ms); streams "
           f"{'PASS' if data['streams_passed'] else 'FAIL'}; all targets {'PASS' if data['target_passed'] else 'FAIL'}")
     _print_outputs(args.out, service.NAME)
+
+
+def add_bench_export(benches):
+    from ..bench import export_report as report
+
+    p = benches.add_parser(
+        "export", help="issue 14: .bsdf in Mitsuba 3, principled fits of every MERL material, MaterialX/glTF",
+        description="For the seed materials: write the RGL .bsdf, render it with Mitsuba 3's measured plugin and "
+                    "read it back (targets (a), (d)). For every MERL material: fit the principled model "
+                    "(Metric 1 against the table, median and worst), render the fitted parameters with "
+                    "Mitsuba's principled plugin against gonio's render of them, and write MaterialX, glTF "
+                    "and Mitsuba files, each loaded by its consumer (targets (b), (c)). Targets: .bsdf Metric 1 "
+                    f">= {report.TARGET_BSDF_DB:g} dB, Mitsuba within {report.TARGET_AGREEMENT_DB:g} dB of gonio "
+                    f"on the fitted parameters, re-imported .bsdf within {report.TARGET_ROUNDTRIP_DB:g} dB. "
+                    "Needs Mitsuba 3 (pip install gonio[mitsuba]). About 15 s per material on a loaded 2-core "
+                    "machine.")
+    p.add_argument("--materials", nargs="+", default=None, metavar="NAME",
+                   help="MERL materials to fit (default all 100)")
+    p.add_argument("--limit", type=options.positive_int, default=None, metavar="N",
+                   help="only the first N of them")
+    p.add_argument("--bsdf-materials", nargs="*", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="MERL materials whose .bsdf export is checked (default the seed's six; none to skip)")
+    p.add_argument("--model", choices=("principled", "ggx"), default="principled",
+                   help="the fitted model (default principled)")
+    p.add_argument("--cells", type=options.positive_int, default=None, metavar="N",
+                   help="valid cells per fit (default the fit's default)")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="keep the written files (.bsdf, .mtlx, .gltf, .xml) in DIR (default: a temporary folder)")
+    _common_bench_options(p, tables=False)
+    p.set_defaults(func=cmd_bench_export)
+
+
+def cmd_bench_export(args):
+    from ..bench import common as bench_common
+    from ..bench import export
+    from ..bench import export_report as report
+
+    materials = args.materials if args.materials is not None else bench_common.list_materials("merl")
+    if args.limit is not None:
+        materials = materials[:args.limit]
+    data = export.run(fit_materials=materials, bsdf_materials=args.bsdf_materials, model=args.model,
+                      cells=args.cells, out=args.out, command=args.command, resume=args.resume, keep=args.keep)
+    for t in data["targets"]:
+        print(f"({t['id']}) {report.status(t)}: {t['target']}: {t['detail']}")
+    _print_outputs(args.out, export.NAME)

@@ -24,11 +24,14 @@ measured table:
     model (``specular = 0.5`` is glTF's default ``F0 = 0.04``).
 
 Both use ``alpha = roughness**2``.  The fit (:func:`fit_table`) minimises
-the EVALUATION.md Metric 3 loss, ``log(1 + rho_hat cos_i) - log(1 + rho
-cos_i)`` over the table's valid cells, on a random subsample of them (30,000
-cells by default: a fit takes a few seconds), by bounded least squares from
-a few starting points, and reports the fitted model's Metric 1 and Metric 3
-against the whole table::
+the EVALUATION.md Metric 3 loss in the log domain, cosine-weighted,
+``log(1 + rho_hat cos_i / s) - log(1 + rho cos_i / s)``, with ``s`` the
+table's own brightness scale (:func:`loss_scale`; ``s = 1`` is Metric 3
+exactly, which on a dark material is a linear loss), over a random subsample
+of the valid cells (2,000 by default: 4,000 and 8,000 gave the same fits on
+the seed materials, within 0.2 dB, at two to four times the cost), by
+bounded least squares from five starting points, and reports the fitted
+model's Metric 1 and Metric 3 against the whole table::
 
     from gonio.export.analytic import fit_table, model_table
     from gonio.reconstruction.materials import material_table
@@ -89,7 +92,7 @@ _BOUNDS = {
 SCOUT_EVALUATIONS = 12
 
 #: Cells of the table the fit looks at, drawn among its valid cells.
-DEFAULT_CELLS = 8_000
+DEFAULT_CELLS = 2_000
 
 
 class FitError(GonioError, ValueError):

@@ -72,7 +72,8 @@ def _comment(provenance) -> str:
     return "<!-- gonio provenance (JSON):\n" + text.replace("--", "- -") + "\n-->\n"
 
 
-def mitsuba_scene_xml(params: MaterialParams, provenance: dict | None = None, *, bsdf_id: str = "gonio-material") -> str:
+def mitsuba_scene_xml(params: MaterialParams, provenance: dict | None = None, *,
+                      bsdf_id: str = "gonio-material") -> str:
     """The ``<bsdf type="principled">`` fragment as text (see :func:`write_mitsuba_scene`)."""
     bsdf = mitsuba_bsdf_dict(params)
     lines = ['<?xml version="1.0" encoding="utf-8"?>']
