@@ -65,6 +65,7 @@ def test_the_merl_export_is_the_table_with_its_record(finished):
         export = http.get(f"/runs/{run}/export")  # merl is the default
         assert export.status_code == 200, export.text
         assert export.content == table.content
+        assert table.headers["link"] == f'</runs/{run}/provenance>; rel="describedby"'
         assert export.headers["x-gonio-estimate-final"] == "true"
         assert f'filename="run-{run}.binary"' in export.headers["content-disposition"]
         link = export.headers["link"]

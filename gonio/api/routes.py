@@ -299,10 +299,12 @@ def _estimate_headers(info):
 
 @router.get("/runs/{run_id}/table", tags=["tables"], response_class=FileResponse,
             responses=errors(404, 409, 422),
-            summary="the reconstructed MERL .binary: the current estimate while running, the final one after")
+            summary="the reconstructed MERL .binary: the current estimate while running, the final one after (its "
+                    "provenance record: GET /runs/{id}/provenance)")
 def get_table(run_id: RunId, service: ServiceDep):
     path, info = service.table_file(run_id)
-    return FileResponse(path, media_type="application/octet-stream", headers=_estimate_headers(info),
+    headers = {**_estimate_headers(info), "Link": f'</runs/{run_id}/provenance>; rel="describedby"'}  # its record
+    return FileResponse(path, media_type="application/octet-stream", headers=headers,
                         filename=f"run-{run_id}{'' if info['final'] else '-estimate'}.binary")
 
 

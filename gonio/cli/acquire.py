@@ -88,10 +88,11 @@ def add_acquire(sub):
                    help="ground truth to score the final table against (a built-in or shipped material, e.g. "
                         "merl/dark-red-paint, or a table)")
     options.add_method_options(p)
-    p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
+    p.add_argument("-o", "--output", metavar="TABLE.binary",
+                   help="write the final table (MERL .binary) and its provenance record TABLE.binary.provenance.json")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
-                        "estimate, metrics (with --reference), table")
+                        "estimate, metrics (with --reference), table, provenance")
     p.set_defaults(func=cmd_acquire)
 
 
@@ -156,8 +157,9 @@ def add_demo(sub):
     p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
                        description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
                                    "run, measure it over the serial protocol into a SQLite store, reconstruct "
-                                   "the table online and write the table, a comparison picture against the "
-                                   "truth and a report to --out; print the metrics against the truth.",
+                                   "the table online and write the table, its provenance record, a comparison "
+                                   "picture against the truth and a report to --out; print the metrics against "
+                                   "the truth.",
                        epilog=JSON_NOTE)
     p.add_argument("--material", default="glossy-plastic", metavar="NAME|PATH",
                    help="a built-in material (" + ", ".join(options.builtin_names()) + "), a shipped measured "
