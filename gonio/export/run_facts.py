@@ -255,5 +255,5 @@ def coverage(arrays, reach_report) -> dict:
     return {"measured_cells": measured, "valid_cells": total, "measured_share": measured / total,
             "reachable_cells": reachable,
             "measured_share_of_reachable": (measured / reachable) if reachable else None,
-            "what": "the other valid cells of the table are reconstructed (reconstruction), those beyond the "
-                    "rig's reach from no nearby reading at all"}
+            "what": "the other valid cells are reconstructed (see reconstruction); those beyond the rig's reach "
+                    "have no reading near them and are extrapolated"}
