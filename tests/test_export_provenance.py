@@ -141,6 +141,8 @@ def test_a_file_keeps_its_sidecar_as_upstream_and_notices_a_changed_file(tmp_pat
     write_merl(path, changed)
     stale = table_record(path)
     assert stale["source"]["upstream_matches"] is False and "changed after gonio wrote it" in stale["source"]["note"]
+    sidecar_path(path).write_text("{broken")
+    assert "cannot be read" in table_record(path)["source"]["note"]
     bare = tmp_path / "bare.binary"
     write_merl(bare, table)
     assert "did not describe" in table_record(bare)["source"]["note"]

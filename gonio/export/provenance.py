@@ -189,7 +189,11 @@ def _file_source(path):
               "modified": _iso(stat.st_mtime)}
     sidecar = sidecar_path(path)
     if sidecar.is_file():
-        upstream = read_sidecar(sidecar)
+        try:
+            upstream = read_sidecar(sidecar)
+        except ProvenanceError as error:  # a damaged sidecar does not stop an export: the record says so
+            source["note"] = f"the sidecar beside the file cannot be read, so its facts are unknown: {error}"
+            return source
         recorded = (upstream.get("output") or {}).get("sha256")
         source["upstream"] = upstream
         source["upstream_matches"] = recorded == source["sha256"] if recorded else None
