@@ -34,8 +34,9 @@ How we build it from a MERL table (our own numpy code):
 
 * ``D`` from the retro-reflection slice ``theta_d = 0`` (``wi = wo = m``,
   where a microfacet model gives ``f = F G D / (4 cos^2)``), so ``D(theta_m)
-  ~ Y(rho(theta_h = theta_m, theta_d = 0)) cos^2(theta_m)``, floored at 1e-4
-  of its peak so that it is positive, and normalised to ``int D cos = 1``;
+  ~ Y(rho(theta_h = theta_m, theta_d = 0)) cos^2(theta_m)``, floored at 1e-2
+  of its peak (positive, and a warp that still spends samples off the peak),
+  and normalised to ``int D cos = 1``;
 * ``sigma(theta_i) = int D(m) max(0, m . wi) dm`` by quadrature;
 * per slice, the ``vndf`` density ``D(m) max(0, m . wi) / sigma`` on the
   ``u`` square (times the Jacobian ``2 pi^2 u sin theta_m``), floored;
@@ -85,10 +86,10 @@ __all__ = [
 ]
 
 #: Incident elevations tabulated (uniform over 0..pi/2, 2 degrees apart).  Measured on chrome-steel:
-#: 46, 91 or 181 slices render alike (35.7 dB at 64 samples), so the sample grid is where bytes pay.
+#: 46 or 91 slices render alike (36.0 dB at 64 samples), so the sample grid is where bytes pay.
 THETA_I_COUNT = 46
 #: Side of the warped sample grid of ``rgb`` per incident elevation.  chrome-steel renders at
-#: 35.7 dB with 64, 41.1 dB with 128, 43.1 dB with 192 (28 MB); 128 gives 12 MB files.
+#: 36.0 dB with 64, 44.4 dB with 128, 45.9 dB with 192 (28 MB); 128 gives 13 MB files.
 SAMPLE_RESOLUTION = 128
 #: Nodes of the NDF and sigma tables in u(theta): the MERL theta_h rows and the pole.
 NDF_RESOLUTION = 91
@@ -97,7 +98,10 @@ VNDF_SHAPE = (64, 64)
 #: Rec. 709 luminance weights of (R, G, B), for the NDF and the ``luminance`` table.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
-_NDF_FLOOR = 1e-4
+#: Floor of D relative to its peak.  It sets how far the warp adapts to the peak: 1e-4 follows
+#: it closely, 1 ignores it.  Neither end wins everywhere (1e-4 -> 1e-2: chrome-steel 41.1 -> 44.4,
+#: black-obsidian 32.0 -> 35.4, nickel 47.5 -> 43.6 dB); 1e-2 has the best worst case of those tried.
+_NDF_FLOOR = 1e-2
 _DENSITY_FLOOR = 1e-3
 _CHUNK = 131072
 
