@@ -48,7 +48,8 @@ How we build it from a MERL table (our own numpy code):
 
 The format has no free field besides ``description``, so the provenance
 ``metadata`` goes there as JSON (:func:`read_bsdf_description` reads it);
-the plugin only logs it.
+the plugin only logs it.  ``valid`` is not read by the plugin (the RGL
+database's own tools show it); it is written so that those tools can.
 
 :func:`read_bsdf` is the reverse: it evaluates a stored file at every MERL
 cell's directions exactly as the plugin's ``eval`` does, in numpy and

@@ -21,7 +21,6 @@ error.
 
 from __future__ import annotations
 
-import os
 import struct
 from pathlib import Path
 
@@ -161,7 +160,3 @@ def read_tensor_file(path) -> dict[str, np.ndarray]:
         ) from None
     return fields
 
-
-def file_size(path) -> int:
-    """Size of a written file in bytes (for the bench rows)."""
-    return os.stat(path).st_size
