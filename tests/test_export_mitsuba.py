@@ -86,12 +86,12 @@ def test_light_index_and_bad_bsdf_are_clear_errors():
 from gonio.export import warp2d  # noqa: E402
 from gonio.export.mitsuba_bsdf import (  # noqa: E402
     BsdfFormatError,
+    bsdf_check,
     eval_bsdf,
     read_bsdf,
     read_bsdf_description,
     write_bsdf,
 )
-from gonio.export.mitsuba_check import bsdf_check  # noqa: E402
 from gonio.export.tensor_file import TensorFileError, read_tensor_file, write_tensor_file  # noqa: E402
 from gonio.reconstruction.geometry import geometric_valid_mask  # noqa: E402
 from gonio.reconstruction.materials import material_table  # noqa: E402

@@ -64,15 +64,28 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from pathlib import Path
 
 import numpy as np
 
-from ..errors import GonioError
 from ..jsonable import jsonable
-from ..reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
-from ..reconstruction.grid import TABLE_SHAPE, cell_angles
-from .tensor_file import TensorFileError, read_tensor_file, write_tensor_file
-from .warp2d import MarginalWarp, eval_bilinear, slice_weights
+from ..reconstruction import metrics
+from ..reconstruction.geometry import cell_of_directions
+from ..reconstruction.grid import TABLE_SHAPE
+from .bsdf_reader import (
+    BsdfFormatError,
+    MeasuredBsdf,
+    eval_bsdf,
+    open_bsdf,
+    read_bsdf,
+    read_bsdf_description,
+    theta_to_u,
+    u_to_theta,
+)
+from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images, sphere_directions
+from .tensor_file import write_tensor_file
+from .warp2d import MarginalWarp, eval_bilinear
 
 __all__ = [
     "BsdfFormatError",
@@ -84,6 +97,7 @@ __all__ = [
     "eval_bsdf",
     "MeasuredBsdf",
     "open_bsdf",
+    "bsdf_check",
 ]
 
 #: Incident elevations tabulated (uniform over 0..pi/2, 2 degrees apart).  Measured on chrome-steel:
@@ -104,25 +118,6 @@ LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: black-obsidian 32.0 -> 35.4, nickel 47.5 -> 43.6 dB); 1e-2 has the best worst case of those tried.
 _NDF_FLOOR = 1e-2
 _DENSITY_FLOOR = 1e-3
-_CHUNK = 131072
-
-
-class BsdfFormatError(GonioError, ValueError):
-    """A ``.bsdf`` file cannot be read as an RGB isotropic material, or a table cannot be written as one."""
-
-
-def _theta_to_u(theta):
-    return np.sqrt(np.maximum(theta, 0.0) * (2.0 / math.pi))
-
-
-def _u_to_theta(u):
-    return u * u * (math.pi / 2.0)
-
-
-def _elevation(d):
-    """``acos(d_z)`` computed the plugin's stable way, ``2 asin(|d - z| / 2)``."""
-    dist = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + (d[..., 2] - 1.0) ** 2)
-    return 2.0 * np.arcsin(np.clip(0.5 * dist, 0.0, 1.0))
 
 
 def _f32(array):
@@ -165,7 +160,7 @@ def _description(metadata):
 def _ndf_nodes(rho):
     """D at the NDF nodes ``u = k / 90`` from the retro-reflection slice, normalised to int D cos = 1."""
     u = np.linspace(0.0, 1.0, NDF_RESOLUTION)
-    theta = _u_to_theta(u)
+    theta = u_to_theta(u)
     rows = np.minimum(np.floor(u * TABLE_SHAPE[0]).astype(int), TABLE_SHAPE[0] - 1)
     retro = rho[rows, 0, 0] @ LUMINANCE
     d = np.maximum(retro, 0.0) * np.cos(theta) ** 2
@@ -173,7 +168,7 @@ def _ndf_nodes(rho):
     d = np.maximum(d, _NDF_FLOOR * peak if peak > 0 else 1.0)
     # int D(m) cos(theta_m) dm with D linear in u (as the plugin interpolates it): dm = 2 pi sin(theta) pi u du.
     fine = np.linspace(0.0, 1.0, 4001)
-    theta_f = _u_to_theta(fine)
+    theta_f = u_to_theta(fine)
     integrand = np.interp(fine, u, d) * np.cos(theta_f) * np.sin(theta_f) * 2.0 * math.pi ** 2 * fine
     return d / np.trapezoid(integrand, fine)
 
@@ -183,18 +178,18 @@ def _sigma_nodes(ndf_u):
     nodes = np.linspace(0.0, 1.0, NDF_RESOLUTION)
     u = np.linspace(0.0, 1.0, 721)
     phi = np.linspace(-math.pi, math.pi, 361)
-    theta_m = _u_to_theta(u)[:, None]
+    theta_m = u_to_theta(u)[:, None]
     d = np.interp(u, nodes, ndf_u)[:, None]
     weight = d * np.sin(theta_m) * 2.0 * math.pi ** 2 * u[:, None] * 0.5  # du dphi/(2 pi) -> dm, half from 2pi du dv
     sigma = np.empty(NDF_RESOLUTION)
-    for k, theta_i in enumerate(_u_to_theta(nodes)):
+    for k, theta_i in enumerate(u_to_theta(nodes)):
         cos = np.sin(theta_m) * math.sin(theta_i) * np.cos(phi)[None, :] + np.cos(theta_m) * math.cos(theta_i)
         sigma[k] = np.trapezoid(np.trapezoid(weight * np.maximum(cos, 0.0), phi, axis=1), u) / math.pi
     return sigma
 
 
 def _m_of_u(u_m, phi_i=0.0):
-    theta = _u_to_theta(u_m[..., 0])
+    theta = u_to_theta(u_m[..., 0])
     phi = (2.0 * u_m[..., 1] - 1.0) * math.pi + phi_i
     s = np.sin(theta)
     return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
@@ -242,7 +237,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     grid_v = np.linspace(0.0, 1.0, vy)
     m_nodes = _m_of_u(np.stack(np.broadcast_arrays(grid_u[None, :], grid_v[:, None]), axis=-1))
     d_nodes = np.interp(grid_u, np.linspace(0.0, 1.0, NDF_RESOLUTION), ndf_u)[None, :]
-    jacobian = 2.0 * math.pi ** 2 * grid_u[None, :] * np.sin(_u_to_theta(grid_u))[None, :]
+    jacobian = 2.0 * math.pi ** 2 * grid_u[None, :] * np.sin(u_to_theta(grid_u))[None, :]
     vndf = np.empty((len(thetas), vy, vx))
     for t, theta_i in enumerate(thetas):
         wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
@@ -269,7 +264,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
         cells = cell_of_directions(wi_all, np.where(above[:, None], wo, [0.0, 0.0, 1.0]))
         f = np.where(above[:, None], flat[cells], 0.0) * np.maximum(cos_o, 0.0)[:, None]
         d = eval_bilinear(ndf[None], u_m, [(np.zeros(len(square), dtype=np.intp), np.ones(len(square)))])
-        s = eval_bilinear(sigma[None], np.array([[float(_theta_to_u(theta_i)), 0.5]]), sigma_pairs)[0]
+        s = eval_bilinear(sigma[None], np.array([[float(theta_to_u(theta_i)), 0.5]]), sigma_pairs)[0]
         rgb[t] = (f * (4.0 * s) / d[:, None]).T.reshape(3, n, n)
         valid[t] = (above & measured[cells]).reshape(n, n)
     luminance = np.einsum("tcyx,c->tyx", rgb, LUMINANCE)
@@ -289,152 +284,72 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     })
 
 
-_REQUIRED = ("description", "phi_i", "theta_i", "ndf", "sigma", "vndf", "luminance", "rgb", "jacobian")
+def _reader_images(bsdf):
+    """The three sphere images our reader makes of a loaded file (no Mitsuba): the plugin's render, in numpy."""
+    images = []
+    for light in range(3):
+        pixels, view, light_dir = sphere_directions(light)
+        image = np.zeros((256 * 256, 3))
+        image[pixels] = bsdf.eval(view, light_dir)
+        images.append(image.reshape(256, 256, 3))
+    return images
 
 
-def _load_fields(path):
-    try:
-        fields = read_tensor_file(path)
-    except TensorFileError as error:
-        raise BsdfFormatError(str(error)) from None
-    if "wavelengths" in fields:
-        raise BsdfFormatError(
-            f"{path}: is a spectral .bsdf file; only RGB files (an 'rgb' field) can be read as a table"
-        )
-    missing = [name for name in _REQUIRED if name not in fields]
-    if missing:
-        raise BsdfFormatError(f"{path}: is a tensor file but not a measured BSDF: no field {', '.join(missing)}")
-    f = fields
-    expect = {
-        "description": (1, np.uint8), "phi_i": (1, np.float32), "theta_i": (1, np.float32), "ndf": (2, np.float32),
-        "sigma": (2, np.float32), "vndf": (4, np.float32), "luminance": (4, np.float32), "rgb": (5, np.float32),
-        "jacobian": (1, np.uint8),
-    }
-    for name, (ndim, dtype) in expect.items():
-        if f[name].ndim != ndim or f[name].dtype != dtype:
-            raise BsdfFormatError(
-                f"{path}: field {name!r} is {f[name].dtype} of shape {f[name].shape}; the measured plugin needs "
-                f"{np.dtype(dtype)} with {ndim} dimension(s)"
-            )
-    n_phi, n_theta = len(f["phi_i"]), len(f["theta_i"])
-    rgb, vndf, lum = f["rgb"], f["vndf"], f["luminance"]
-    consistent = (
-        vndf.shape[:2] == (n_phi, n_theta) and lum.shape[:2] == (n_phi, n_theta)
-        and rgb.shape[:3] == (n_phi, n_theta, 3)
-        and rgb.shape[3:] == lum.shape[2:] and lum.shape[2] == lum.shape[3] and f["jacobian"].shape == (1,)
-        and min(f["ndf"].shape + f["sigma"].shape + vndf.shape[2:] + rgb.shape[3:]) >= 2
-    )
-    if not consistent:
-        raise BsdfFormatError(
-            f"{path}: the shapes of its fields do not fit together (phi_i {n_phi}, theta_i {n_theta}, "
-            f"vndf {vndf.shape}, luminance {lum.shape}, rgb {rgb.shape})"
-        )
-    if n_phi > 2:
-        raise BsdfFormatError(
-            f"{path}: is an anisotropic material ({n_phi} incident azimuths); a MERL table is isotropic"
-        )
-    for name in ("theta_i", "phi_i", "ndf", "sigma", "vndf", "rgb"):
-        if not np.all(np.isfinite(f[name])):
-            raise BsdfFormatError(f"{path}: field {name!r} holds NaN or infinite values")
-    if np.any(np.diff(f["theta_i"]) <= 0) or f["theta_i"][0] < 0 or f["theta_i"][-1] > math.pi / 2 + 1e-6:
-        raise BsdfFormatError(f"{path}: theta_i must rise strictly within [0, pi/2]")
-    if np.any(f["sigma"] <= 0) or np.any(vndf < 0):
-        raise BsdfFormatError(f"{path}: sigma must be positive and vndf non-negative")
-    return fields
+def bsdf_check(table, workdir, *, name: str = "material", metadata: dict | None = None) -> dict:
+    """One bench row for the ``.bsdf`` export of a table: write it, render it in Mitsuba, read it back.
 
+    Targets (a) and (d) of issue 14: Mitsuba 3 loads the file and renders
+    the protocol's sphere (Metric 1 against gonio's render of the table),
+    and our reader re-imports it (Metric 1 of the re-imported table, and of
+    our reader's own render against Mitsuba's, which shows the reader *is*
+    the plugin).
 
-class MeasuredBsdf:
-    """A ``.bsdf`` file loaded for evaluation as the plugin evaluates it (:func:`open_bsdf`)."""
-
-    def __init__(self, fields, path):
-        self.fields = fields
-        self.params = (fields["phi_i"].astype(float), fields["theta_i"].astype(float))
-        vndf = fields["vndf"].astype(float)
-        try:
-            self.warp = MarginalWarp(vndf.reshape((-1,) + vndf.shape[2:]))
-        except ValueError:
-            raise BsdfFormatError(f"{path}: a slice of vndf integrates to zero, so it is no warp") from None
-        self.rgb = fields["rgb"].astype(float).reshape((-1,) + fields["rgb"].shape[2:])
-        self.ndf = fields["ndf"].astype(float)[None]
-        self.sigma = fields["sigma"].astype(float)[None]
-        self.jacobian = bool(fields["jacobian"][0])
-
-    def eval(self, wi, wo):
-        """``f * cos(theta_o)`` (..., 3) at local directions, as ``Measured::eval`` computes it."""
-        wi = np.asarray(wi, dtype=float)
-        wo = np.asarray(wo, dtype=float)
-        active = (wi[..., 2] > 0) & (wo[..., 2] > 0)
-        m = wi + wo
-        m = m / np.linalg.norm(m, axis=-1, keepdims=True)
-        theta_i, phi_i = _elevation(wi), np.arctan2(wi[..., 1], wi[..., 0])
-        theta_m, phi_m = _elevation(m), np.arctan2(m[..., 1], m[..., 0])
-        u_wi = np.stack([_theta_to_u(theta_i), (phi_i + math.pi) / (2 * math.pi)], axis=-1)
-        rel = phi_m - phi_i if len(self.params[0]) <= 2 else phi_m
-        u_phi = (rel + math.pi) / (2 * math.pi)
-        u_m = np.stack([_theta_to_u(theta_m), u_phi - np.floor(u_phi)], axis=-1)
-        pairs = slice_weights(self.params, (phi_i, theta_i))
-        sample = self.warp.invert(u_m, pairs)
-        spec = eval_bilinear(self.rgb, sample, pairs)
-        if self.jacobian:
-            zero = [(np.zeros(theta_i.shape, dtype=np.intp), np.ones(theta_i.shape))]
-            scale = eval_bilinear(self.ndf, u_m, zero) / (4.0 * eval_bilinear(self.sigma, u_wi, zero))
-            spec = spec * scale[..., None]
-        return np.where(active[..., None], spec, 0.0)
-
-
-def open_bsdf(path) -> MeasuredBsdf:
-    """A checked, loaded ``.bsdf`` file whose ``eval(wi, wo)`` is :func:`eval_bsdf` without reloading it."""
-    return MeasuredBsdf(_load_fields(path), path)
-
-
-def eval_bsdf(path, wi, wo) -> np.ndarray:
-    """``f * cos(theta_o)`` of a ``.bsdf`` file at local directions ``wi``, ``wo`` (..., 3), without Mitsuba.
-
-    The value Mitsuba's ``measured`` plugin ``eval`` returns (``wi`` its
-    ``si.wi``), computed in float64 from the file's float32 tables.
-    """
-    return open_bsdf(path).eval(wi, wo)
-
-
-def read_bsdf(path) -> np.ndarray:
-    """A ``.bsdf`` file (RGB, isotropic) as a MERL table, by evaluating it at every cell.
-
-    Each cell measured in a MERL file (both directions above the horizon at
-    its grid angles, ``phi_h = 0``) gets the file's ``f = eval / cos theta_o``
-    at those directions; the others are -1, as in MERL files.
+    Parameters
+    ----------
+    table : array_like, shape (90, 90, 180, 3)
+    workdir : str or os.PathLike
+        Folder for the file (created if missing); the file is kept.
+    name : str
+        File stem (``NAME.bsdf``).
+    metadata : dict, optional
+        Provenance stored in the file.
 
     Returns
     -------
-    ndarray, shape (90, 90, 180, 3)
-
-    Raises
-    ------
-    BsdfFormatError
-        The file is missing, truncated, not a tensor file, spectral,
-        anisotropic, or its fields do not fit together.
+    dict
+        ``file``, ``bytes``; ``render_psnr`` (Mitsuba vs gonio, mean over
+        the lights, dB) and ``render_psnr_per_light``; ``roundtrip_psnr``
+        (the re-imported table vs the table) and its per-light list;
+        ``reader_vs_mitsuba_psnr`` (our reader's render vs Mitsuba's);
+        ``seconds_write``, ``seconds_mitsuba`` (load and three renders),
+        ``seconds_read`` and ``seconds`` in all.
     """
-    bsdf = open_bsdf(path)
-    valid = geometric_valid_mask().reshape(-1)
-    index = np.flatnonzero(valid)
-    table = np.full((valid.size, 3), -1.0)
-    for start in range(0, len(index), _CHUNK):
-        chunk = index[start:start + _CHUNK]
-        theta_h, theta_d, phi_d = cell_angles(chunk)
-        wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
-        table[chunk] = bsdf.eval(wi, wo) / wo[:, 2:3]
-    return table.reshape(TABLE_SHAPE)
-
-
-def read_bsdf_description(path) -> dict:
-    """The JSON record :func:`write_bsdf` stored in a file's ``description`` (``metadata`` under its key).
-
-    A file written elsewhere (the RGL database) has plain text there; it is
-    returned as ``{"text": ...}``.
-    """
-    text = bytes(_load_fields(path)["description"]).decode("utf-8", errors="replace")
-    try:
-        record = json.loads(text)
-    except ValueError:
-        return {"text": text}
-    return record if isinstance(record, dict) else {"text": text}
-
+    start = time.perf_counter()
+    folder = Path(workdir)
+    folder.mkdir(parents=True, exist_ok=True)
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name)) or "material"
+    path = folder / f"{safe}.bsdf"
+    table = check_table(table)
+    write_bsdf(table, path, metadata=metadata)
+    written = time.perf_counter()
+    images = render_all_mitsuba(load_bsdf({"type": "measured", "filename": str(path)}))
+    rendered = time.perf_counter()
+    reference = metrics.render_all(table)
+    per_light = render_psnr_of_images(reference, images)
+    back = read_bsdf(path)
+    read = time.perf_counter()
+    roundtrip = render_psnr_of_images(reference, metrics.render_all(back))
+    reader = render_psnr_of_images(images, _reader_images(open_bsdf(path)))
+    return {
+        "file": str(path),
+        "bytes": path.stat().st_size,
+        "render_psnr": float(np.mean(per_light)),
+        "render_psnr_per_light": [float(v) for v in per_light],
+        "roundtrip_psnr": float(np.mean(roundtrip)),
+        "roundtrip_psnr_per_light": [float(v) for v in roundtrip],
+        "reader_vs_mitsuba_psnr": float(np.mean(reader)),
+        "seconds_write": written - start,
+        "seconds_mitsuba": rendered - written,
+        "seconds_read": read - rendered,
+        "seconds": time.perf_counter() - start,
+    }
