@@ -345,6 +345,14 @@ def test_read_bsdf_errors_name_the_fault(small_file, tmp_path):
         read_bsdf(_rewrite(small_file, tmp_path, theta_i=np.linspace(0, 1.5, 7).astype(np.float32)))
     with pytest.raises(BsdfFormatError, match="float32"):
         read_bsdf(_rewrite(small_file, tmp_path, ndf=np.ones((2, 91))))
+    fields = read_tensor_file(small_file)
+    three = {name: np.repeat(fields[name], 3, axis=0) for name in ("vndf", "luminance", "rgb")}
+    with pytest.raises(BsdfFormatError, match="anisotropic"):
+        read_bsdf(_rewrite(small_file, tmp_path, phi_i=np.array([-3.0, 0.0, 3.0], dtype=np.float32), **three))
+    rgb = np.array(fields["rgb"])
+    rgb[0, 3, 1, 5, 5] = np.nan
+    with pytest.raises(BsdfFormatError, match="'rgb' holds NaN"):
+        read_bsdf(_rewrite(small_file, tmp_path, rgb=rgb))
     # Mitsuba maps the file without checking that fields lie inside it: we refuse it before Mitsuba sees it.
     with pytest.raises(MitsubaLoadError, match="cut.bsdf.*truncated"):
         render_sphere_mitsuba({"type": "measured", "filename": str(truncated)}, 0)
