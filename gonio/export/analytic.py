@@ -253,11 +253,6 @@ def _gtr1_d(cos_h, alpha):
     return np.where(d * cos_h > 1e-20, d, 0.0)
 
 
-def _as_arrays(params):
-    """The parameter fields as numbers; ``base_color`` an array of shape (3,)."""
-    return np.asarray(params.base_color, dtype=float), params
-
-
 def principled_brdf(params: MaterialParams, geometry) -> np.ndarray:
     """Mitsuba 3's ``principled`` BRDF (opaque, isotropic) at direction pairs, in 1/sr, shape (N, 3).
 
@@ -265,7 +260,7 @@ def principled_brdf(params: MaterialParams, geometry) -> np.ndarray:
     ``spec_trans = anisotropic = flatness = spec_tint = sheen_tint = 0``.
     Zero where either direction is at or below the horizon.
     """
-    base, p = _as_arrays(params)
+    base, p = np.asarray(params.base_color, dtype=float), params
     g = geometry
     cos_i, cos_o, cos_h, cos_d = g.cos_i, g.cos_o, g.cos_h, g.cos_d
     above = (cos_i > 0.0) & (cos_o > 0.0)
@@ -319,7 +314,7 @@ def ggx_brdf(params: MaterialParams, geometry) -> np.ndarray:
     ``F0 = 0.08 specular``, Schlick ``F`` at ``cos_d``, GGX ``D`` and the
     height-correlated Smith visibility ``V`` (which includes ``1 / (4 cos_i cos_o)``).
     """
-    base, p = _as_arrays(params)
+    base, p = np.asarray(params.base_color, dtype=float), params
     g = geometry
     cos_i, cos_o, cos_h, cos_d = g.cos_i, g.cos_o, g.cos_h, g.cos_d
     above = (cos_i > 0.0) & (cos_o > 0.0)
