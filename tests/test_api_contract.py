@@ -65,7 +65,8 @@ def test_openapi_and_docs_are_served(server):
                  "/runs/{run_id}/pause", "/runs/{run_id}/resume", "/runs/{run_id}/abort",
                  "/runs/{run_id}/readings", "/runs/{run_id}/readings.csv", "/runs/{run_id}/readings.npz",
                  "/runs/{run_id}/events", "/runs/{run_id}/events/stream", "/events", "/runs/{run_id}/table",
-                 "/runs/{run_id}/render.png", "/runs/{run_id}/comparison.png"):
+                 "/runs/{run_id}/render.png", "/runs/{run_id}/comparison.png", "/runs/{run_id}/export",
+                 "/runs/{run_id}/provenance"):
         assert path in schema["paths"], path
     assert "bearer" in schema["components"]["securitySchemes"]
     for method, path, operation in operations(schema, MUTATING):
@@ -181,7 +182,7 @@ def test_bad_query_parameters_are_422(server):
 def test_no_estimate_and_no_reference_are_409_and_404(server):
     with client(server["url"]) as http:
         run = server["run"]
-        for what in ("table", "render.png"):
+        for what in ("table", "render.png", "export", "export?format=gltf"):
             response = http.get(f"/runs/{run}/{what}")
             assert response.status_code == 409 and "no reconstructed table yet" in response.json()["detail"]
         response = http.get(f"/runs/{run}/comparison.png")
