@@ -235,3 +235,6 @@ def test_gonio_demo_makes_its_final_table_with_the_prior(prior_file, tmp_path):
     record = json.loads(result.stdout)
     assert record["method"] == "prior" and record["state"] == "completed"
     assert record["render_psnr"] > 35
+    # the table's provenance record names the prior that filled it in
+    prior = json.loads(open(record["provenance"], encoding="utf-8").read())["reconstruction"]["prior"]
+    assert prior["materials"] == len(prior["trained_on"]) > 0 and prior["components"] > 0
