@@ -32,7 +32,8 @@ def test_tiny_bench_measures_every_target_and_writes_its_report(tiny):
     assert row["render_psnr"] >= report.TARGET_BSDF_DB and by_id["a"]["passed"]
     (fit,) = data["fits"]
     assert fit["model"] == "principled" and fit["cells"] == 500 and fit["render_psnr"] > 30.0
-    assert fit["mitsuba_vs_model_psnr"] > 40.0
+    assert fit["mitsuba_vs_model_psnr"] > 40.0 and fit["mitsuba_vs_direct_psnr"] > 90.0
+    assert abs(fit["difference_db"]) < 0.01 and by_id["b'"]["passed"]
     assert fit["materialx_valid"] and fit["gltf_loads"] and fit["mitsuba_scene_loads"] and by_id["c"]["passed"]
     assert fit["gltf_roundtrip_exact"]
     for suffix in (".mtlx", ".gltf", ".xml"):

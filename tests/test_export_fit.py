@@ -17,7 +17,7 @@ from gonio.export import analytic
 from gonio.export.analytic import FitError, MaterialParams, fit_table, model_brdf, model_table
 from gonio.export.gltf_material import GltfError, read_gltf, write_gltf
 from gonio.export.materialx_doc import MaterialXError, validate_materialx, write_materialx
-from gonio.export.mitsuba_scene import mitsuba_bsdf_dict, mitsuba_scene_xml, write_mitsuba_scene
+from gonio.export.mitsuba_scene import mitsuba_bsdf_dict, mitsuba_scene_xml, render_direct, write_mitsuba_scene
 from gonio.reconstruction.grid import TABLE_SHAPE
 from gonio.reconstruction.metrics import render_psnr
 
@@ -56,6 +56,15 @@ def test_principled_model_is_mitsubas_principled_plugin(params):
         # Mitsuba's eval includes cos(theta_o); the BRDF does not.
         theirs[n] = np.array(plugin.eval(ctx, si, mi.Vector3f(*wo[n]))) / wo[n, 2]
     np.testing.assert_allclose(ours, theirs, rtol=2e-4, atol=1e-7)
+
+
+def test_direct_render_of_a_model_is_the_protocol_render_of_its_table_up_to_the_grid():
+    from gonio.export.mitsuba_render import render_psnr_of_images
+    from gonio.reconstruction.metrics import render_all
+
+    direct = render_direct(PAINT)
+    assert min(render_psnr_of_images(direct, render_all(model_table(PAINT)))) > 40.0
+    assert direct[0].shape == (256, 256, 3) and direct[0][0, 0].tolist() == [0.0, 0.0, 0.0]
 
 
 def test_ggx_model_is_reciprocal_lambert_in_the_limit_and_conserves_energy():
@@ -116,8 +125,12 @@ def test_fit_of_a_measured_paint_and_mitsuba_agree_on_its_parameters():
     # Metric 1 of the fit is its model table against the table (only the rendered cells are computed).
     assert abs(render_psnr(table, model_table(fit.params)) - fit.render_psnr) < 1e-9
     check = render_check(fit.params, table)
+    # Mitsuba's principled plugin and our model give the same images (to float32) ...
+    assert check["mitsuba_vs_direct_psnr"] > 90.0, check
+    assert abs(check["difference_db"]) < 0.01, check
+    # ... and through the MERL grid, which holds each cell's value at its lower corner, still close.
     assert check["mitsuba_vs_model_psnr"] > 45.0, check
-    assert abs(check["difference_db"]) < 1.5, check
+    assert abs(check["table_difference_db"]) < 1.5, check
     assert check["model_vs_table_psnr"] == pytest.approx(fit.render_psnr)
 
 

@@ -94,6 +94,21 @@ def format_checks(params, stem) -> dict:
     return out
 
 
+def _refresh_render_checks(data, table_of, save) -> None:
+    """Recorded fit rows from before the direct render check get it from their stored parameters (no refit)."""
+    from ..export.analytic import MaterialParams
+    from ..export.mitsuba_scene import render_check
+
+    for row in data["fits"]:
+        if "mitsuba_vs_direct_psnr" in row:
+            continue
+        start = time.perf_counter()
+        row.update(render_check(MaterialParams.from_dict(row["params"]), table_of(row["material"])))
+        row["render_check_seconds"] = time.perf_counter() - start
+        save()
+        common.log(f"{row['material']}: render check refreshed, Mitsuba minus gonio {row['difference_db']:+.2f} dB")
+
+
 def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="principled", cells=None,
         out=common.DEFAULT_OUT, command="gonio bench export", resume=False, keep=None, table_of=None) -> dict:
     """Measure the export targets and write the report.
@@ -156,6 +171,7 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
             save()
             common.log(f"{name}.bsdf: Mitsuba vs gonio {common.fmt(row['render_psnr'])} dB, re-imported "
                        f"{common.fmt(row['roundtrip_psnr'])} dB, {row['seconds']:.1f} s")
+        _refresh_render_checks(data, table_of, save)
         done = {r["material"] for r in data["fits"]}
         todo = [n for n in fit_materials if n not in done]
         with common.progress_bar(total=len(todo), desc="fits", unit="material") as bar:

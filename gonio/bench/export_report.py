@@ -71,12 +71,15 @@ def targets(data) -> list[dict]:
         diffs = [r["difference_db"] for r in fits if _finite(r.get("difference_db"))]
         worst = max(fits, key=lambda r: abs(r.get("difference_db", math.inf)))
         within = sum(1 for d in diffs if abs(d) <= TARGET_AGREEMENT_DB)
-        agreement = [r["mitsuba_vs_model_psnr"] for r in fits if _finite(r.get("mitsuba_vs_model_psnr"))]
+        direct = [r["mitsuba_vs_direct_psnr"] for r in fits if _finite(r.get("mitsuba_vs_direct_psnr"))]
+        grid = [r["table_difference_db"] for r in fits if _finite(r.get("table_difference_db"))]
         passed = within == len(fits)
         detail = (f"{within} of {len(fits)} within {TARGET_AGREEMENT_DB:g} dB; worst {worst['material']} "
-                  f"{worst.get('difference_db', math.nan):+.2f} dB; median |difference| "
-                  f"{fmt(median(abs(d) for d in diffs))} dB; Mitsuba vs gonio images of the same parameters: "
-                  f"median {fmt(median(agreement))} dB, worst {fmt(min(agreement) if agreement else None)} dB")
+                  f"{worst.get('difference_db', math.nan):+.2g} dB; Mitsuba's images against gonio's of the same "
+                  f"parameters: worst {fmt(min(direct) if direct else None)} dB. Through the MERL grid (gonio "
+                  f"rendering the model's table): {sum(abs(g) <= TARGET_AGREEMENT_DB for g in grid)} of "
+                  f"{len(grid)} within {TARGET_AGREEMENT_DB:g} dB, worst "
+                  f"{fmt(max(grid, key=abs) if grid else None, '+.2f')} dB")
     else:
         passed, detail = None, "no fit yet"
     out.append(_target("b'", f"Mitsuba's render of the fitted parameters within {TARGET_AGREEMENT_DB:g} dB of "
@@ -154,16 +157,23 @@ def render_markdown(data) -> str:
         out += [f"## (b) The {config['model']} fit on every MERL material", "",
                 f"Fitted in the log domain, cosine-weighted, on {config['cells']} valid cells per material; "
                 "Metric 1 and Metric 3 of the model's table against the whole table. \"Mitsuba\" is Metric 1 "
-                "of Mitsuba's principled render of the fitted parameters against the table, \"difference\" "
-                "its gap to gonio's render of the same parameters, and \"agreement\" Mitsuba's image against "
-                "gonio's image of the parameters (the table's grid is all that separates them).", "",
+                "of Mitsuba's principled render of the fitted parameters against the table; \"difference\" "
+                "its gap to gonio's render of the same parameters at the pixels' exact directions, \"via "
+                "table\" its gap to gonio's render of the model's MERL table (Metric 1 column; the table "
+                "holds each cell's value at its lower corner, which the measured table shares, so the fit "
+                "scores higher through it than at exact directions); \"agreement\" Metric 1 of Mitsuba's "
+                "images against gonio's exact-direction images of the parameters.", "",
                 markdown_table(["", "median", "worst", "best"], [
                     ["Metric 1 (dB)", fmt(median(r["render_psnr"] for r in fits)), fmt(m1[0]["render_psnr"]),
                      fmt(m1[-1]["render_psnr"])],
                     ["Metric 3", fmt(median(r["log_rmse"] for r in fits), ".4f"),
                      fmt(max(r["log_rmse"] for r in fits), ".4f"), fmt(min(r["log_rmse"] for r in fits), ".4f")],
-                    ["Mitsuba minus gonio (dB)", fmt(median(r["difference_db"] for r in fits), "+.2f"),
-                     fmt(max((r["difference_db"] for r in fits), key=abs), "+.2f"), ""],
+                    ["Mitsuba minus gonio's render of the parameters (dB)",
+                     fmt(median(r.get("difference_db", math.nan) for r in fits), "+.2g"),
+                     fmt(max((r.get("difference_db", math.nan) for r in fits), key=abs), "+.2g"), ""],
+                    ["Mitsuba minus gonio's render of the model table (dB)",
+                     fmt(median(r.get("table_difference_db", math.nan) for r in fits), "+.2f"),
+                     fmt(max((r.get("table_difference_db", math.nan) for r in fits), key=abs), "+.2f"), ""],
                     ["seconds per fit", fmt(median(r["seconds"] for r in fits), ".1f"),
                      fmt(max(r["seconds"] for r in fits), ".1f"), fmt(min(r["seconds"] for r in fits), ".1f")],
                 ]), "",
@@ -175,10 +185,11 @@ def render_markdown(data) -> str:
                                  _params_cell(r["params"])] for r in m1[:WORST]]), "",
                 "### Every fit", "",
                 markdown_table(["material", "Metric 1 (dB)", "Metric 3", "Mitsuba (dB)", "difference (dB)",
-                                "agreement (dB)", "MaterialX", "glTF", "Mitsuba XML", "s"],
+                                "via table (dB)", "agreement (dB)", "MaterialX", "glTF", "Mitsuba XML", "s"],
                                [[r["material"], fmt(r["render_psnr"]), fmt(r["log_rmse"], ".4f"),
-                                 fmt(r.get("mitsuba_vs_table_psnr")), fmt(r.get("difference_db"), "+.2f"),
-                                 fmt(r.get("mitsuba_vs_model_psnr")), "valid" if r.get("materialx_valid") else "NO",
+                                 fmt(r.get("mitsuba_vs_table_psnr")), fmt(r.get("difference_db"), "+.2g"),
+                                 fmt(r.get("table_difference_db"), "+.2f"),
+                                 fmt(r.get("mitsuba_vs_direct_psnr")), "valid" if r.get("materialx_valid") else "NO",
                                  "loads" if r.get("gltf_loads") else "NO",
                                  "loads" if r.get("mitsuba_scene_loads") else "NO", fmt(r["seconds"], ".1f")]
                                 for r in sorted(fits, key=lambda r: r["material"])])]

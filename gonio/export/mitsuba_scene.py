@@ -102,33 +102,69 @@ def write_mitsuba_scene(params: MaterialParams, path, provenance: dict | None = 
     write_atomic(Path(path), mitsuba_scene_xml(params, provenance))
 
 
+def render_direct(params: MaterialParams) -> tuple:
+    """gonio's own render of the parameters: the model evaluated at each lit pixel's exact directions.
+
+    The same image :func:`gonio.reconstruction.metrics.render_sphere` makes
+    of a table, with :func:`~gonio.export.analytic.model_brdf` in place of
+    the table's nearest-cell lookup (and of Mitsuba's ``eval`` in
+    :func:`gonio.export.mitsuba_render.render_sphere_mitsuba`).  Needs no
+    Mitsuba.
+    """
+    from ..reconstruction import metrics
+    from .analytic import model_brdf
+    from .mitsuba_render import sphere_directions
+
+    params = _check_params(params)
+    images = []
+    for light in range(len(metrics.LIGHTS)):
+        pixels, view, light_dir = sphere_directions(light)
+        image = np.zeros((metrics.IMAGE_SIZE * metrics.IMAGE_SIZE, 3))
+        image[pixels] = model_brdf(params, light_dir, view) * light_dir[:, 2:3]
+        images.append(image.reshape(metrics.IMAGE_SIZE, metrics.IMAGE_SIZE, 3))
+    return tuple(images)
+
+
 def render_check(params: MaterialParams, reference_table=None) -> dict:
     """Do Mitsuba and gonio agree on what the parameters mean?  Target (b)'s second half.
 
     Renders the parameters with Mitsuba's ``principled`` plugin
     (:func:`gonio.export.mitsuba_render.render_all_mitsuba`) and compares
-    with gonio's render of :func:`model_table` of the same parameters:
+    with gonio's two renders of the same parameters: :func:`render_direct`
+    (the model at the pixels' exact directions) and the protocol render of
+    :func:`model_table` (the model sampled on the MERL grid, read through the
+    nearest cell, as every table is rendered):
 
-    ``mitsuba_vs_model_psnr``
-        Metric 1 of Mitsuba's images against gonio's (the model table is the
-        reference).  Limited by the table's grid: gonio renders through the
-        nearest cell, Mitsuba at the exact pixel directions.
-    ``model_vs_table_psnr``, ``mitsuba_vs_table_psnr``, ``difference_db``
+    ``mitsuba_vs_direct_psnr``, ``mitsuba_vs_model_psnr``
+        Metric 1 of Mitsuba's images against gonio's direct render and
+        against the model table's render (gonio's image is the reference).
+        The first is the parameters' meaning alone; the second adds the
+        grid (a table holds each cell's value at its lower corner).
+    ``model_vs_table_psnr``, ``direct_vs_table_psnr``, ``mitsuba_vs_table_psnr``
         With a ``reference_table`` (the measured table the parameters were
-        fitted to): Metric 1 of gonio's model render and of Mitsuba's render
-        against it, and their difference, the figure the target bounds by 1 dB.
+        fitted to): Metric 1 against it of the model table's render, of
+        gonio's direct render and of Mitsuba's render;
+        ``difference_db`` = Mitsuba minus gonio's direct render (the
+        target's figure) and ``table_difference_db`` = Mitsuba minus the
+        model table's render.
     """
     from ..reconstruction import metrics
     from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images
 
+    def psnr(reference, candidate):
+        return float(np.mean(render_psnr_of_images(reference, candidate)))
+
     params = _check_params(params)
     plugin = load_bsdf(mitsuba_bsdf_dict(params))
     mitsuba_images = render_all_mitsuba(plugin)
+    direct_images = render_direct(params)
     model_images = metrics.render_all(model_table(params))
-    out = {"mitsuba_vs_model_psnr": float(np.mean(render_psnr_of_images(model_images, mitsuba_images)))}
+    out = {"mitsuba_vs_direct_psnr": psnr(direct_images, mitsuba_images),
+           "mitsuba_vs_model_psnr": psnr(model_images, mitsuba_images)}
     if reference_table is not None:
         table_images = metrics.render_all(reference_table)
-        gonio = float(np.mean(render_psnr_of_images(table_images, model_images)))
-        mitsuba = float(np.mean(render_psnr_of_images(table_images, mitsuba_images)))
-        out.update(model_vs_table_psnr=gonio, mitsuba_vs_table_psnr=mitsuba, difference_db=mitsuba - gonio)
+        model, direct, mitsuba = (psnr(table_images, images) for images in (model_images, direct_images,
+                                                                             mitsuba_images))
+        out.update(model_vs_table_psnr=model, direct_vs_table_psnr=direct, mitsuba_vs_table_psnr=mitsuba,
+                   difference_db=mitsuba - direct, table_difference_db=mitsuba - model)
     return out
