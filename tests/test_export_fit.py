@@ -235,7 +235,19 @@ def test_mitsuba_fragment_loads_and_is_the_same_bsdf(tmp_path):
     assert "ggx" in mitsuba_scene_xml(MaterialParams(model="ggx"))
 
 
-def test_gonio_fit_command_writes_each_format_and_refuses_bad_options(tmp_path):
+def _in_process(capsys, *argv):
+    """``gonio ARGV`` run by :func:`gonio.cli.main` in this process, as a CompletedProcess-like result."""
+    from types import SimpleNamespace
+
+    from gonio.cli import main
+
+    capsys.readouterr()
+    status = main(list(argv))
+    captured = capsys.readouterr()
+    return SimpleNamespace(returncode=status, stdout=captured.out, stderr=captured.err)
+
+
+def test_gonio_fit_command_writes_each_format_and_refuses_bad_options(tmp_path, capsys):
     out = tmp_path / "plastic.mtlx"
     result = run_gonio("fit", "glossy-plastic", "--model", "ggx", "--cells", "500", "--format", "materialx",
                        "-o", str(out), "--json")
@@ -245,9 +257,11 @@ def test_gonio_fit_command_writes_each_format_and_refuses_bad_options(tmp_path):
     assert data["render_psnr"] > 25.0
     validate_materialx(out.read_text(encoding="utf-8"))
     assert "render_psnr_db" in out.read_text(encoding="utf-8")  # the provenance record is inside
-    assert_one_line_error(run_gonio("fit", "glossy-plastic", "--format", "gltf"), "--format and -o")
-    assert_one_line_error(run_gonio("fit", str(tmp_path / "missing.binary")), "missing.binary")
-    assert_one_line_error(run_gonio("fit", "glossy-plastic", "--format", "gltf", "-o", str(tmp_path / "no" / "x")),
-                          "does not exist")
-    bad_model = run_gonio("fit", "glossy-plastic", "--model", "phong")
-    assert bad_model.returncode == 2 and "phong" in bad_model.stderr
+    assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--format", "gltf"), "--format and -o")
+    assert_one_line_error(_in_process(capsys, "fit", str(tmp_path / "missing.binary")), "missing.binary")
+    assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--format", "gltf", "-o",
+                                      str(tmp_path / "no" / "x")), "does not exist")
+    assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--model", "phong"), "phong")
+    text = _in_process(capsys, "fit", "glossy-plastic", "--model", "ggx", "--cells", "500", "--format", "mitsuba",
+                       "-o", str(tmp_path / "plastic.xml"))
+    assert text.returncode == 0 and "render PSNR (metric 1)" in text.stdout and "wrote" in text.stdout

@@ -1,7 +1,7 @@
 """The package's shape: layers import only downwards, no import cycles, no module over 500 lines.
 
 Layers, lowest first: the leaf modules (errors, files, jsonable, self_command), then
-reconstruction -> devices -> sim -> acquisition -> api -> bench -> cli.
+reconstruction -> devices -> sim -> acquisition -> export -> bluesky -> api -> bench -> cli.
 A module may import its own layer and the layers below it; ``__main__``
 modules are entry points and count as the CLI.
 """
@@ -15,7 +15,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "gonio"
 LAYERS = ["errors", "files", "jsonable", "self_command",
-          "reconstruction", "devices", "sim", "acquisition", "api", "bench", "cli"]
+          "reconstruction", "devices", "sim", "acquisition", "export", "bluesky", "api", "bench", "cli"]
 #: Leaf modules sit side by side at the bottom: none imports another gonio module.
 LEAVES = {"errors", "files", "jsonable", "self_command"}
 MAX_LINES = 500
