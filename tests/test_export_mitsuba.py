@@ -55,6 +55,21 @@ def test_render_psnr_sees_a_wrong_colour():
     assert 5.0 < db < 30.0
 
 
+def test_principled_renders_for_the_fit_check():
+    """H2's fitted model goes through the same renderer: it must give a lit, finite, sharper-when-smoother image."""
+    def principled(roughness):
+        return {"type": "principled", "base_color": {"type": "rgb", "value": [0.6, 0.2, 0.1]}, "roughness": roughness}
+
+    smooth = render_sphere_mitsuba(principled(0.1), 0)
+    rough = render_sphere_mitsuba(principled(0.6), 0)
+    lit = np.zeros(256 * 256, dtype=bool)
+    lit[metrics.sphere_geometry().lit_pixels[0]] = True
+    lit = lit.reshape(256, 256)
+    for image in (smooth, rough):
+        assert np.all(np.isfinite(image)) and np.all(image[~lit] == 0) and np.all(image[lit].sum(axis=-1) > 0)
+    assert smooth.max() > 3 * rough.max()
+
+
 def test_light_index_and_bad_bsdf_are_clear_errors():
     with pytest.raises(ValueError, match="light_index"):
         render_sphere_mitsuba(_diffuse_bsdf(), 3)
@@ -196,6 +211,38 @@ def test_our_reader_evaluates_a_file_as_mitsubas_plugin_does(small_file):
     np.testing.assert_allclose(ours, theirs, rtol=2e-3, atol=1e-6 * theirs.max())
 
 
+def test_mitsuba_importance_sampling_of_a_file_is_unbiased(small_file):
+    """A path tracer samples the file (luminance and VNDF tables), not only evaluates it.
+
+    The albedo ``int f cos dwo`` from Mitsuba's ``sample`` weights must equal the integral of our
+    evaluation over the half-vector square (``dwo = 4 (wi . m) 2 pi^2 u sin(theta_m) du dv``): it
+    fails if the sampler cannot reach part of the hemisphere where f > 0 (a zero in the written
+    ``vndf`` or ``luminance`` densities), which eval-only renders would never show.
+    """
+    mi = mitsuba_render.load_mitsuba()
+    plugin = mitsuba_render.load_bsdf({"type": "measured", "filename": str(small_file)})
+    ctx, si = mi.BSDFContext(), mi.SurfaceInteraction3f()
+    rng = np.random.default_rng(5)
+    n = 500
+    u = (np.arange(n) + 0.5) / n
+    grid_u, grid_v = (a.reshape(-1) for a in np.meshgrid(u, u))
+    theta_m, phi_m = grid_u ** 2 * math.pi / 2, (2 * grid_v - 1) * math.pi
+    m = np.stack([np.sin(theta_m) * np.cos(phi_m), np.sin(theta_m) * np.sin(phi_m), np.cos(theta_m)], axis=-1)
+    for theta_i in (0.4, 1.2):
+        wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
+        si.wi = mi.Vector3f(*wi)
+        sampled = np.mean([np.array(plugin.sample(ctx, si, 0.5, mi.Point2f(*rng.random(2)))[1]) for _ in range(4000)],
+                          axis=0)
+        cos_m = m @ wi
+        wo = 2 * cos_m[:, None] * m - wi
+        ok = (cos_m > 0) & (wo[:, 2] > 0)
+        values = np.zeros((len(m), 3))
+        values[ok] = eval_bsdf(small_file, np.broadcast_to(wi, (ok.sum(), 3)), wo[ok])
+        jacobian = 4 * cos_m * 2 * math.pi ** 2 * grid_u * np.sin(theta_m)
+        quadrature = np.mean(values * jacobian[:, None], axis=0)
+        np.testing.assert_allclose(sampled, quadrature, rtol=0.03)
+
+
 def test_metadata_travels_in_the_description(small_file):
     record = read_bsdf_description(small_file)
     assert record["metadata"] == {"source": "merl/dark-red-paint", "n": 1}
@@ -261,7 +308,12 @@ def test_write_bsdf_refuses_bad_tables_and_metadata(tmp_path):
         write_bsdf(-np.ones((90, 90, 180, 3)), tmp_path / "x.bsdf")
     with pytest.raises(BsdfFormatError, match="JSON"):
         write_bsdf(good, tmp_path / "x.bsdf", metadata={"when": object()})
+    with pytest.raises(BsdfFormatError, match="must be a dict"):
+        write_bsdf(good, tmp_path / "x.bsdf", metadata=["not", "a", "record"])
     assert not (tmp_path / "x.bsdf").exists()
+    # numpy scalars and an infinite PSNR are made JSON-safe, as everywhere in gonio
+    write_bsdf(good, tmp_path / "ok.bsdf", metadata={"psnr": math.inf, "n": np.int64(3)}, **SMALL)
+    assert read_bsdf_description(tmp_path / "ok.bsdf")["metadata"] == {"psnr": None, "n": 3}
 
 
 def _rewrite(small_file, tmp_path, **changes):
@@ -293,6 +345,14 @@ def test_read_bsdf_errors_name_the_fault(small_file, tmp_path):
         read_bsdf(_rewrite(small_file, tmp_path, theta_i=np.linspace(0, 1.5, 7).astype(np.float32)))
     with pytest.raises(BsdfFormatError, match="float32"):
         read_bsdf(_rewrite(small_file, tmp_path, ndf=np.ones((2, 91))))
+    fields = read_tensor_file(small_file)
+    three = {name: np.repeat(fields[name], 3, axis=0) for name in ("vndf", "luminance", "rgb")}
+    with pytest.raises(BsdfFormatError, match="anisotropic"):
+        read_bsdf(_rewrite(small_file, tmp_path, phi_i=np.array([-3.0, 0.0, 3.0], dtype=np.float32), **three))
+    rgb = np.array(fields["rgb"])
+    rgb[0, 3, 1, 5, 5] = np.nan
+    with pytest.raises(BsdfFormatError, match="'rgb' holds NaN"):
+        read_bsdf(_rewrite(small_file, tmp_path, rgb=rgb))
     # Mitsuba maps the file without checking that fields lie inside it: we refuse it before Mitsuba sees it.
     with pytest.raises(MitsubaLoadError, match="cut.bsdf.*truncated"):
         render_sphere_mitsuba({"type": "measured", "filename": str(truncated)}, 0)

@@ -34,8 +34,9 @@ How we build it from a MERL table (our own numpy code):
 
 * ``D`` from the retro-reflection slice ``theta_d = 0`` (``wi = wo = m``,
   where a microfacet model gives ``f = F G D / (4 cos^2)``), so ``D(theta_m)
-  ~ Y(rho(theta_h = theta_m, theta_d = 0)) cos^2(theta_m)``, floored at 1e-4
-  of its peak so that it is positive, and normalised to ``int D cos = 1``;
+  ~ Y(rho(theta_h = theta_m, theta_d = 0)) cos^2(theta_m)``, floored at 1e-2
+  of its peak (positive, and a warp that still spends samples off the peak),
+  and normalised to ``int D cos = 1``;
 * ``sigma(theta_i) = int D(m) max(0, m . wi) dm`` by quadrature;
 * per slice, the ``vndf`` density ``D(m) max(0, m . wi) / sigma`` on the
   ``u`` square (times the Jacobian ``2 pi^2 u sin theta_m``), floored;
@@ -47,7 +48,8 @@ How we build it from a MERL table (our own numpy code):
 
 The format has no free field besides ``description``, so the provenance
 ``metadata`` goes there as JSON (:func:`read_bsdf_description` reads it);
-the plugin only logs it.
+the plugin only logs it.  ``valid`` is not read by the plugin (the RGL
+database's own tools show it); it is written so that those tools can.
 
 :func:`read_bsdf` is the reverse: it evaluates a stored file at every MERL
 cell's directions exactly as the plugin's ``eval`` does, in numpy and
@@ -62,14 +64,28 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from pathlib import Path
 
 import numpy as np
 
-from ..errors import GonioError
-from ..reconstruction.geometry import cell_of_directions, geometric_valid_mask, io_from_half_diff
-from ..reconstruction.grid import TABLE_SHAPE, cell_angles
-from .tensor_file import TensorFileError, read_tensor_file, write_tensor_file
-from .warp2d import MarginalWarp, eval_bilinear, slice_weights
+from ..jsonable import jsonable
+from ..reconstruction import metrics
+from ..reconstruction.geometry import cell_of_directions
+from ..reconstruction.grid import TABLE_SHAPE
+from .bsdf_reader import (
+    BsdfFormatError,
+    MeasuredBsdf,
+    eval_bsdf,
+    open_bsdf,
+    read_bsdf,
+    read_bsdf_description,
+    theta_to_u,
+    u_to_theta,
+)
+from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images, sphere_directions
+from .tensor_file import write_tensor_file
+from .warp2d import MarginalWarp, eval_bilinear
 
 __all__ = [
     "BsdfFormatError",
@@ -79,14 +95,16 @@ __all__ = [
     "read_bsdf",
     "read_bsdf_description",
     "eval_bsdf",
+    "MeasuredBsdf",
+    "open_bsdf",
     "bsdf_check",
 ]
 
 #: Incident elevations tabulated (uniform over 0..pi/2, 2 degrees apart).  Measured on chrome-steel:
-#: 46, 91 or 181 slices render alike (35.7 dB at 64 samples), so the sample grid is where bytes pay.
+#: 46 or 91 slices render alike (36.0 dB at 64 samples), so the sample grid is where bytes pay.
 THETA_I_COUNT = 46
 #: Side of the warped sample grid of ``rgb`` per incident elevation.  chrome-steel renders at
-#: 35.7 dB with 64, 41.1 dB with 128, 43.1 dB with 192 (28 MB); 128 gives 12 MB files.
+#: 36.0 dB with 64, 44.4 dB with 128, 45.9 dB with 192 (28 MB); 128 gives 13 MB files.
 SAMPLE_RESOLUTION = 128
 #: Nodes of the NDF and sigma tables in u(theta): the MERL theta_h rows and the pole.
 NDF_RESOLUTION = 91
@@ -95,27 +113,11 @@ VNDF_SHAPE = (64, 64)
 #: Rec. 709 luminance weights of (R, G, B), for the NDF and the ``luminance`` table.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
-_NDF_FLOOR = 1e-4
+#: Floor of D relative to its peak.  It sets how far the warp adapts to the peak: 1e-4 follows
+#: it closely, 1 ignores it.  Neither end wins everywhere (1e-4 -> 1e-2: chrome-steel 41.1 -> 44.4,
+#: black-obsidian 32.0 -> 35.4, nickel 47.5 -> 43.6 dB); 1e-2 has the best worst case of those tried.
+_NDF_FLOOR = 1e-2
 _DENSITY_FLOOR = 1e-3
-_CHUNK = 131072
-
-
-class BsdfFormatError(GonioError, ValueError):
-    """A ``.bsdf`` file cannot be read as an RGB isotropic material, or a table cannot be written as one."""
-
-
-def _theta_to_u(theta):
-    return np.sqrt(np.maximum(theta, 0.0) * (2.0 / math.pi))
-
-
-def _u_to_theta(u):
-    return u * u * (math.pi / 2.0)
-
-
-def _elevation(d):
-    """``acos(d_z)`` computed the plugin's stable way, ``2 asin(|d - z| / 2)``."""
-    dist = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + (d[..., 2] - 1.0) ** 2)
-    return 2.0 * np.arcsin(np.clip(0.5 * dist, 0.0, 1.0))
 
 
 def _f32(array):
@@ -123,7 +125,8 @@ def _f32(array):
     return np.asarray(array, dtype=np.float32).astype(float)
 
 
-def _check_table(table):
+def check_table(table):
+    """``table`` as a float (90, 90, 180, 3) array, or a :class:`BsdfFormatError` saying why it cannot be exported."""
     try:
         table = np.asarray(table, dtype=float)
     except (TypeError, ValueError):
@@ -142,7 +145,10 @@ def _check_table(table):
 
 
 def _description(metadata):
-    record = {"written_by": "gonio", "quantity": "BRDF (1/sr), RGB, from a MERL table", "metadata": metadata}
+    """The ``description`` text: JSON, numpy scalars and non-finite floats made JSON-safe as everywhere in gonio."""
+    if metadata is not None and not isinstance(metadata, dict):
+        raise BsdfFormatError(f"metadata must be a dict (the provenance record) or None, got {type(metadata).__name__}")
+    record = {"written_by": "gonio", "quantity": "BRDF (1/sr), RGB, from a MERL table", "metadata": jsonable(metadata)}
     try:
         return json.dumps(record, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as error:
@@ -154,7 +160,7 @@ def _description(metadata):
 def _ndf_nodes(rho):
     """D at the NDF nodes ``u = k / 90`` from the retro-reflection slice, normalised to int D cos = 1."""
     u = np.linspace(0.0, 1.0, NDF_RESOLUTION)
-    theta = _u_to_theta(u)
+    theta = u_to_theta(u)
     rows = np.minimum(np.floor(u * TABLE_SHAPE[0]).astype(int), TABLE_SHAPE[0] - 1)
     retro = rho[rows, 0, 0] @ LUMINANCE
     d = np.maximum(retro, 0.0) * np.cos(theta) ** 2
@@ -162,7 +168,7 @@ def _ndf_nodes(rho):
     d = np.maximum(d, _NDF_FLOOR * peak if peak > 0 else 1.0)
     # int D(m) cos(theta_m) dm with D linear in u (as the plugin interpolates it): dm = 2 pi sin(theta) pi u du.
     fine = np.linspace(0.0, 1.0, 4001)
-    theta_f = _u_to_theta(fine)
+    theta_f = u_to_theta(fine)
     integrand = np.interp(fine, u, d) * np.cos(theta_f) * np.sin(theta_f) * 2.0 * math.pi ** 2 * fine
     return d / np.trapezoid(integrand, fine)
 
@@ -172,18 +178,18 @@ def _sigma_nodes(ndf_u):
     nodes = np.linspace(0.0, 1.0, NDF_RESOLUTION)
     u = np.linspace(0.0, 1.0, 721)
     phi = np.linspace(-math.pi, math.pi, 361)
-    theta_m = _u_to_theta(u)[:, None]
+    theta_m = u_to_theta(u)[:, None]
     d = np.interp(u, nodes, ndf_u)[:, None]
     weight = d * np.sin(theta_m) * 2.0 * math.pi ** 2 * u[:, None] * 0.5  # du dphi/(2 pi) -> dm, half from 2pi du dv
     sigma = np.empty(NDF_RESOLUTION)
-    for k, theta_i in enumerate(_u_to_theta(nodes)):
+    for k, theta_i in enumerate(u_to_theta(nodes)):
         cos = np.sin(theta_m) * math.sin(theta_i) * np.cos(phi)[None, :] + np.cos(theta_m) * math.cos(theta_i)
         sigma[k] = np.trapezoid(np.trapezoid(weight * np.maximum(cos, 0.0), phi, axis=1), u) / math.pi
     return sigma
 
 
 def _m_of_u(u_m, phi_i=0.0):
-    theta = _u_to_theta(u_m[..., 0])
+    theta = u_to_theta(u_m[..., 0])
     phi = (2.0 * u_m[..., 1] - 1.0) * math.pi + phi_i
     s = np.sin(theta)
     return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
@@ -211,7 +217,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     BsdfFormatError
         Wrong shape, non-finite or all-missing table, metadata not JSON-able.
     """
-    table = _check_table(table)
+    table = check_table(table)
     if not (2 <= int(theta_i_count) <= 1024 and 2 <= int(sample_resolution) <= 1024):
         raise BsdfFormatError("theta_i_count and sample_resolution must be between 2 and 1024")
     description = _description(metadata)
@@ -231,7 +237,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     grid_v = np.linspace(0.0, 1.0, vy)
     m_nodes = _m_of_u(np.stack(np.broadcast_arrays(grid_u[None, :], grid_v[:, None]), axis=-1))
     d_nodes = np.interp(grid_u, np.linspace(0.0, 1.0, NDF_RESOLUTION), ndf_u)[None, :]
-    jacobian = 2.0 * math.pi ** 2 * grid_u[None, :] * np.sin(_u_to_theta(grid_u))[None, :]
+    jacobian = 2.0 * math.pi ** 2 * grid_u[None, :] * np.sin(u_to_theta(grid_u))[None, :]
     vndf = np.empty((len(thetas), vy, vx))
     for t, theta_i in enumerate(thetas):
         wi = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
@@ -258,7 +264,7 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
         cells = cell_of_directions(wi_all, np.where(above[:, None], wo, [0.0, 0.0, 1.0]))
         f = np.where(above[:, None], flat[cells], 0.0) * np.maximum(cos_o, 0.0)[:, None]
         d = eval_bilinear(ndf[None], u_m, [(np.zeros(len(square), dtype=np.intp), np.ones(len(square)))])
-        s = eval_bilinear(sigma[None], np.array([[float(_theta_to_u(theta_i)), 0.5]]), sigma_pairs)[0]
+        s = eval_bilinear(sigma[None], np.array([[float(theta_to_u(theta_i)), 0.5]]), sigma_pairs)[0]
         rgb[t] = (f * (4.0 * s) / d[:, None]).T.reshape(3, n, n)
         valid[t] = (above & measured[cells]).reshape(n, n)
     luminance = np.einsum("tcyx,c->tyx", rgb, LUMINANCE)
@@ -278,155 +284,8 @@ def write_bsdf(table, path, *, metadata: dict | None = None, theta_i_count: int 
     })
 
 
-_REQUIRED = ("description", "phi_i", "theta_i", "ndf", "sigma", "vndf", "luminance", "rgb", "jacobian")
-
-
-def _load_fields(path):
-    try:
-        fields = read_tensor_file(path)
-    except TensorFileError as error:
-        raise BsdfFormatError(str(error)) from None
-    if "wavelengths" in fields:
-        raise BsdfFormatError(
-            f"{path}: is a spectral .bsdf file; only RGB files (an 'rgb' field) can be read as a table"
-        )
-    missing = [name for name in _REQUIRED if name not in fields]
-    if missing:
-        raise BsdfFormatError(f"{path}: is a tensor file but not a measured BSDF: no field {', '.join(missing)}")
-    f = fields
-    expect = {
-        "description": (1, np.uint8), "phi_i": (1, np.float32), "theta_i": (1, np.float32), "ndf": (2, np.float32),
-        "sigma": (2, np.float32), "vndf": (4, np.float32), "luminance": (4, np.float32), "rgb": (5, np.float32),
-        "jacobian": (1, np.uint8),
-    }
-    for name, (ndim, dtype) in expect.items():
-        if f[name].ndim != ndim or f[name].dtype != dtype:
-            raise BsdfFormatError(
-                f"{path}: field {name!r} is {f[name].dtype} of shape {f[name].shape}; the measured plugin needs "
-                f"{np.dtype(dtype)} with {ndim} dimension(s)"
-            )
-    n_phi, n_theta = len(f["phi_i"]), len(f["theta_i"])
-    rgb, vndf, lum = f["rgb"], f["vndf"], f["luminance"]
-    consistent = (
-        vndf.shape[:2] == (n_phi, n_theta) and lum.shape[:2] == (n_phi, n_theta)
-        and rgb.shape[:3] == (n_phi, n_theta, 3)
-        and rgb.shape[3:] == lum.shape[2:] and lum.shape[2] == lum.shape[3] and f["jacobian"].shape == (1,)
-        and min(f["ndf"].shape + f["sigma"].shape + vndf.shape[2:] + rgb.shape[3:]) >= 2
-    )
-    if not consistent:
-        raise BsdfFormatError(
-            f"{path}: the shapes of its fields do not fit together (phi_i {n_phi}, theta_i {n_theta}, "
-            f"vndf {vndf.shape}, luminance {lum.shape}, rgb {rgb.shape})"
-        )
-    if n_phi > 2:
-        raise BsdfFormatError(
-            f"{path}: is an anisotropic material ({n_phi} incident azimuths); a MERL table is isotropic"
-        )
-    for name in ("theta_i", "phi_i", "ndf", "sigma", "vndf", "rgb"):
-        if not np.all(np.isfinite(f[name])):
-            raise BsdfFormatError(f"{path}: field {name!r} holds NaN or infinite values")
-    if np.any(np.diff(f["theta_i"]) <= 0) or f["theta_i"][0] < 0 or f["theta_i"][-1] > math.pi / 2 + 1e-6:
-        raise BsdfFormatError(f"{path}: theta_i must rise strictly within [0, pi/2]")
-    if np.any(f["sigma"] <= 0) or np.any(vndf < 0):
-        raise BsdfFormatError(f"{path}: sigma must be positive and vndf non-negative")
-    return fields
-
-
-class _Bsdf:
-    """A loaded file, ready to evaluate like the plugin."""
-
-    def __init__(self, fields, path):
-        self.fields = fields
-        self.params = (fields["phi_i"].astype(float), fields["theta_i"].astype(float))
-        vndf = fields["vndf"].astype(float)
-        try:
-            self.warp = MarginalWarp(vndf.reshape((-1,) + vndf.shape[2:]))
-        except ValueError:
-            raise BsdfFormatError(f"{path}: a slice of vndf integrates to zero, so it is no warp") from None
-        self.rgb = fields["rgb"].astype(float).reshape((-1,) + fields["rgb"].shape[2:])
-        self.ndf = fields["ndf"].astype(float)[None]
-        self.sigma = fields["sigma"].astype(float)[None]
-        self.jacobian = bool(fields["jacobian"][0])
-
-    def eval(self, wi, wo):
-        """``f * cos(theta_o)`` (..., 3) at local directions, as ``Measured::eval`` computes it."""
-        wi = np.asarray(wi, dtype=float)
-        wo = np.asarray(wo, dtype=float)
-        active = (wi[..., 2] > 0) & (wo[..., 2] > 0)
-        m = wi + wo
-        m = m / np.linalg.norm(m, axis=-1, keepdims=True)
-        theta_i, phi_i = _elevation(wi), np.arctan2(wi[..., 1], wi[..., 0])
-        theta_m, phi_m = _elevation(m), np.arctan2(m[..., 1], m[..., 0])
-        u_wi = np.stack([_theta_to_u(theta_i), (phi_i + math.pi) / (2 * math.pi)], axis=-1)
-        rel = phi_m - phi_i if len(self.params[0]) <= 2 else phi_m
-        u_phi = (rel + math.pi) / (2 * math.pi)
-        u_m = np.stack([_theta_to_u(theta_m), u_phi - np.floor(u_phi)], axis=-1)
-        pairs = slice_weights(self.params, (phi_i, theta_i))
-        sample = self.warp.invert(u_m, pairs)
-        spec = eval_bilinear(self.rgb, sample, pairs)
-        if self.jacobian:
-            zero = [(np.zeros(theta_i.shape, dtype=np.intp), np.ones(theta_i.shape))]
-            scale = eval_bilinear(self.ndf, u_m, zero) / (4.0 * eval_bilinear(self.sigma, u_wi, zero))
-            spec = spec * scale[..., None]
-        return np.where(active[..., None], spec, 0.0)
-
-
-def eval_bsdf(path, wi, wo) -> np.ndarray:
-    """``f * cos(theta_o)`` of a ``.bsdf`` file at local directions ``wi``, ``wo`` (..., 3), without Mitsuba.
-
-    The value Mitsuba's ``measured`` plugin ``eval`` returns (``wi`` its
-    ``si.wi``), computed in float64 from the file's float32 tables.
-    """
-    return _Bsdf(_load_fields(path), path).eval(wi, wo)
-
-
-def read_bsdf(path) -> np.ndarray:
-    """A ``.bsdf`` file (RGB, isotropic) as a MERL table, by evaluating it at every cell.
-
-    Each cell measured in a MERL file (both directions above the horizon at
-    its grid angles, ``phi_h = 0``) gets the file's ``f = eval / cos theta_o``
-    at those directions; the others are -1, as in MERL files.
-
-    Returns
-    -------
-    ndarray, shape (90, 90, 180, 3)
-
-    Raises
-    ------
-    BsdfFormatError
-        The file is missing, truncated, not a tensor file, spectral,
-        anisotropic, or its fields do not fit together.
-    """
-    bsdf = _Bsdf(_load_fields(path), path)
-    valid = geometric_valid_mask().reshape(-1)
-    index = np.flatnonzero(valid)
-    table = np.full((valid.size, 3), -1.0)
-    for start in range(0, len(index), _CHUNK):
-        chunk = index[start:start + _CHUNK]
-        theta_h, theta_d, phi_d = cell_angles(chunk)
-        wi, wo = io_from_half_diff(theta_h, 0.0, theta_d, phi_d)
-        table[chunk] = bsdf.eval(wi, wo) / wo[:, 2:3]
-    return table.reshape(TABLE_SHAPE)
-
-
-def read_bsdf_description(path) -> dict:
-    """The JSON record :func:`write_bsdf` stored in a file's ``description`` (``metadata`` under its key).
-
-    A file written elsewhere (the RGL database) has plain text there; it is
-    returned as ``{"text": ...}``.
-    """
-    text = bytes(_load_fields(path)["description"]).decode("utf-8", errors="replace")
-    try:
-        record = json.loads(text)
-    except ValueError:
-        return {"text": text}
-    return record if isinstance(record, dict) else {"text": text}
-
-
 def _reader_images(bsdf):
     """The three sphere images our reader makes of a loaded file (no Mitsuba): the plugin's render, in numpy."""
-    from .mitsuba_render import sphere_directions
-
     images = []
     for light in range(3):
         pixels, view, light_dir = sphere_directions(light)
@@ -465,18 +324,12 @@ def bsdf_check(table, workdir, *, name: str = "material", metadata: dict | None 
         ``seconds_write``, ``seconds_mitsuba`` (load and three renders),
         ``seconds_read`` and ``seconds`` in all.
     """
-    import time
-    from pathlib import Path
-
-    from ..reconstruction import metrics
-    from .mitsuba_render import load_bsdf, render_all_mitsuba, render_psnr_of_images
-
     start = time.perf_counter()
     folder = Path(workdir)
     folder.mkdir(parents=True, exist_ok=True)
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name)) or "material"
     path = folder / f"{safe}.bsdf"
-    table = _check_table(table)
+    table = check_table(table)
     write_bsdf(table, path, metadata=metadata)
     written = time.perf_counter()
     images = render_all_mitsuba(load_bsdf({"type": "measured", "filename": str(path)}))
@@ -486,7 +339,7 @@ def bsdf_check(table, workdir, *, name: str = "material", metadata: dict | None 
     back = read_bsdf(path)
     read = time.perf_counter()
     roundtrip = render_psnr_of_images(reference, metrics.render_all(back))
-    reader = render_psnr_of_images(images, _reader_images(_Bsdf(_load_fields(path), path)))
+    reader = render_psnr_of_images(images, _reader_images(open_bsdf(path)))
     return {
         "file": str(path),
         "bytes": path.stat().st_size,
