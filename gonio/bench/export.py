@@ -110,7 +110,8 @@ def _refresh_render_checks(data, table_of, save) -> None:
 
 
 def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="principled", cells=None,
-        out=common.DEFAULT_OUT, command="gonio bench export", resume=False, keep=None, table_of=None) -> dict:
+        out=common.DEFAULT_OUT, command="gonio bench export", resume=False, keep=None, table_of=None,
+        remeasure_bsdf=False) -> dict:
     """Measure the export targets and write the report.
 
     Parameters
@@ -129,6 +130,8 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
         Folder to keep the written files in (default a temporary folder, removed).
     table_of : callable, optional
         ``table_of(name) -> table``; default the shipped MERL fit evaluated in memory.
+    remeasure_bsdf : bool
+        With ``resume``: measure the ``.bsdf`` rows again (after a change of the writer) and keep the fits.
     """
     from ..export.analytic import DEFAULT_CELLS, MODELS
     from ..export.mitsuba_bsdf import bsdf_check
@@ -152,7 +155,8 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
         same = old.get("config", {}).get("model") == model and old.get("config", {}).get("cells") == cells
         if same:
             data["runs"] = list(old.get("runs", [])) + [header]
-            data["bsdf"] = [r for r in old.get("bsdf", []) if r.get("material") in bsdf_materials]
+            data["bsdf"] = [] if remeasure_bsdf else [r for r in old.get("bsdf", [])
+                                                      if r.get("material") in bsdf_materials]
             data["fits"] = [common.restore_trial(r) for r in old.get("fits", []) if r.get("material") in fit_materials]
 
     def save():

@@ -306,6 +306,8 @@ def add_bench_export(benches):
                    help="valid cells per fit (default the fit's default)")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="keep the written files (.bsdf, .mtlx, .gltf, .xml) in DIR (default: a temporary folder)")
+    p.add_argument("--remeasure-bsdf", action="store_true",
+                   help="with --resume: measure the .bsdf rows again (after a change of the writer), keep the fits")
     _common_bench_options(p, tables=False)
     p.set_defaults(func=cmd_bench_export)
 
@@ -319,7 +321,8 @@ def cmd_bench_export(args):
     if args.limit is not None:
         materials = materials[:args.limit]
     data = export.run(fit_materials=materials, bsdf_materials=args.bsdf_materials, model=args.model,
-                      cells=args.cells, out=args.out, command=args.command, resume=args.resume, keep=args.keep)
+                      cells=args.cells, out=args.out, command=args.command, resume=args.resume, keep=args.keep,
+                      remeasure_bsdf=args.remeasure_bsdf)
     for t in data["targets"]:
         print(f"({t['id']}) {report.status(t)}: {t['target']}: {t['detail']}")
     _print_outputs(args.out, export.NAME)
