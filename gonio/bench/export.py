@@ -94,8 +94,24 @@ def format_checks(params, stem) -> dict:
     return out
 
 
+def _refresh_render_checks(data, table_of, save) -> None:
+    """Recorded fit rows from before the direct render check get it from their stored parameters (no refit)."""
+    from ..export.analytic import MaterialParams
+    from ..export.mitsuba_scene import render_check
+
+    for row in data["fits"]:
+        if "mitsuba_vs_direct_psnr" in row:
+            continue
+        start = time.perf_counter()
+        row.update(render_check(MaterialParams.from_dict(row["params"]), table_of(row["material"])))
+        row["render_check_seconds"] = time.perf_counter() - start
+        save()
+        common.log(f"{row['material']}: render check refreshed, Mitsuba minus gonio {row['difference_db']:+.2f} dB")
+
+
 def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="principled", cells=None,
-        out=common.DEFAULT_OUT, command="gonio bench export", resume=False, keep=None, table_of=None) -> dict:
+        out=common.DEFAULT_OUT, command="gonio bench export", resume=False, keep=None, table_of=None,
+        remeasure_bsdf=False) -> dict:
     """Measure the export targets and write the report.
 
     Parameters
@@ -114,6 +130,8 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
         Folder to keep the written files in (default a temporary folder, removed).
     table_of : callable, optional
         ``table_of(name) -> table``; default the shipped MERL fit evaluated in memory.
+    remeasure_bsdf : bool
+        With ``resume``: measure the ``.bsdf`` rows again (after a change of the writer) and keep the fits.
     """
     from ..export.analytic import DEFAULT_CELLS, MODELS
     from ..export.mitsuba_bsdf import bsdf_check
@@ -137,7 +155,8 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
         same = old.get("config", {}).get("model") == model and old.get("config", {}).get("cells") == cells
         if same:
             data["runs"] = list(old.get("runs", [])) + [header]
-            data["bsdf"] = [r for r in old.get("bsdf", []) if r.get("material") in bsdf_materials]
+            data["bsdf"] = [] if remeasure_bsdf else [r for r in old.get("bsdf", [])
+                                                      if r.get("material") in bsdf_materials]
             data["fits"] = [common.restore_trial(r) for r in old.get("fits", []) if r.get("material") in fit_materials]
 
     def save():
@@ -156,6 +175,7 @@ def run(*, fit_materials=None, bsdf_materials=common.SEED_MATERIALS, model="prin
             save()
             common.log(f"{name}.bsdf: Mitsuba vs gonio {common.fmt(row['render_psnr'])} dB, re-imported "
                        f"{common.fmt(row['roundtrip_psnr'])} dB, {row['seconds']:.1f} s")
+        _refresh_render_checks(data, table_of, save)
         done = {r["material"] for r in data["fits"]}
         todo = [n for n in fit_materials if n not in done]
         with common.progress_bar(total=len(todo), desc="fits", unit="material") as bar:
