@@ -56,6 +56,13 @@ class RunBar:
         self.close()
 
 
+def _sidecar(db, run_id, table):
+    """Write the provenance record of the run's table beside it (``TABLE.provenance.json``); its path."""
+    from ..export.provenance import write_run_sidecar
+
+    return write_run_sidecar(db, run_id, table)
+
+
 # --------------------------------------------------------------------------- acquire
 
 
@@ -83,10 +90,11 @@ def add_acquire(sub):
                    help="ground truth to score the final table against (a built-in or shipped material, e.g. "
                         "merl/dark-red-paint, or a table)")
     options.add_method_options(p)
-    p.add_argument("-o", "--output", metavar="TABLE.binary", help="write the final table (MERL .binary)")
+    p.add_argument("-o", "--output", metavar="TABLE.binary",
+                   help="write the final table (MERL .binary) and its provenance record TABLE.binary.provenance.json")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object: run, state, readings, seconds, readings_per_s, error "
-                        "estimate, metrics (with --reference), table")
+                        "estimate, metrics (with --reference), table, provenance")
     p.set_defaults(func=cmd_acquire)
 
 
@@ -130,8 +138,9 @@ def cmd_acquire(args):
         print(f"{options.PROG}: run {run_id} paused; go on with: gonio acquire --device {args.device} "
               f"--db {args.db} --run {run_id}", file=sys.stderr)
         raise
+    sidecar = _sidecar(args.db, run_id, result.table) if result.completed and result.table else None
     if args.json:
-        print_json(result.as_dict())
+        print_json({**result.as_dict(), "provenance": None if sidecar is None else str(sidecar)})
     else:
         print(f"run {run_id}: {result.state}, {result.readings:,} of {result.planned:,} readings in "
               f"{result.seconds:.1f} s")
@@ -146,6 +155,7 @@ def cmd_acquire(args):
             print_metrics(result.metrics)
         if result.table:
             print(f"wrote {result.table}")
+            print(f"wrote {sidecar}")
     if not result.completed:
         raise UsageError(f"run {run_id} ended {result.state}" + (f": {result.reason}" if result.reason else ""))
 
@@ -158,8 +168,9 @@ def add_demo(sub):
     p = sub.add_parser("demo", help="the main job: measure a simulated rig at 5 %% and reconstruct it online",
                        description="Start the simulator (gonio sim --speed 0) for a material, plan a sparse "
                                    "run, measure it over the serial protocol into a SQLite store, reconstruct "
-                                   "the table online and write the table, a comparison picture against the "
-                                   "truth and a report to --out; print the metrics against the truth.",
+                                   "the table online and write the table, its provenance record, a comparison "
+                                   "picture against the truth and a report to --out; print the metrics against "
+                                   "the truth.",
                        epilog=JSON_NOTE)
     p.add_argument("--material", default="glossy-plastic", metavar="NAME|PATH",
                    help="a built-in material (" + ", ".join(options.builtin_names()) + "), a shipped measured "
@@ -191,13 +202,14 @@ def cmd_demo(args):
     with RunBar(f"demo {material_name(args.material)}") as bar:
         result = run_demo(args.material, args.rate, args.seed, every=args.every, **options.exposure_arguments(args),
                           out_dir=args.out, on_progress=bar, command=args.command, drift=args.drift, prior=prior)
+    sidecar = _sidecar(result.db, result.run, result.table)
     if args.json:
-        print_json(result.as_dict())
+        print_json({**result.as_dict(), "provenance": str(sidecar)})
         return
     print(f"{result.material}: {result.readings:,} readings ({percent(args.rate)} plan) in "
           f"{result.acquisition_seconds:.1f} s ({result.readings_per_s:.0f}/s), total {result.seconds:.1f} s")
     print_metrics(result.metrics)
     if result.estimated_render_psnr is not None:
         print(f"estimated render PSNR (online, no truth used): {result.estimated_render_psnr:.2f} dB")
-    for path in (result.table, result.png, result.report):
+    for path in (result.table, sidecar, result.png, result.report):
         print(f"wrote {path}")
