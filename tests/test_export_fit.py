@@ -9,6 +9,7 @@ is the ``gonio[mitsuba]`` extra, which the test install includes.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,12 +257,13 @@ def test_gonio_fit_command_writes_each_format_and_refuses_bad_options(tmp_path, 
     assert data["model"] == "ggx" and data["output"] == str(out) and data["cells"] == 500
     assert data["render_psnr"] > 25.0
     validate_materialx(out.read_text(encoding="utf-8"))
-    assert "render_psnr_db" in out.read_text(encoding="utf-8")  # the provenance record is inside
+    assert "render_psnr_against_table" in out.read_text(encoding="utf-8")  # the provenance record is inside
+    assert Path(data["sidecar"]).is_file()
     assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--format", "gltf"), "--format and -o")
     assert_one_line_error(_in_process(capsys, "fit", str(tmp_path / "missing.binary")), "missing.binary")
     assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--format", "gltf", "-o",
                                       str(tmp_path / "no" / "x")), "does not exist")
     assert_one_line_error(_in_process(capsys, "fit", "glossy-plastic", "--model", "phong"), "phong")
-    text = _in_process(capsys, "fit", "glossy-plastic", "--model", "ggx", "--cells", "500", "--format", "mitsuba",
-                       "-o", str(tmp_path / "plastic.xml"))
+    text = _in_process(capsys, "fit", "glossy-plastic", "--model", "ggx", "--cells", "500", "--format",
+                       "mitsuba-scene", "-o", str(tmp_path / "plastic.xml"))
     assert text.returncode == 0 and "render PSNR (metric 1)" in text.stdout and "wrote" in text.stdout

@@ -282,7 +282,6 @@ def _without_nulls(value):
 
 
 def test_the_fitted_formats_carry_the_record_and_their_consumers_take_them(tmp_path, plastic_fit):
-    import dataclasses
 
     import MaterialX as mx
     import mitsuba as mi
@@ -299,7 +298,7 @@ def test_the_fitted_formats_carry_the_record_and_their_consumers_take_them(tmp_p
         written[name] = (path, export_table(table, name, path, record, fit=plastic_fit))
         sidecar = read_sidecar(sidecar_path(path))
         assert sidecar == json.loads(json.dumps(written[name][1]))  # what export_table returned is the sidecar
-        assert sidecar["fit"]["params"] == json.loads(json.dumps(dataclasses.asdict(plastic_fit.params)))
+        assert sidecar["fit"]["params"] == json.loads(json.dumps(plastic_fit.params.to_dict()))
         assert sidecar["fit"]["render_psnr_against_table"] == pytest.approx(plastic_fit.render_psnr)
         assert sidecar["output"]["record_embedded"] and sidecar["output"]["sha256"] == file_digest(path)
     # MaterialX: the library validates it; the record is the root's gonio_provenance attribute

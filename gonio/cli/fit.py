@@ -1,10 +1,8 @@
 """``gonio fit``: analytic parameters (principled or glTF's GGX) fitted to a table, optionally written out.
 
 The fit is :func:`gonio.export.analytic.fit_table`; ``--format`` writes the
-parameters with :func:`~gonio.export.materialx_doc.write_materialx`,
-:func:`~gonio.export.gltf_material.write_gltf` or
-:func:`~gonio.export.mitsuba_scene.write_mitsuba_scene`, with a short
-provenance record (what was fitted, how well, by which gonio) inside::
+parameters as ``gonio export`` does (:func:`gonio.export.export_table`: the
+file with the provenance record and the fit inside, and its sidecar)::
 
     gonio fit merl/dark-red-paint --model principled
     gonio fit paint.binary --model ggx --format gltf -o paint.gltf --json
@@ -18,8 +16,8 @@ from . import options
 from .options import UsageError, check_output, print_json
 from .tables import named
 
-#: ``--format`` choices and the suffix each one's file usually has.
-FORMATS = {"materialx": ".mtlx", "gltf": ".gltf", "mitsuba": ".xml"}
+#: ``--format`` choices: the fitted formats of :data:`gonio.export.FORMATS`.
+FORMATS = ("materialx", "gltf", "mitsuba-scene")
 
 
 def add_fit(sub):
@@ -34,43 +32,20 @@ def add_fit(sub):
                     "glTF 2.0's metallic-roughness BRDF (base_color, metallic, roughness, specular). An "
                     "analytic model cannot represent every material: Metric 1 says how far this one is.",
         epilog="--format writes the parameters: materialx (a standard_surface document, validated by the "
-               "MaterialX library), gltf (a glTF 2.0 file with one material) or mitsuba (a Mitsuba 3 "
-               "<bsdf type=\"principled\"> fragment). --json prints one JSON object {model, params, "
-               "render_psnr, log_rmse, seconds, cells[, output]}.")
+               "MaterialX library), gltf (a glTF 2.0 file with one material) or mitsuba-scene (a Mitsuba 3 "
+               "<bsdf type=\"principled\"> fragment), each with the provenance record inside and in "
+               "OUT.provenance.json, as gonio export writes them. --json prints one JSON object {model, params, "
+               "render_psnr, log_rmse, seconds, cells[, output, sidecar]}.")
     p.add_argument("table", metavar="TABLE.binary", help="MERL .binary table, or a material by name " + named())
     p.add_argument("--model", choices=MODELS, default="principled", help="the analytic model (default principled)")
     p.add_argument("--cells", type=options.positive_int, default=DEFAULT_CELLS, metavar="N",
                    help=f"valid cells the fit looks at (default {DEFAULT_CELLS})")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="seed of the subsample (default 0)")
-    p.add_argument("--format", choices=tuple(FORMATS), default=None, help="write the parameters in this format")
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="write the parameters in this format, with OUT.provenance.json beside it")
     p.add_argument("-o", "--output", metavar="OUT", default=None, help="file to write (with --format)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_fit)
-
-
-def fit_provenance(source, fit) -> dict:
-    """The record written into the formats: what was fitted, with which model, how well, by which gonio."""
-    from .. import __version__
-    from ..bench.common import _commit
-
-    return {"source": str(source), "quantity": "BRDF (1/sr), fitted analytic model of the table",
-            "model": fit.params.model, "fit": {"loss": "log(1 + rho cos_i / s), cosine-weighted, on a subsample",
-                                               "cells": fit.cells, "render_psnr_db": fit.render_psnr,
-                                               "log_rmse": fit.log_rmse},
-            "gonio_version": __version__, "git_commit": _commit()}
-
-
-def write_params(params, fmt, path, provenance=None) -> None:
-    """Write fitted parameters in one of :data:`FORMATS`."""
-    if fmt == "materialx":
-        from ..export.materialx_doc import write_materialx as write
-    elif fmt == "gltf":
-        from ..export.gltf_material import write_gltf as write
-    elif fmt == "mitsuba":
-        from ..export.mitsuba_scene import write_mitsuba_scene as write
-    else:
-        raise UsageError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
-    write(params, path, provenance)
 
 
 def cmd_fit(args):
@@ -84,8 +59,13 @@ def cmd_fit(args):
     fit = fit_table(table, model=args.model, cells=args.cells, seed=args.seed)
     result = fit.to_dict()
     if args.format:
-        write_params(fit.params, args.format, Path(args.output), fit_provenance(args.table, fit))
+        from ..export import export_table
+        from ..export.provenance import sidecar_path, table_record
+
+        export_table(table, args.format, Path(args.output), table_record(args.table, table=table),
+                     model=args.model, fit=fit)
         result["output"] = str(args.output)
+        result["sidecar"] = str(sidecar_path(args.output))
     if args.json:
         print_json(result)
         return

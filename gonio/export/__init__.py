@@ -35,9 +35,7 @@ used, so ``import gonio.export`` stays light; a missing one is an
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,26 +128,17 @@ def _check_model(model):
 
 def fit_table(table, model="principled"):
     """The analytic ``model`` fitted to ``table`` (:func:`gonio.export.analytic.fit_table`), for a fitted format."""
-    _check_model(model)
-    try:
-        from .analytic import fit_table as fit
-    except ImportError as error:
-        raise ExportError(f"the fitted formats are not available in this gonio: gonio.export.analytic is "
-                          f"missing ({error})") from None
-    return fit(table, model=model)
+    from .analytic import fit_table as fit
+
+    return fit(table, model=_check_model(model))
 
 
 def fit_summary(fit, model) -> dict:
     """What a fit goes into the record as: the model, its parameters, its Metric 1 and log error against the table."""
-    params = fit.params
-    if dataclasses.is_dataclass(params):
-        params = dataclasses.asdict(params)
-    elif not isinstance(params, dict):
-        params = dict(vars(params))
-    summary = {"model": model, "params": params,
-               "render_psnr_against_table": getattr(fit, "render_psnr", None),
-               "log_rmse_against_table": getattr(fit, "log_rmse", None),
-               "seconds": getattr(fit, "seconds", None),
+    summary = {"model": model, "params": fit.params.to_dict(),
+               "render_psnr_against_table": fit.render_psnr,
+               "log_rmse_against_table": fit.log_rmse,
+               "seconds": fit.seconds,
                "what": "an analytic model fitted to the table in the log domain (cosine-weighted, as Metric 3); "
                        "render_psnr_against_table is Metric 1 of the model's table against the table: what the "
                        "fit loses"}
@@ -183,12 +172,8 @@ def export_table(table, format_name, path, record, *, model="principled", fit=No
     record = dict(record)
     if spec.fitted:
         _check_model(model)
-        t0 = time.perf_counter()
         fit = fit if fit is not None else fit_table(table, model)
-        summary = fit_summary(fit, model)
-        if summary["seconds"] is None:
-            summary["seconds"] = time.perf_counter() - t0
-        record["fit"] = summary
+        record["fit"] = fit_summary(fit, model)
         spec.write(fit.params, path, record)
     else:
         spec.write(table, path, record)
