@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import time
 
 #: Seconds a test waits for something a run's threads do.
@@ -22,3 +25,23 @@ def wait_for(predicate, timeout=TIMEOUT):
         if time.monotonic() > deadline:
             raise AssertionError("timed out")
         time.sleep(0.01)
+
+
+def kill_when_stored(command, store_path, run_id, count, env=None):
+    """Start ``command`` (a ``gonio acquire`` of ``run_id``, the store's one writer) and SIGKILL it once
+    ``count`` of the run's readings are committed, as a crash would; AssertionError if it ends before that."""
+    from gonio.acquisition.store import Store
+
+    child = subprocess.Popen([str(part) for part in command], env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE)
+    try:
+        with Store(store_path, read_only=True) as watcher:
+            wait_for(lambda: (bool(watcher.list_runs()) and watcher.reading_count(run_id) >= count)
+                     or child.poll() is not None)
+        assert child.poll() is None, "the run ended before it could be killed: " + child.stderr.read().decode()
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+    finally:
+        if child.poll() is None:
+            child.kill()
+        child.stderr.close()

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from importlib import resources
@@ -51,7 +50,7 @@ from gonio.reconstruction.merl import write_merl
 from gonio.self_command import gonio_command
 from gonio.sim.launch import simulator
 
-from run_support import TIMEOUT, wait_for
+from run_support import TIMEOUT, kill_when_stored, wait_for
 
 MATERIAL = "glossy-plastic"
 ENTRIES = 400
@@ -147,18 +146,7 @@ def test_kill_9_of_gonio_acquire_on_an_ophyd_rig_then_resume_stores_nothing_twic
     device = f"ophyd:{sim_rig}"
     command = gonio_command("acquire", "--device", device, "--db", path, "--every", 100_000, "--method", "fast")
     Store(path).close()  # the schema exists before the child writes, so the watcher can open it read-only
-    child = subprocess.Popen(command + ["--plan", plan_path], env=env, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE)
-    try:
-        with Store(path, read_only=True) as watcher:  # the child is the store's one writer
-            wait_for(lambda: (watcher.list_runs() and watcher.reading_count(1) >= STOP_AT) or child.poll() is not None)
-        assert child.poll() is None, "the run ended before it could be killed: " + child.stderr.read().decode()
-        os.kill(child.pid, signal.SIGKILL)
-        child.wait()
-    finally:
-        if child.poll() is None:
-            child.kill()
-        child.stderr.close()
+    kill_when_stored(command + ["--plan", plan_path], path, 1, STOP_AT, env=env)
     with Store(path) as store:
         run = store.get_run(1)
         assert run["state"] == "running"  # nobody marked it: its process died

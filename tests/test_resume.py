@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -44,7 +43,7 @@ from gonio.reconstruction.merl import write_merl
 from gonio.self_command import gonio_command
 from gonio.sim.launch import simulator, start_simulator, stop_simulator
 
-from run_support import TIMEOUT, wait_for
+from run_support import TIMEOUT, kill_when_stored, wait_for
 
 MATERIAL = "glossy-plastic"
 #: Entries of a plan: long enough that a run is still measuring when it is stopped part-way.
@@ -201,17 +200,7 @@ def test_resume_after_kill_9_of_gonio_acquire_measures_exactly_the_unmeasured_en
         with Store(path) as store:
             run_id = store.create_run(store.add_plan(plan), url)
         command = gonio_command("acquire", "--device", url, "--db", path, "--run", run_id, "--every", 100_000)
-        child = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        try:
-            with Store(path, read_only=True) as watcher:  # the child is the store's one writer
-                wait_for(lambda: watcher.reading_count(run_id) >= STOP_AT or child.poll() is not None)
-            assert child.poll() is None, "the run ended before it could be killed: " + child.stderr.read().decode()
-            os.kill(child.pid, signal.SIGKILL)
-            child.wait()
-        finally:
-            if child.poll() is None:
-                child.kill()
-            child.stderr.close()
+        kill_when_stored(command, path, run_id, STOP_AT, env=env)
         with Store(path) as store:
             assert store.get_run(run_id)["state"] == "running"  # nobody marked it: its process died
             before = stored(store, run_id)
