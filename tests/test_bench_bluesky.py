@@ -1,6 +1,6 @@
 """gonio bench bluesky: alternating pairs, medians, the (c) verdict and its report (fake timers, in process).
 
-The real bench (a 1 % plan through both paths, minutes) is run by hand:
+The real bench (a 1 % plan through the three paths, minutes) is run by hand:
 ``gonio bench bluesky``; here the timers are replaced so the bookkeeping is
 checked quickly, and the command's bad input is one error line.
 """
@@ -36,28 +36,35 @@ def _timers(rates, calls, *, bluesky_counts_off=False, incomplete=None):
 
 def test_pairs_alternate_and_the_verdict_is_on_the_medians(tmp_path):
     calls = []
-    rates = {"acquire": [400.0, 500.0, 600.0], "bluesky": [100.0, 300.0, 250.0]}
+    rates = {"acquire": [400.0, 500.0, 600.0], "bluesky": [100.0, 300.0, 150.0],
+             "bluesky-fly": [300.0, 250.0, 200.0]}
     data = bench.run(rate=0.0001, pairs=3, out=tmp_path, timers=_timers(rates, calls))
-    assert calls == ["acquire", "bluesky", "bluesky", "acquire", "acquire", "bluesky"]
-    assert data["acquire_readings_per_s"] == 500.0 and data["bluesky_readings_per_s"] == 250.0
+    assert calls == ["acquire", "bluesky", "bluesky-fly", "bluesky-fly", "bluesky", "acquire",
+                     "acquire", "bluesky", "bluesky-fly"]
+    assert data["acquire_readings_per_s"] == 500.0 and data["bluesky_readings_per_s"] == 150.0
+    assert data["bluesky-fly_readings_per_s"] == 250.0
+    assert data["bluesky_ratio"] == 0.3 and data["bluesky-fly_ratio"] == 0.5
     assert data["ratio"] == 0.5 and data["target_passed"] is True and data["all_complete"]
     saved = json.loads((tmp_path / "bluesky.json").read_text())
-    assert saved["ratio"] == 0.5 and len(saved["trials"]) == 6 and saved["runs"][0]["command"] == "gonio bench bluesky"
+    assert saved["ratio"] == 0.5 and len(saved["trials"]) == 9 and saved["runs"][0]["command"] == "gonio bench bluesky"
     report = (tmp_path / "bluesky.md").read_text()
     assert "Target (c)" in report and "PASS (50.0%)" in report and "| 2 | bluesky |" in report
+    assert "the fly scan 50.0%, the step scan 30.0%" in report
 
 
 def test_a_slow_path_different_readings_or_a_missing_reading_fails(tmp_path):
     slow = bench.run(rate=0.0001, pairs=1, out=tmp_path / "slow",
-                     timers=_timers({"acquire": [400.0], "bluesky": [150.0]}, []))
+                     timers=_timers({"acquire": [400.0], "bluesky": [100.0], "bluesky-fly": [150.0]}, []))
     assert slow["ratio"] == 0.375 and slow["target_passed"] is False
     assert "FAIL (37.5%)" in (tmp_path / "slow" / "bluesky.md").read_text()
     differ = bench.run(rate=0.0001, pairs=1, out=tmp_path / "differ",
-                       timers=_timers({"acquire": [400.0], "bluesky": [390.0]}, [], bluesky_counts_off=True))
+                       timers=_timers({"acquire": [400.0], "bluesky": [390.0], "bluesky-fly": [390.0]}, [],
+                                      bluesky_counts_off=True))
     assert differ["target_passed"] is False and not differ["trials"][1]["same_readings"]
     missing = bench.run(rate=0.0001, pairs=1, out=tmp_path / "missing",
-                        timers=_timers({"acquire": [400.0], "bluesky": [390.0]}, [], incomplete="bluesky"))
-    assert missing["target_passed"] is False and not missing["trials"][1]["complete"]
+                        timers=_timers({"acquire": [400.0], "bluesky": [390.0], "bluesky-fly": [390.0]}, [],
+                                       incomplete="bluesky-fly"))
+    assert missing["target_passed"] is False and not missing["trials"][2]["complete"]
 
 
 def test_bench_command_bad_input_is_one_error_line(tmp_path, capsys):

@@ -53,7 +53,8 @@ from ..errors import GonioError
 
 __all__ = ["AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS", "DEFAULT_TARGET", "JUMP_DEG", "MAX_AUTO_EXPOSURE_MS",
            "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS", "ExposureError", "ExposurePolicy", "ExposureSpec",
-           "auto_budget_ms", "check_budget_ratio", "check_target", "exposure_options", "parse_exposure"]
+           "auto_budget_ms", "check_budget_ratio", "check_target", "expose_entry", "exposure_options",
+           "parse_exposure"]
 
 #: The word for the automatic policy (run option / plan field ``exposure``).
 AUTO = "auto"
@@ -363,3 +364,25 @@ class ExposurePolicy:
             self.rate = None
             return
         self.rate = self._predict(reading)
+
+
+def expose_entry(measure, policy: ExposurePolicy, retries: int, on_saturated_retry=None):
+    """The entry's kept reading: ``measure(exposure_ms)`` at the exposures ``policy`` chooses.
+
+    The one loop every synchronous run path shares (gonio's run loop, the
+    Bluesky flyer): the policy's first exposure, then again while
+    :meth:`ExposurePolicy.next` asks (a saturated reading at a quarter, at
+    most ``retries`` times; auto: a longer one when dark), and the reading
+    kept is told to the policy.  ``on_saturated_retry()`` is called before
+    each retry of a saturated reading (a counter of the caller's).
+    """
+    reading = measure(policy.first())
+    tries = 0
+    while (exposure := policy.next(reading, tries < retries)) is not None:
+        if reading.saturated:
+            tries += 1
+            if on_saturated_retry is not None:
+                on_saturated_retry()
+        reading = measure(exposure)
+    policy.keep(reading)
+    return reading

@@ -48,10 +48,10 @@ import functools
 import logging
 
 from ..devices.base import DeviceError, Pose
-from ..devices.calibration import Calibration, CalibrationError, reflectance
+from ..devices.calibration import Calibration, CalibrationError
 from ..devices.kinematics import cos_theta_i
-from ..devices.sensor import SensorModel, reflectance_sigma
-from .exposure import ExposurePolicy, ExposureSpec
+from ..devices.sensor import SensorModel, calibrated
+from .exposure import ExposurePolicy, ExposureSpec, expose_entry
 from .states import EventKind, RunState
 from .writer import ReadingWriter, reading_args
 
@@ -192,17 +192,11 @@ class RunLoop:
         """
         reading = self._measure()
         self.link = self._link_trouble(index)
-        rho = sigma = None
-        if not reading.saturated:
-            cos = cos_theta_i(pose)
-            values = reflectance(reading, self.calibration, cos, rescale=True)
-            sigma = [float(x) for x in reflectance_sigma(reading, self.calibration, cos, self.settings.sensor,
-                                                         rho=values)]
-            rho = [float(x) for x in values]
-            if min(rho) <= 0.0:
-                self.live.dim_readings += 1
-        else:
+        rho, sigma = calibrated(reading, self.calibration, cos_theta_i(pose), self.settings.sensor)
+        if rho is None:
             self.live.saturated_readings += 1
+        elif min(rho) <= 0.0:
+            self.live.dim_readings += 1
         self.writer.put(reading_args(index, int(entry["cell"]), list(entry["pose_deg"]), reading), rho, sigma)
         self.since_reference += 1
 
@@ -267,16 +261,11 @@ class RunLoop:
         longer re-measure when too dark, within the run's time budget
         (:mod:`gonio.acquisition.exposure`).
         """
-        policy, retries = self.policy, self.settings.saturation_retries
-        reading = self.device.measure(policy.first())
-        tries = 0
-        while (exposure := policy.next(reading, tries < retries)) is not None:
-            if reading.saturated:
-                tries += 1
-                self.live.saturation_retries += 1
-            reading = self.device.measure(exposure)
-        policy.keep(reading)
-        return reading
+        return expose_entry(self.device.measure, self.policy, self.settings.saturation_retries,
+                            self._count_saturation_retry)
+
+    def _count_saturation_retry(self):
+        self.live.saturation_retries += 1
 
     def _exposure_event(self):
         """An event ``"exposure"`` with what the session's exposures were and the rig time they took."""

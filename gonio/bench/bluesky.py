@@ -41,7 +41,9 @@ DEFAULT_PAIRS = 3
 DEFAULT_MATERIAL = "glossy-plastic"
 #: The RunEngine path must keep at least this share of gonio acquire's readings per second.
 TARGET_RATIO = 0.5
-PATHS = ("acquire", "bluesky")
+PATHS = ("acquire", "bluesky", "bluesky-fly")
+#: The RunEngine paths: brdf_scan (a step scan: a reading per event) and brdf_fly (the rig as a flyer: pages).
+RUNENGINE_PATHS = ("bluesky", "bluesky-fly")
 #: Readings between two online reconstructions while timing: none (one at the end).
 _NO_PREVIEWS = 10**9
 
@@ -74,37 +76,49 @@ def time_acquire(plan, material, folder) -> dict:
             "load_average": load, "_entries": entries, "_counts": counts}
 
 
-def time_bluesky(plan, material, folder) -> dict:
-    """One RunEngine run of ``brdf_scan(plan)`` on ``connect_rig`` devices of a fresh simulator; its figures."""
+def time_bluesky(plan, material, folder, fly=False) -> dict:
+    """One RunEngine run of ``brdf_scan(plan)`` (``fly``: ``brdf_fly``) on ``connect_rig`` devices of a fresh
+    simulator; its figures."""
     from bluesky import RunEngine
     from bluesky.run_engine import call_in_bluesky_event_loop
 
     from ..acquisition.store import Store
     from ..bluesky.callback import GonioCallback
-    from ..bluesky.plans import brdf_scan
+    from ..bluesky.plans import brdf_fly, brdf_scan
     from ..bluesky.rig_devices import connect_rig
     from ..sim.launch import simulator
 
     load = _load()
     RE = RunEngine(context_managers=[])
-    with simulator(material, "--speed", "0", "--no-noise") as (_, url), Store(Path(folder) / "bluesky.sqlite") as store:
+    path = "bluesky-fly" if fly else "bluesky"
+    with simulator(material, "--speed", "0", "--no-noise") as (_, url), \
+            Store(Path(folder) / f"{path}.sqlite") as store:
         devices = call_in_bluesky_event_loop(connect_rig(url))
         try:
             callback = GonioCallback(store, every=_NO_PREVIEWS)
+            if fly:
+                scan = brdf_fly(plan, devices.flyer, lamp=devices.lamp)
+            else:
+                scan = brdf_scan(plan, devices.axes, devices.detector, lamp=devices.lamp)
             t0 = time.perf_counter()
-            RE(brdf_scan(plan, devices.axes, devices.detector, lamp=devices.lamp), callback)
+            RE(scan, callback)
             wall = time.perf_counter() - t0
             result = callback.wait()
             callback.close()
         finally:
             devices.close()
         entries, counts = _counts(store, result.run)
-    return {"path": "bluesky", "state": result.state, "readings": result.readings, "planned": result.planned,
+    return {"path": path, "state": result.state, "readings": result.readings, "planned": result.planned,
             "seconds": result.seconds, "readings_per_s": result.readings_per_s, "duplicates": callback.duplicates,
             "runengine_seconds": wall, "load_average": load, "_entries": entries, "_counts": counts}
 
 
-TIMERS = {"acquire": time_acquire, "bluesky": time_bluesky}
+def time_bluesky_fly(plan, material, folder) -> dict:
+    """One RunEngine run of ``brdf_fly(plan)`` on ``connect_rig(url).flyer``; its figures."""
+    return time_bluesky(plan, material, folder, fly=True)
+
+
+TIMERS = {"acquire": time_acquire, "bluesky": time_bluesky, "bluesky-fly": time_bluesky_fly}
 
 
 def run(*, rate=DEFAULT_RATE, seed=0, pairs=DEFAULT_PAIRS, material=DEFAULT_MATERIAL, out=common.DEFAULT_OUT,
@@ -131,7 +145,7 @@ def run(*, rate=DEFAULT_RATE, seed=0, pairs=DEFAULT_PAIRS, material=DEFAULT_MATE
             "trials": []}
     reference = None
     for pair in range(pairs):
-        order = PATHS if pair % 2 == 0 else PATHS[::-1]
+        order = PATHS if pair % 2 == 0 else PATHS[::-1]  # alternate which goes first
         for path in order:
             with tempfile.TemporaryDirectory(prefix="gonio-bench-bluesky-") as folder:
                 trial = timers[path](plan, material, folder)
@@ -155,9 +169,13 @@ def _summarise(data):
     for path in PATHS:
         rates = [t["readings_per_s"] for t in data["trials"] if t["path"] == path and t["readings_per_s"]]
         data[f"{path}_readings_per_s"] = common.median(rates)
-    a, b = data["acquire_readings_per_s"], data["bluesky_readings_per_s"]
-    data["ratio"] = b / a if a and b else None
+    base = data["acquire_readings_per_s"]
+    for path in RUNENGINE_PATHS:
+        rate = data[f"{path}_readings_per_s"]
+        data[f"{path}_ratio"] = rate / base if base and rate else None
     data["all_complete"] = all(t["complete"] and t["same_readings"] for t in data["trials"])
+    best = max((data[f"{path}_ratio"] or 0.0) for path in RUNENGINE_PATHS)
+    data["ratio"] = best or None
     data["target_passed"] = None if data["ratio"] is None else (data["ratio"] >= TARGET_RATIO and data["all_complete"])
 
 
@@ -168,6 +186,11 @@ def render_markdown(data) -> str:
              t["load_average"]) for t in data["trials"]]
     ratio = data.get("ratio")
     verdict = common.verdict(data.get("target_passed"), None if ratio is None else f"{ratio:.1%}")
+
+    def share(path):
+        value = data.get(f"{path}_ratio")
+        return "n/a" if value is None else f"{value:.1%}"
+
     return "\n".join([
         "# Readings per second: a Bluesky RunEngine vs gonio acquire",
         "",
@@ -175,19 +198,24 @@ def render_markdown(data) -> str:
         "",
         f"One plan ({config['rate']:g} of the valid cells, seed {config['seed']}, {config['entries']:,} reachable "
         f"entries, exposure {config['exposure']}) on `gonio sim --material {config['material']} --speed 0 "
-        "--no-noise`, a fresh simulator per trial, measured by `gonio acquire` (gonio's run engine on SerialRig) and "
-        "by a `bluesky.RunEngine` running `gonio.bluesky.plans.brdf_scan` on `connect_rig`'s ophyd-async devices "
-        "over the same socket, documents into `GonioCallback` (gonio's store). The two alternate which goes first. "
-        "Seconds: from the run's start to its end (acquire: the engine's session; bluesky: start to stop "
-        "document); no reconstruction while measuring. 'same' compares each trial's stored entries and counts "
-        "with the first trial's.",
+        "--no-noise`, a fresh simulator per trial, measured three ways: `gonio acquire` (gonio's run engine on "
+        "SerialRig); a `bluesky.RunEngine` running `gonio.bluesky.plans.brdf_scan` (a step scan, one event per "
+        "reading) on `connect_rig`'s ophyd-async devices; and a `RunEngine` running `brdf_fly` (the rig as a "
+        "Bluesky flyer measuring 100 entries per chunk, each chunk's readings one EventPage) on "
+        "`connect_rig(url).flyer`, all over the same socket protocol, the RunEngine's documents into "
+        "`GonioCallback` (gonio's store). The order alternates between pairs. Seconds: from the run's start to "
+        "its end (acquire: the engine's session; RunEngine: start to stop document); no reconstruction while "
+        "measuring. 'same' compares each trial's stored entries and counts with the first trial's.",
         "",
         markdown_table(["pair", "path", "state", "readings", "seconds", "readings / s", "duplicates", "same",
                         "load average"], rows),
         "",
-        f"Medians: acquire {fmt(data.get('acquire_readings_per_s'), '.0f')} readings / s, bluesky "
-        f"{fmt(data.get('bluesky_readings_per_s'), '.0f')} readings / s.",
+        f"Medians: acquire {fmt(data.get('acquire_readings_per_s'), '.0f')} readings / s; bluesky step scan "
+        f"{fmt(data.get('bluesky_readings_per_s'), '.0f')} readings / s ({share('bluesky')} of acquire); "
+        f"bluesky fly scan {fmt(data.get('bluesky-fly_readings_per_s'), '.0f')} readings / s "
+        f"({share('bluesky-fly')} of acquire).",
         "",
-        f"Target (c): the RunEngine path at least {TARGET_RATIO:.0%} of gonio acquire's rate (medians), every "
-        f"trial complete with the same readings: {verdict}.",
+        f"Target (c): a RunEngine path at least {TARGET_RATIO:.0%} of gonio acquire's rate (medians), every "
+        f"trial complete with the same readings: {verdict} (the fly scan {share('bluesky-fly')}, the step scan "
+        f"{share('bluesky')}).",
     ])

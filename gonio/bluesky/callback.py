@@ -312,10 +312,12 @@ class GonioCallback:
 
     def _reference(self, data, stamps, when):
         detector, ref = self._keys["detector"], self._keys["reference"]
-        counts = [float(data[detector[f"counts_{c}"]]) for c in "rgb"]
-        exposure, gain = float(data[ref["exposure_ms"]]), int(data[detector["gain"]])
-        dark = float(data[detector["dark"]])
-        moment = float(stamps.get(detector["counts_r"], when))
+        # the stream's own counts, dark and gain keys where it has them (a flyer's), else the detector's
+        counts_keys = ref.get("counts") or [detector[f"counts_{c}"] for c in "rgb"]
+        counts = [float(data[key]) for key in counts_keys]
+        exposure, gain = float(data[ref["exposure_ms"]]), int(data[ref.get("gain", detector["gain"])])
+        dark = float(data[ref.get("dark", detector["dark"])])
+        moment = float(stamps.get(counts_keys[0], when))
         self.store.add_calibration(self.run_id, exposure, gain, counts, dark, time=moment)
         self.store.add_event(self.run_id, EventKind.CALIBRATION,
                              {"exposure_ms": exposure, "gain": gain, "counts": counts, "dark": dark, "time": moment,

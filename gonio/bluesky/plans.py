@@ -75,16 +75,16 @@ from ..acquisition.exposure import ExposurePolicy, exposure_options
 from ..acquisition.plan import Plan
 from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
 from ..devices.base import AXES, Pose, Reading
-from ..devices.calibration import Calibration, reflectance
+from ..devices.calibration import Calibration
 from ..devices.kinematics import cos_theta_i
 from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
 from ..devices.rig_model import RigModel
-from ..devices.sensor import SensorModel, reflectance_sigma
+from ..devices.sensor import SensorModel, calibrated
 from ..errors import GonioError
 
-__all__ = ["DETECTOR_READINGS", "DETECTOR_SIGNALS", "PRIMARY", "REFERENCE", "REFERENCE_GAP_S", "BlueskyMissing",
-           "ScanError", "brdf_scan", "require_bluesky"]
+__all__ = ["DEFAULT_CHUNK", "DETECTOR_READINGS", "DETECTOR_SIGNALS", "PRIMARY", "REFERENCE", "REFERENCE_GAP_S",
+           "BlueskyMissing", "ScanError", "brdf_fly", "brdf_scan", "require_bluesky"]
 
 #: The stream of the readings, and the stream of the white references.
 PRIMARY = "primary"
@@ -170,6 +170,8 @@ _MOVE, _SETUP, _TRIGGER = "gonio-move", "gonio-setup", "gonio-trigger"
 class _Scan:
     """What one ``brdf_scan`` knows: its plan, devices and settings, and the state of its readings."""
 
+    plan_name = "brdf_scan"
+
     def __init__(self, plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor,
                  name, lamp):
         self.plan = plan
@@ -185,7 +187,7 @@ class _Scan:
         self.todo = [entry for entry in plan.entries if entry["entry"] not in skip]
         self.skipped = len(plan) - len(self.todo)
         self.user_md = dict(md or {})
-        self.keys = {name: getattr(detector, name).name for name in DETECTOR_READINGS}
+        self.keys = {} if detector is None else {name: getattr(detector, name).name for name in DETECTOR_READINGS}
         self.readable_axes = [axis for axis in axes if callable(getattr(axis, "read", None))]
 
     # ------------------------------------------------------------------ documents
@@ -193,16 +195,20 @@ class _Scan:
     def start_md(self, point, reference_point):
         """The start document's metadata: the user's over the scan's, ``md["gonio"]`` for consumers."""
         keys = {"detector": dict(self.keys), "point": point.keys(), "reference": reference_point.keys()}
+        return self.run_md(keys, [axis.name for axis in self.axes], [self.detector.name], point.entry.name)
+
+    def run_md(self, keys, motors, detectors, entry_key, **plan_args):
+        """The start document's metadata from the scan's ``keys`` (``md["gonio"]["keys"]``) and devices."""
         md = {
-            "plan_name": "brdf_scan",
+            "plan_name": self.plan_name,
             "plan_args": {"rate": float(self.plan.rate), "seed": int(self.plan.seed), "entries": len(self.plan),
                           "skip": self.skipped, "references_every": self.references_every,
-                          "exposure": self.spec.describe()},
+                          "exposure": self.spec.describe(), **plan_args},
             "num_points": len(self.todo),
             "num_intervals": max(len(self.todo) - 1, 0),
-            "motors": [axis.name for axis in self.axes],
-            "detectors": [self.detector.name],
-            "hints": {"dimensions": [([point.entry.name], PRIMARY)]},
+            "motors": motors,
+            "detectors": detectors,
+            "hints": {"dimensions": [([entry_key], PRIMARY)]},
             "gonio": {"version": MD_VERSION, "plan": self.plan.to_dict(), "sensor": self.sensor.as_dict(),
                       "exposure": self.spec.describe(), "references_every": self.references_every,
                       "saturation_retries": self.retries, "keys": keys, "axes": list(AXES)},
@@ -258,12 +264,7 @@ class _Scan:
                 yield Msg("set", pose, pose_deg, group=_MOVE)
             yield Msg("wait", None, group=_MOVE)
             reading = yield from self.measure(policy, exposure, readables)
-            rho = sigma = None
-            if not reading.saturated:
-                cos = cos_theta_i(Pose.from_degrees(pose_deg))
-                values = reflectance(reading, calibration, cos, rescale=True)
-                sigma = [float(x) for x in reflectance_sigma(reading, calibration, cos, self.sensor, rho=values)]
-                rho = [float(x) for x in values]
+            rho, sigma = calibrated(reading, calibration, cos_theta_i(Pose.from_degrees(pose_deg)), self.sensor)
             point.put(entry=entry["entry"], cell=entry["cell"], exposure_ms=reading.exposure_ms,
                       flags=int(reading.flags), reflectance=rho, sigma=sigma)
             yield Msg("read", point)
@@ -316,6 +317,76 @@ class _Scan:
             yield Msg("wait", None, group=_SETUP)
 
 
+class _FlyScan(_Scan):
+    """What one ``brdf_fly`` knows: a :class:`_Scan` whose entries a flyer measures chunk by chunk."""
+
+    plan_name = "brdf_fly"
+
+    def __init__(self, plan, flyer, md, references_every, exposure, skip, saturation_retries, sensor, lamp, chunk):
+        self.flyer = flyer
+        self.chunk = chunk
+        super().__init__(plan, (), None, md, references_every, exposure, skip, saturation_retries, sensor, "", lamp)
+
+    def run(self):
+        from .flyer import FlyChunk
+
+        flyer = self.flyer
+        keys = flyer.keys()
+        yield Msg("open_run", **self.run_md(keys, [flyer.name], [flyer.name], keys["point"]["entry"],
+                                            chunk=self.chunk))
+        if self.lamp is not None:
+            yield Msg("set", self.lamp, True, group=_SETUP)
+            yield Msg("wait", None, group=_SETUP)
+        policy = ExposurePolicy(self.spec, len(self.todo))
+        every, since, references = self.references_every, 0, 0
+        last = None
+        start = 0
+        while start < len(self.todo):
+            yield Msg("checkpoint")
+            fresh = last is None or (every and since >= every) or time.monotonic() - last > REFERENCE_GAP_S
+            if fresh:
+                since = 0
+            size = self.chunk if not every else min(self.chunk, every - since)
+            part = self.todo[start:start + size]
+            chunk = FlyChunk(part, policy, self.retries, self.spec.exposure_ms if fresh else None, references,
+                             self.sensor)
+            yield Msg("prepare", flyer, chunk, group=_SETUP)
+            yield Msg("wait", None, group=_SETUP)
+            yield Msg("kickoff", flyer, group=_TRIGGER)
+            yield Msg("wait", None, group=_TRIGGER)
+            yield Msg("complete", flyer, group=_TRIGGER)
+            yield Msg("wait", None, group=_TRIGGER)
+            yield Msg("collect", flyer, stream=False, return_payload=False)
+            references += bool(fresh)
+            since += len(part)
+            start += len(part)
+            last = time.monotonic()
+        yield Msg("close_run")
+
+
+def _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp):
+    """The options both plans take, checked (:class:`ScanError` naming what is wrong)."""
+    references_every = _positive_int(references_every, "references_every", 0)
+    saturation_retries = _positive_int(saturation_retries, "saturation_retries", 0)
+    try:
+        skip = {int(e) for e in skip}
+    except (TypeError, ValueError):
+        raise ScanError(f"skip {skip!r} is not a collection of plan entry numbers") from None
+    if sensor is None:
+        sensor = _sensor(plan)
+    elif not isinstance(sensor, SensorModel):
+        raise ScanError(f"sensor {type(sensor).__name__} is not a gonio SensorModel")
+    if md is not None and not isinstance(md, Mapping):
+        raise ScanError(f"md {type(md).__name__} is not a mapping of metadata")
+    if exposure is not None and not (isinstance(exposure, str) or
+                                     (isinstance(exposure, (int, float)) and not isinstance(exposure, bool)
+                                      and math.isfinite(exposure))):
+        raise ScanError(f"exposure {exposure!r} is neither 'auto' nor a number of ms")
+    if lamp is not None and not callable(getattr(lamp, "set", None)):
+        raise ScanError(f"lamp {type(lamp).__name__} is not Movable: it has no set()")
+    return md, references_every, exposure, skip, saturation_retries, sensor, lamp
+
+
 def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None,
               skip=(), saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio"):
     """A Bluesky plan measuring gonio ``plan`` on ``axes`` and ``detector`` (see the module's docstring).
@@ -356,23 +427,43 @@ def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFA
     plan = _as_plan(plan)
     axes = four_axes(axes)
     _check_detector(detector)
-    references_every = _positive_int(references_every, "references_every", 0)
-    saturation_retries = _positive_int(saturation_retries, "saturation_retries", 0)
-    try:
-        skip = {int(e) for e in skip}
-    except (TypeError, ValueError):
-        raise ScanError(f"skip {skip!r} is not a collection of plan entry numbers") from None
-    if sensor is None:
-        sensor = _sensor(plan)
-    elif not isinstance(sensor, SensorModel):
-        raise ScanError(f"sensor {type(sensor).__name__} is not a gonio SensorModel")
-    if md is not None and not isinstance(md, Mapping):
-        raise ScanError(f"md {type(md).__name__} is not a mapping of metadata")
-    if exposure is not None and not (isinstance(exposure, str) or
-                                     (isinstance(exposure, (int, float)) and not isinstance(exposure, bool)
-                                      and math.isfinite(exposure))):
-        raise ScanError(f"exposure {exposure!r} is neither 'auto' nor a number of ms")
-    if lamp is not None and not callable(getattr(lamp, "set", None)):
-        raise ScanError(f"lamp {type(lamp).__name__} is not Movable: it has no set()")
+    args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
+    md, references_every, exposure, skip, saturation_retries, sensor, lamp = args
     scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name, lamp)
     return scan.run()
+
+
+#: Entries a flyer measures per chunk: between two checkpoints (where a deferred pause stops) and two pages.
+DEFAULT_CHUNK = 100
+
+
+def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None, skip=(),
+             saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, chunk=DEFAULT_CHUNK):
+    """A Bluesky fly scan of gonio ``plan``: ``flyer`` measures it ``chunk`` entries at a time.
+
+    The same readings, streams and metadata as :func:`brdf_scan` (a consumer
+    such as :class:`~gonio.bluesky.callback.GonioCallback` takes either),
+    at the rig's own pace: per chunk the RunEngine handles seven messages
+    (checkpoint, prepare, kickoff, complete, their waits, collect) and
+    emits one ``EventPage`` of readings, instead of nine messages per
+    reading.  ``flyer`` is a :class:`~gonio.bluesky.flyer.RigFlyer`
+    (``connect_rig(url).flyer``).  A white reference is taken at the start,
+    after ``references_every`` readings (chunks end there) and after the
+    scan was held more than :data:`REFERENCE_GAP_S`.
+
+    Pause and resume: ``RE.request_pause()`` stops at the next chunk's
+    checkpoint; an immediate pause (Ctrl-C) measures the chunk in progress
+    again after ``RE.resume()`` (its readings were never emitted).  On
+    hardware keep ``chunk`` at a few minutes of rig time.  Going on after
+    the process died: ``skip=callback.measured_entries()``, as for
+    :func:`brdf_scan`.  The other arguments are :func:`brdf_scan`'s.
+    """
+    require_bluesky()
+    plan = _as_plan(plan)
+    for method in ("prepare", "kickoff", "complete", "collect_pages", "describe_collect", "keys"):
+        if not callable(getattr(flyer, method, None)):
+            raise ScanError(f"flyer {type(flyer).__name__} has no {method}(); brdf_fly takes a gonio RigFlyer "
+                            "(connect_rig(url).flyer)")
+    chunk = _positive_int(chunk, "chunk", 1)
+    args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
+    return _FlyScan(plan, flyer, *args, chunk).run()

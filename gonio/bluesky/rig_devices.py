@@ -73,6 +73,7 @@ from ..devices.serial_rig import SerialRig
 from ..devices.urls import check_device_url
 from .detector import BrdfDetector, Lamp
 from .errors import RigRejectedError, surface
+from .flyer import RigFlyer
 
 __all__ = ["GonioAxis", "GonioDetector", "GonioLamp", "RigAxes", "RigDevices", "RigLink", "connect_rig",
            "rig_model"]
@@ -162,7 +163,8 @@ class RigLink:
     def add_readback(self, index, setter):
         self._readbacks[index] = setter
 
-    def _publish(self, degrees):
+    def publish(self, degrees):
+        """Show ``degrees`` (four angles) in the axes' readbacks (call from the event loop)."""
         for index, setter in self._readbacks.items():
             setter(float(degrees[index]))
 
@@ -174,7 +176,7 @@ class RigLink:
         29.999999999999996.
         """
         degrees = [round(d, 9) for d in (await self.call(self.driver.position)).degrees()]
-        self._publish(degrees)
+        self.publish(degrees)
         return degrees
 
     async def pose(self) -> Pose | None:
@@ -219,7 +221,7 @@ class RigLink:
                 self.commanded = None  # unknown until the move has settled
                 if await self._move(pose, Pose.from_degrees(start), shown_pose(target)):
                     self.commanded = target
-                    self._publish(target)
+                    self.publish(target)
                 else:  # stopped short, and told to count that as done: the readbacks show where
                     await self.position_deg()
             except BaseException as error:  # every waiting set fails with it
@@ -415,6 +417,8 @@ class RigDevices:
     lamp: Lamp | None = None
     identity: dict = field(default_factory=dict)
     link: RigLink | None = None
+    #: The rig as one Bluesky flyer (:class:`~gonio.bluesky.flyer.RigFlyer`, for ``brdf_fly``), wire rigs only.
+    flyer: object | None = None
 
     def devices(self):
         """Every device, for ``connect()`` and for a plan's list of detectors and motors."""
@@ -478,7 +482,8 @@ async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", po
         link.commanded = await link.position_deg()
         axes = RigAxes(*(GonioAxis(link, axis, name=f"{name_prefix}{axis}") for axis in AXES))
         devices = RigDevices(axes, GonioDetector(link, name=f"{name_prefix}detector"), model,
-                             GonioLamp(link, initial=lamp, name=f"{name_prefix}lamp"), identity, link)
+                             GonioLamp(link, initial=lamp, name=f"{name_prefix}lamp"), identity, link,
+                             RigFlyer(link, name=f"{name_prefix}flyer"))
         await asyncio.gather(*(device.connect() for device in devices.devices()))
     except BaseException:
         link.close()

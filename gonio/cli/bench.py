@@ -284,22 +284,23 @@ def add_bench_bluesky(benches):
     from ..bench import bluesky
 
     p = benches.add_parser(
-        "bluesky", help="readings per second through a Bluesky RunEngine (brdf_scan) vs gonio acquire",
-        description="Measure one plan --pairs times by gonio acquire and by a bluesky RunEngine running "
-                    "gonio.bluesky.plans.brdf_scan on connect_rig's ophyd-async devices (documents into "
-                    "GonioCallback), alternating, each on a fresh gonio sim --speed 0 --no-noise over a socket. "
-                    f"Target: the RunEngine path at least {bluesky.TARGET_RATIO:.0%} of gonio acquire's readings "
-                    "per second (medians), every trial complete with the same readings. Needs gonio[bluesky].")
+        "bluesky", help="readings per second through a Bluesky RunEngine (brdf_scan, brdf_fly) vs gonio acquire",
+        description="Measure one plan --pairs times by gonio acquire, by a bluesky RunEngine running "
+                    "gonio.bluesky.plans.brdf_scan on connect_rig's ophyd-async devices and by one running "
+                    "brdf_fly on connect_rig's flyer (documents into GonioCallback), alternating, each on a fresh "
+                    "gonio sim --speed 0 --no-noise over a socket. Target: a RunEngine path at least "
+                    f"{bluesky.TARGET_RATIO:.0%} of gonio acquire's readings per second (medians), every trial "
+                    "complete with the same readings. Needs gonio[bluesky].")
     p.add_argument("--rate", type=options.rate, default=bluesky.DEFAULT_RATE,
                    help=f"the plan's rate (default {bluesky.DEFAULT_RATE:g})")
     p.add_argument("--seed", type=options.non_negative_int, default=0, help="the plan's seed (default 0)")
     p.add_argument("--pairs", type=options.positive_int, default=bluesky.DEFAULT_PAIRS, metavar="N",
-                   help=f"alternating acquire / bluesky pairs (default {bluesky.DEFAULT_PAIRS})")
+                   help=f"alternating rounds of the three paths (default {bluesky.DEFAULT_PAIRS})")
     p.add_argument("--material", default=bluesky.DEFAULT_MATERIAL, metavar="NAME|PATH",
                    help=f"the simulator's material (default {bluesky.DEFAULT_MATERIAL})")
     p.add_argument("--json", action="store_true",
-                   help="print one JSON object {acquire_readings_per_s, bluesky_readings_per_s, ratio, "
-                        "target_passed, trials}")
+                   help="print one JSON object {acquire_readings_per_s, bluesky_readings_per_s, "
+                        "bluesky-fly_readings_per_s, bluesky_ratio, bluesky-fly_ratio, ratio, target_passed, trials}")
     p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
                    help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
     p.set_defaults(func=cmd_bench_bluesky)
@@ -313,15 +314,18 @@ def cmd_bench_bluesky(args):
     data = bluesky.run(rate=args.rate, seed=args.seed, pairs=args.pairs, material=args.material, out=args.out,
                        command=args.command)
     if args.json:
-        print_json({key: data[key] for key in ("acquire_readings_per_s", "bluesky_readings_per_s", "ratio",
-                                                "target_passed", "trials")})
+        print_json({key: data[key] for key in ("acquire_readings_per_s", "bluesky_readings_per_s",
+                                                "bluesky-fly_readings_per_s", "bluesky_ratio", "bluesky-fly_ratio",
+                                                "ratio", "target_passed", "trials")})
         return
     for t in data["trials"]:
         print(f"pair {t['pair']} {t['path']}: {t['readings']:,} readings in {t['seconds']:.1f} s = "
               f"{common.fmt(t['readings_per_s'], '.0f')} readings/s")
-    print(f"medians: acquire {common.fmt(data['acquire_readings_per_s'], '.0f')}/s, bluesky "
-          f"{common.fmt(data['bluesky_readings_per_s'], '.0f')}/s = {common.fmt(data['ratio'], '.1%')} "
-          f"({common.verdict(data['target_passed'])}: >= {bluesky.TARGET_RATIO:.0%})")
+    print(f"medians: acquire {common.fmt(data['acquire_readings_per_s'], '.0f')}/s, bluesky step scan "
+          f"{common.fmt(data['bluesky_readings_per_s'], '.0f')}/s = {common.fmt(data['bluesky_ratio'], '.1%')}, "
+          f"fly scan {common.fmt(data['bluesky-fly_readings_per_s'], '.0f')}/s = "
+          f"{common.fmt(data['bluesky-fly_ratio'], '.1%')} ({common.verdict(data['target_passed'])}: a RunEngine "
+          f"path >= {bluesky.TARGET_RATIO:.0%})")
     _print_outputs(args.out, bluesky.NAME)
 
 

@@ -51,7 +51,7 @@ from ..reconstruction.sensor_noise import (
 )
 from .calibration import reflectance
 
-__all__ = ["ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS",
+__all__ = ["ELECTRONS_PER_COUNT_RANGE", "READ_NOISE_RANGE", "SENSOR_KEYS", "calibrated",
            "SensorError", "SensorModel", "counts_variance", "reflectance_sigma"]
 
 #: The keys of a rig file's ``[sensor]`` table.
@@ -143,3 +143,18 @@ def reflectance_sigma(reading, calibration, cos_theta_i, sensor: SensorModel, re
     signal = np.asarray(reading.counts, dtype=float) - reading.dark
     return reading_sigma(rho, signal, calibration.signal, scale, float(cos_theta_i), sensor, reading.gain,
                          reference_gain=ref.gain)
+
+
+def calibrated(reading, calibration, cos_theta_i, sensor: SensorModel):
+    """``(reflectance, sigma)`` of a sample reading as stored: two lists of 3 floats, or ``(None, None)``
+    for a saturated reading (its counts say nothing about the reflectance beyond a lower bound).
+
+    What every run path stores beside the raw counts (gonio's run loop, the
+    Bluesky plans and flyer); the reflectance is rescaled to the reference's
+    exposure and gain (:func:`~gonio.devices.calibration.reflectance`).
+    """
+    if reading.saturated:
+        return None, None
+    rho = reflectance(reading, calibration, cos_theta_i, rescale=True)
+    sigma = reflectance_sigma(reading, calibration, cos_theta_i, sensor, rho=rho)
+    return [float(x) for x in rho], [float(x) for x in sigma]
