@@ -12,10 +12,9 @@ pytest.importorskip("bluesky")  # the test command installs gonio[bluesky]; CI n
 DOC = Path(__file__).resolve().parents[1] / "docs" / "bluesky.md"
 
 
-def _example():
-    found = re.search(r"<!-- bluesky-example -->\s*```python\n(.*?)```\s*<!-- /bluesky-example -->", DOC.read_text(),
-                      re.S)
-    assert found, f"{DOC} has no bluesky-example block"
+def _example(name="bluesky-example"):
+    found = re.search(rf"<!-- {name} -->\s*```python\n(.*?)```\s*<!-- /{name} -->", DOC.read_text(), re.S)
+    assert found, f"{DOC} has no {name} block"
     return found.group(1)
 
 
@@ -31,11 +30,21 @@ def test_the_example_runs_and_measures_the_plan(capsys):
     assert table.stat().st_size == 90 * 90 * 180 * 3 * 8 + 12  # a MERL .binary file
 
 
+def test_the_fly_example_runs_and_measures_the_plan(capsys):
+    exec(compile(_example("bluesky-fly-example"), str(DOC), "exec"), {"__name__": "bluesky_fly_example"})
+    out = capsys.readouterr().out.splitlines()
+    state, readings, _, planned, _ = out[0].split()
+    assert state == "completed" and readings == planned and int(planned) > 100
+    assert 20 < float(out[1].split(":")[1].split()[0]) < 80
+
+
 def test_the_page_names_what_the_code_has():
     from gonio.bluesky import callback, plans
 
     text = DOC.read_text()
-    for name in ("brdf_scan", "GonioCallback", "measured_entries", "watch", "references_every", "skip"):
+    for name in ("brdf_scan", "brdf_fly", "RigFlyer", "FlyChunk", "GonioCallback", "measured_entries", "watch",
+                 "references_every", "skip", "chunk=100"):
         assert name in text
+    assert plans.DEFAULT_CHUNK == 100
     assert plans.REFERENCE_GAP_S == 30.0 and "30 s" in text
     assert callable(callback.GonioCallback.measured_entries)

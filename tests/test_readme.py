@@ -51,6 +51,7 @@ SOURCES = {
     "service-bench": ("service", "service_before"),
     "sim-quality": ("sim_quality", "sim_quality_before", "gonio rig", "gonio rig --json"),
     "prior-bench": ("prior",),
+    "bluesky-bench": ("bluesky",),
 }
 
 MARKER = re.compile(r"<!-- (/?)([\w-]+) -->")

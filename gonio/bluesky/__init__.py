@@ -19,6 +19,12 @@ Modules:
   (exposure, mode, counts, reflectance and its sigma);
 - :mod:`gonio.bluesky.sim_optics`: ophyd-async's own simulated motors with a
   detector fed by gonio's simulator optics, in process (``sim_optics_rig``);
+- :mod:`gonio.bluesky.plans`: ``brdf_scan`` (a step scan on any ophyd-async
+  axes and detector) and ``brdf_fly`` (a fly scan on a gonio rig's flyer);
+- :mod:`gonio.bluesky.flyer`: a protocol-v1 rig as a Bluesky flyer
+  (``RigFlyer``, ``connect_rig(url).flyer``);
+- :mod:`gonio.bluesky.callback`: ``GonioCallback``, the documents into
+  gonio's store and online reconstruction;
 - :mod:`gonio.bluesky.errors`: the exceptions a device error surfaces as.
 
 The other direction, a Bluesky rig under gonio's own engine, is
@@ -42,6 +48,8 @@ _LAZY = {
     "BrdfDetector": "detector",
     "sim_optics_rig": "sim_optics",
     "brdf_scan": "plans",
+    "brdf_fly": "plans",
+    "RigFlyer": "flyer",
     "GonioCallback": "callback",
 }
 

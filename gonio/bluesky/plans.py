@@ -1,4 +1,5 @@
-"""gonio plans as Bluesky plans: :func:`brdf_scan` measures a gonio plan on any ophyd-async rig.
+"""gonio plans as Bluesky plans: :func:`brdf_scan` measures a gonio plan on any ophyd-async rig, :func:`brdf_fly`
+on a gonio rig's flyer at the rig's own pace.
 
 A lab that runs its hardware with Bluesky keeps its ``RunEngine``, its
 devices and its document consumers, and gets gonio's sparse BRDF plan::
