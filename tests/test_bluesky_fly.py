@@ -107,6 +107,11 @@ def test_same_readings_and_table_as_gonio_acquire_in_pages(tmp_path, plan, RE, s
     assert [len(p["time"]) for p in pages] == [50, 50, 50, len(plan) - 150]  # one page per chunk
     assert documents.entries(keys["point"]["entry"]) == [int(e["entry"]) for e in plan.entries]  # plan order
     assert len(documents.pages(REFERENCE)) == 1 and callback.references == 1
+    lamp_off = keys["reference"]["lamp_off"]  # the dark check, as gonio acquire takes it
+    dark = documents.pages(REFERENCE)[0]["data"][keys["reference"]["dark"]][0]
+    assert [documents.pages(REFERENCE)[0]["data"][k][0] for k in lamp_off] == pytest.approx([dark] * 3, abs=1.0)
+    first_calibration = next(e for e in callback.store.events(result.run) if e["kind"] == "calibration")
+    assert first_calibration["data"]["dark_residual"] == pytest.approx([0.0] * 3, abs=1.0)
     first = pages[0]
     assert first["data"][keys["axes"]["light_elevation"]][0] == pytest.approx(plan.entries[0]["pose_deg"][1])
     assert documents.docs[-1][1]["exit_status"] == "success" and callback.duplicates == 0

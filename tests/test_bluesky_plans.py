@@ -108,6 +108,13 @@ def test_target_a_same_readings_and_table_as_gonio_acquire(tmp_path, plan, RE, s
     point = start["gonio"]["keys"]["point"]
     assert sorted(e["data"][point["entry"]] for e in events) == sorted(plan.entry_ids.tolist())
     assert len(documents.events(REFERENCE)) == len(callback.store.calibrations(result.run)) >= 1
+    reference_keys = start["gonio"]["keys"]["reference"]  # the lamp-off dark check goes with the first reference
+    first_reference = documents.events(REFERENCE)[0]["data"]
+    assert [first_reference[k] for k in reference_keys["lamp_off"]] == pytest.approx(
+        [first_reference[start["gonio"]["keys"]["detector"]["dark"]]] * 3, abs=1.0)
+    calibrations = [e["data"] for e in callback.store.events(result.run) if e["kind"] == "calibration"]
+    assert calibrations[0]["dark_residual"] == pytest.approx([0.0] * 3, abs=1.0)
+    assert all("dark_residual" not in c for c in calibrations[1:])
     assert documents.docs[-1][1]["exit_status"] == "success" and callback.duplicates == 0
 
     a, b = _entries(acquired.store, ours.run), _entries(callback.store, result.run)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gonio.devices.base import Reading
-from gonio.devices.calibration import Calibration, CalibrationError, reflectance
+from gonio.devices.calibration import Calibration, CalibrationError, check_dark, reflectance
 from gonio.devices.protocol import Flag
 
 
@@ -44,3 +44,11 @@ def test_reflectance_refuses_what_it_cannot_turn_into_reflectance():
         Calibration(_reading((1e6, 1e6, 1e6), flags=Flag.SATURATED))
     with pytest.raises(CalibrationError, match="is the lamp on"):
         Calibration(_reading((100, 100, 100)))
+
+
+def test_the_dark_check_refuses_a_light_leak_and_names_it():
+    check_dark(_reading((100.0, 2600.0, 99.7), dark=100.0))  # within DARK_TOLERANCE (1 %) of full well
+    with pytest.raises(CalibrationError, match=r"lamp off the sensor read \(100.0, 20100.0, 100.0\).*light leak"):
+        check_dark(_reading((100.0, 20100.0, 100.0), dark=100.0))
+    with pytest.raises(CalibrationError, match="off by more than 1000 counts"):  # the tolerance: a share of full well
+        check_dark(_reading((100.0, 2600.0, 99.7), dark=100.0), tolerance=0.001)

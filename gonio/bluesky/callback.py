@@ -46,6 +46,7 @@ One callback follows one run; make a new one for the next scan.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -319,9 +320,13 @@ class GonioCallback:
         dark = float(data[ref.get("dark", detector["dark"])])
         moment = float(stamps.get(counts_keys[0], when))
         self.store.add_calibration(self.run_id, exposure, gain, counts, dark, time=moment)
-        self.store.add_event(self.run_id, EventKind.CALIBRATION,
-                             {"exposure_ms": exposure, "gain": gain, "counts": counts, "dark": dark, "time": moment,
-                              "after_readings": self.done, "why": "bluesky", "index": int(data[ref["index"]])})
+        record = {"exposure_ms": exposure, "gain": gain, "counts": counts, "dark": dark, "time": moment,
+                  "after_readings": self.done, "why": "bluesky", "index": int(data[ref["index"]])}
+        lamp_off = [float(data[key]) for key in ref.get("lamp_off", ()) if key in data]
+        if lamp_off and all(math.isfinite(x) for x in lamp_off):  # the dark check taken with this reference
+            record["dark_counts"] = lamp_off
+            record["dark_residual"] = [x - dark for x in lamp_off]
+        self.store.add_event(self.run_id, EventKind.CALIBRATION, record)
         self.references += 1
 
     def _committed(self, count):

@@ -82,6 +82,7 @@ REFERENCE_FIELDS = tuple((f"reference_{name}", dtype, units) for name, dtype, un
     *((f"counts_{c}", "number", "counts") for c in CHANNELS),
     ("dark", "number", "counts"), ("full_well", "number", "counts"), ("gain", "integer", None),
     ("saturated", "boolean", None), ("exposure_ms", "number", "ms"), ("index", "integer", None),
+    *((f"lamp_off_{c}", "number", "counts") for c in CHANNELS),
 ))
 
 
@@ -95,7 +96,9 @@ class FlyChunk:
     saturation retries per entry; ``reference_exposure_ms`` a white reference
     to take before the first entry (None: measure on the last one);
     ``reference_index`` its number in the scan; ``sensor`` the noise figures
-    of each reading's sigma (None: the flyer's).
+    of each reading's sigma (None: the flyer's); ``dark_check`` a lamp-off
+    exposure with that reference, checked against the rig's dark level
+    (:func:`~gonio.devices.calibration.check_dark`).
     """
 
     entries: list
@@ -104,6 +107,7 @@ class FlyChunk:
     reference_exposure_ms: float | None = None
     reference_index: int = 0
     sensor: SensorModel | None = None
+    dark_check: bool = False
     _policy_start: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -152,7 +156,8 @@ class RigFlyer:
                 "reference": {"exposure_ms": self.key("reference_exposure_ms"),
                               "index": self.key("reference_index"),
                               "counts": [self.key(f"reference_counts_{c}") for c in CHANNELS],
-                              "dark": self.key("reference_dark"), "gain": self.key("reference_gain")},
+                              "dark": self.key("reference_dark"), "gain": self.key("reference_gain"),
+                              "lamp_off": [self.key(f"reference_lamp_off_{c}") for c in CHANNELS]},
                 "axes": {axis: self.key(axis) for axis in AXES}}
 
     def _describe(self, fields):
@@ -236,12 +241,15 @@ class RigFlyer:
         driver, rig = self._link.driver, self._link.rig
         reference = None
         if chunk.reference_exposure_ms is not None:
-            ref = driver.reference(chunk.reference_exposure_ms)
-            self.calibration = Calibration(ref)  # CalibrationError (saturated, no signal): the scan fails
+            # CalibrationError (saturated, no signal, a light leak): the scan fails
+            self.calibration = Calibration.take(driver, chunk.reference_exposure_ms, dark=chunk.dark_check)
             chunk.policy.forget()
+            ref, lamp_off = self.calibration.reference, self.calibration.dark
             reference = self._page(REFERENCE_FIELDS)
-            self._add(reference, ref, {"exposure_ms": float(ref.exposure_ms), "index": int(chunk.reference_index)},
-                      prefix="reference_")
+            values = {"exposure_ms": float(ref.exposure_ms), "index": int(chunk.reference_index)}
+            for i, c in enumerate(CHANNELS):
+                values[f"lamp_off_{c}"] = _NAN if lamp_off is None else float(lamp_off.counts[i])
+            self._add(reference, ref, values, prefix="reference_")
         if self.calibration is None:
             raise RuntimeError(f"{self.name}: no white reference taken yet; the first chunk must take one")
         primary = self._page(PRIMARY_FIELDS)

@@ -21,7 +21,9 @@ does, with gonio's plain functions, so the readings are the same:
 1. opens a run whose start document carries the gonio plan
    (``md["gonio"]``: the plan file's dict, the exposure policy, the sensor
    model, the data keys of every value a consumer needs), so a consumer
-   needs nothing else, and lights the ``lamp`` when one is given;
+   needs nothing else; given the ``lamp``, it takes a lamp-off exposure
+   checked against the rig's dark level (``dark_check``, as ``gonio
+   acquire`` does: a light leak fails the run) and lights the lamp;
 2. takes a white reference (the detector's ``mode`` ``"reference"``) into the
    stream ``"reference"``, again every ``references_every`` readings and
    after the scan was held more than :data:`REFERENCE_GAP_S` (a pause: the
@@ -76,7 +78,7 @@ from ..acquisition.exposure import ExposurePolicy, exposure_options
 from ..acquisition.plan import Plan
 from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
 from ..devices.base import AXES, Pose, Reading
-from ..devices.calibration import Calibration
+from ..devices.calibration import Calibration, check_dark
 from ..devices.kinematics import cos_theta_i
 from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
@@ -174,9 +176,10 @@ class _Scan:
     plan_name = "brdf_scan"
 
     def __init__(self, plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor,
-                 name, lamp):
+                 name, lamp, dark_check=True):
         self.plan = plan
         self.lamp = lamp
+        self.dark_check = bool(dark_check)
         self.axes = axes
         self.detector = detector
         head = {key: value for key, value in plan.to_dict().items() if key != "entries"}
@@ -240,11 +243,14 @@ class _Scan:
         pose = ArmPose(self.axes, name=f"{self.name}_pose", exposure=self.detector.exposure_ms)
         self.exposure = None
         yield Msg("open_run", **self.start_md(point, reference_point))
-        if self.lamp is not None:
+        lamp_off = None
+        if self.lamp is not None and self.dark_check:
+            lamp_off = yield from self.lamp_off_reading()  # and the lamp on again
+        elif self.lamp is not None:
             yield Msg("set", self.lamp, True, group=_SETUP)
             yield Msg("wait", None, group=_SETUP)
         self.references = 0
-        calibration = yield from self.take_reference(reference_point)
+        calibration = yield from self.take_reference(reference_point, lamp_off)
         policy = ExposurePolicy(self.spec, len(self.todo))
         since = 0
         last = time.monotonic()
@@ -280,15 +286,34 @@ class _Scan:
             yield Msg("set", self.detector.exposure_ms, exposure, group=group)
             self.exposure = exposure
 
-    def take_reference(self, reference_point):
-        """A white reference into the stream ``"reference"``; its :class:`Calibration`."""
+    def lamp_off_reading(self):
+        """A sample exposure with the lamp off, checked against the rig's dark level
+        (:func:`~gonio.devices.calibration.check_dark`: CalibrationError, the run fails); the lamp is lit
+        again afterwards.  Its counts go with the first reference's event."""
+        detector = self.detector
+        yield Msg("set", self.lamp, False, group=_SETUP)
+        yield Msg("set", detector.mode, SAMPLE_MODE, group=_SETUP)
+        yield from self.set_exposure(self.spec.exposure_ms, _SETUP)
+        yield Msg("wait", None, group=_SETUP)
+        yield Msg("trigger", detector, group=_TRIGGER)
+        yield Msg("wait", None, group=_TRIGGER)
+        reading = self.reading((yield Msg("read", detector)))  # outside an event bundle: no event
+        yield Msg("set", self.lamp, True, group=_SETUP)
+        yield Msg("wait", None, group=_SETUP)
+        check_dark(reading)
+        return reading
+
+    def take_reference(self, reference_point, lamp_off=None):
+        """A white reference into the stream ``"reference"`` (with the ``lamp_off`` reading's counts checked
+        before it, if any); its :class:`Calibration`."""
         detector = self.detector
         yield Msg("set", detector.mode, REFERENCE_MODE, group=_SETUP)
         yield from self.set_exposure(self.spec.exposure_ms, _SETUP)
         yield Msg("wait", None, group=_SETUP)
         yield Msg("trigger", detector, group=_TRIGGER)
         yield Msg("wait", None, group=_TRIGGER)
-        reference_point.put(exposure_ms=self.exposure, index=self.references)
+        reference_point.put(exposure_ms=self.exposure, index=self.references,
+                            lamp_off=None if lamp_off is None else lamp_off.counts)
         yield Msg("create", name=REFERENCE)
         values = yield Msg("read", detector)
         yield Msg("read", reference_point)
@@ -323,10 +348,12 @@ class _FlyScan(_Scan):
 
     plan_name = "brdf_fly"
 
-    def __init__(self, plan, flyer, md, references_every, exposure, skip, saturation_retries, sensor, lamp, chunk):
+    def __init__(self, plan, flyer, md, references_every, exposure, skip, saturation_retries, sensor, lamp, chunk,
+                 dark_check):
         self.flyer = flyer
         self.chunk = chunk
-        super().__init__(plan, (), None, md, references_every, exposure, skip, saturation_retries, sensor, "", lamp)
+        super().__init__(plan, (), None, md, references_every, exposure, skip, saturation_retries, sensor, "", lamp,
+                         dark_check)
 
     def run(self):
         from .flyer import FlyChunk
@@ -350,7 +377,7 @@ class _FlyScan(_Scan):
             size = self.chunk if not every else min(self.chunk, every - since)
             part = self.todo[start:start + size]
             chunk = FlyChunk(part, policy, self.retries, self.spec.exposure_ms if fresh else None, references,
-                             self.sensor)
+                             self.sensor, dark_check=self.dark_check and references == 0)
             yield Msg("prepare", flyer, chunk, group=_SETUP)
             yield Msg("wait", None, group=_SETUP)
             yield Msg("kickoff", flyer, group=_TRIGGER)
@@ -389,7 +416,7 @@ def _checked(plan, md, references_every, exposure, skip, saturation_retries, sen
 
 
 def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None,
-              skip=(), saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio"):
+              skip=(), saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio", dark_check=True):
     """A Bluesky plan measuring gonio ``plan`` on ``axes`` and ``detector`` (see the module's docstring).
 
     Parameters
@@ -417,6 +444,10 @@ def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFA
         The sensor's noise figures for each reading's sigma (default: the plan's rig's).
     name : str
         Name of the soft device of the scan's own values (the data keys ``NAME-entry``, ...).
+    dark_check : bool
+        With a ``lamp``: before the first reference, a sample exposure with the lamp off, checked against the
+        rig's dark level (a light leak fails the run, as ``gonio acquire``'s check does); its counts go with
+        the first reference's event (``NAME_reference-lamp_off_r``, ...).
 
     Returns
     -------
@@ -430,7 +461,8 @@ def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFA
     _check_detector(detector)
     args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
     md, references_every, exposure, skip, saturation_retries, sensor, lamp = args
-    scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name, lamp)
+    scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name, lamp,
+                 dark_check)
     return scan.run()
 
 
@@ -439,7 +471,7 @@ DEFAULT_CHUNK = 100
 
 
 def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None, skip=(),
-             saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, chunk=DEFAULT_CHUNK):
+             saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, chunk=DEFAULT_CHUNK, dark_check=True):
     """A Bluesky fly scan of gonio ``plan``: ``flyer`` measures it ``chunk`` entries at a time.
 
     The same readings, streams and metadata as :func:`brdf_scan` (a consumer
@@ -457,7 +489,9 @@ def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERE
     again after ``RE.resume()`` (its readings were never emitted).  On
     hardware keep ``chunk`` at a few minutes of rig time.  Going on after
     the process died: ``skip=callback.measured_entries()``, as for
-    :func:`brdf_scan`.  The other arguments are :func:`brdf_scan`'s.
+    :func:`brdf_scan`.  The first reference comes with the lamp-off dark check
+    (``dark_check``, through the rig's driver, with or without ``lamp``).
+    The other arguments are :func:`brdf_scan`'s.
     """
     require_bluesky()
     plan = _as_plan(plan)
@@ -467,4 +501,4 @@ def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERE
                             "(connect_rig(url).flyer)")
     chunk = _positive_int(chunk, "chunk", 1)
     args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
-    return _FlyScan(plan, flyer, *args, chunk).run()
+    return _FlyScan(plan, flyer, *args, chunk, dark_check).run()

@@ -107,15 +107,21 @@ class _Key:
 
 
 class ReferencePoint(_Values):
-    """The exposure of a white reference and its number in the scan."""
+    """The exposure of a white reference, its number in the scan and the lamp-off counts checked with it."""
 
-    FIELDS = (("exposure_ms", "number", "ms"), ("index", "integer", None))
+    FIELDS = (("exposure_ms", "number", "ms"), ("index", "integer", None),
+              *((f"lamp_off_{c}", "number", "counts") for c in CHANNELS))
 
-    def put(self, *, exposure_ms, index):
-        self._set({"exposure_ms": float(exposure_ms), "index": int(index)})
+    def put(self, *, exposure_ms, index, lamp_off=None):
+        """``lamp_off``: the counts (3) of the lamp-off exposure taken with this reference, or None (NaN)."""
+        values = {"exposure_ms": float(exposure_ms), "index": int(index)}
+        for i, c in enumerate(CHANNELS):
+            values[f"lamp_off_{c}"] = _number(None if lamp_off is None else lamp_off[i])
+        self._set(values)
 
     def keys(self) -> dict:
-        return {"exposure_ms": self.key("exposure_ms"), "index": self.key("index")}
+        return {"exposure_ms": self.key("exposure_ms"), "index": self.key("index"),
+                "lamp_off": [self.key(f"lamp_off_{c}") for c in CHANNELS]}
 
 
 class ArmPose:

@@ -101,14 +101,25 @@ class Calibration:
                 dark_reading = device.measure(exposure_ms)
             finally:
                 device.set_lamp(True)
-            residual = np.asarray(dark_reading.counts, dtype=float) - dark_reading.dark
-            limit = dark_tolerance * dark_reading.full_well
-            if np.any(np.abs(residual) > limit):
-                raise CalibrationError(
-                    f"with the lamp off the sensor read {tuple(dark_reading.counts)} but the rig reports a dark "
-                    f"level of {dark_reading.dark:g} (off by more than {limit:g} counts): a light leak, or the "
-                    "sensor's dark pixels are not representative")
+            check_dark(dark_reading, dark_tolerance)
         return cls(reference, dark_reading)
+
+
+def check_dark(dark_reading: Reading, tolerance=DARK_TOLERANCE):
+    """Raise :class:`CalibrationError` unless a lamp-off exposure reads the dark level the rig reports.
+
+    Within ``tolerance`` of full well in every channel; more means a light
+    leak or a sensor fault, and every reflectance of the run would be off by
+    it.  Every run path takes this check before its first reference
+    (:meth:`Calibration.take`, the Bluesky plans).
+    """
+    residual = np.asarray(dark_reading.counts, dtype=float) - dark_reading.dark
+    limit = tolerance * dark_reading.full_well
+    if np.any(np.abs(residual) > limit):
+        raise CalibrationError(
+            f"with the lamp off the sensor read {tuple(dark_reading.counts)} but the rig reports a dark "
+            f"level of {dark_reading.dark:g} (off by more than {limit:g} counts): a light leak, or the "
+            "sensor's dark pixels are not representative")
 
 
 def reflectance(reading: Reading, calibration: Calibration, cos_theta_i: float, rescale=False) -> np.ndarray:
