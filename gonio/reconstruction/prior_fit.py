@@ -27,6 +27,7 @@ choosing.  With a prior trained in the ``log`` mapping (the default of
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,22 +154,32 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     beyond :attr:`PriorSettings.near` grid steps it blends in over
     :attr:`PriorSettings.ramp` more, up to :attr:`PriorSettings.share`.
     """
-    from .fast import nearest_samples, warm_start
+    from .fast import nearest_samples
 
     distance, nearest = nearest_samples(measured)
     fast_settings = fast_settings or FastSettings()
-    estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                    sigma=sigma_log, nearest=nearest)
+    # The prior's side needs nothing of fast's solve: on a second core it is ready when the solve is.
+    with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
+        moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, measured, logs, nearest)
+        estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
+                                        sigma=sigma_log, nearest=nearest)
+        base = moved.result()
+    share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
+    base -= estimate
+    base *= share
+    estimate += base
+    return estimate
+
+
+def _moved_prior_log(prior, cells, values, sigma, settings, eps, measured, logs, nearest):
+    """The prior's fit as a log table, moved onto the readings by the smooth offset of its residual there."""
+    from .fast import warm_start
+
     coefficients = fit_coefficients(prior, cells, values, sigma, settings, eps)
     base = prior_log_table(prior, coefficients, eps)
     residual = np.zeros(logs.shape, dtype=np.float32)
     flat_cells = np.asarray(cells, dtype=np.int64)
     residual.reshape(3, -1)[:, flat_cells] = (logs.reshape(3, -1)[:, flat_cells]
                                               - base.reshape(3, -1)[:, flat_cells])
-    offset = warm_start(measured, residual, settings.offset_width, nearest)
-    share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
-    base += offset
-    base -= estimate
-    base *= share
-    estimate += base
-    return estimate
+    base += warm_start(measured, residual, settings.offset_width, nearest)
+    return base
