@@ -25,7 +25,8 @@ def add_bench(sub):
     from .bench_prior import add_bench_prior
 
     for add in (add_bench_paper_table, add_bench_generalisation, add_bench_paper_blocks, add_bench_rig,
-                add_bench_service, add_bench_sim_quality, add_bench_prior, add_bench_export, add_bench_bluesky):
+                add_bench_service, add_bench_sim_quality, add_bench_prior, add_bench_prior_speed, add_bench_export,
+                add_bench_bluesky):
         add(benches)
 
 
@@ -375,3 +376,36 @@ def cmd_bench_export(args):
     for t in data["targets"]:
         print(f"({t['id']}) {report.status(t)}: {t['target']}: {t['detail']}")
     _print_outputs(args.out, export.NAME)
+
+
+def add_bench_prior_speed(benches):
+    from ..bench import prior_speed
+
+    p = benches.add_parser(
+        "prior-speed", help="the combined method's time against fast's at 5 %, alternating runs",
+        description="Reconstruct each material's 5 % sample --repeats times by fast and by the combined method "
+                    "(method prior, the default prior), alternating, one at a time. Target (issue 13 e): the "
+                    "combined method no slower than fast (medians).")
+    p.add_argument("--materials", nargs="+", default=list(common.SEED_MATERIALS), metavar="NAME",
+                   help="materials (default the seed's six, which the default prior was trained without)")
+    p.add_argument("--rate", type=options.rate, default=prior_speed.DEFAULT_RATE,
+                   help=f"the sampling rate (default {prior_speed.DEFAULT_RATE:g})")
+    p.add_argument("--repeats", type=options.positive_int, default=prior_speed.DEFAULT_REPEATS, metavar="N",
+                   help=f"runs of each method per material (default {prior_speed.DEFAULT_REPEATS})")
+    p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
+                   help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
+    p.set_defaults(func=cmd_bench_prior_speed)
+
+
+def cmd_bench_prior_speed(args):
+    from ..bench import prior_speed
+    from ..reconstruction.materials import check_material
+
+    for material in args.materials:
+        check_material(material)
+    data = prior_speed.run(materials=args.materials, rate=args.rate, repeats=args.repeats, out=args.out,
+                           command=args.command)
+    print(f"medians: fast {common.fmt(data['fast_median_s'], '.2f')} s, prior "
+          f"{common.fmt(data['prior_median_s'], '.2f')} s = {common.fmt(data['ratio'], '.3f')}x "
+          f"({common.verdict(data['target_passed'])}: no slower than fast)")
+    _print_outputs(args.out, prior_speed.NAME)
