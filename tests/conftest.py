@@ -23,6 +23,9 @@ from pathlib import Path
 
 import pytest
 
+# The tests' helper modules get pytest's assertion messages (bluesky_support is also a plugin of the Bluesky tests).
+pytest.register_assert_rewrite("bluesky_support", "run_support")
+
 # The default prior (gonio.reconstruction.prior_store) is looked for in an empty folder of this session, so
 # that a prior built on this machine does not change what the tests run: without one, commands default to
 # method fast, as on a fresh machine; tests that need a prior train a small one or name it.

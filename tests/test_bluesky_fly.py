@@ -22,6 +22,7 @@ pytest.importorskip("bluesky")  # the test command installs gonio[bluesky]; CI n
 from bluesky import RunEngine
 from bluesky.run_engine import call_in_bluesky_event_loop
 from bluesky.utils import FailedStatus, RunEngineInterrupted
+from bluesky_support import MATERIAL, Documents
 
 from gonio.acquisition.planner import make_plan
 from gonio.acquisition.session import AcquireSession
@@ -33,7 +34,8 @@ from gonio.bluesky.plans import PRIMARY, REFERENCE, ScanError, brdf_fly
 from gonio.bluesky.rig_devices import connect_rig
 from gonio.sim.launch import simulator
 
-MATERIAL = "glossy-plastic"
+#: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
+pytest_plugins = ("bluesky_support",)
 
 
 @pytest.fixture(scope="module")
@@ -44,41 +46,6 @@ def plan():
 @pytest.fixture(scope="module")
 def small_plan():
     return make_plan(0.0001, seed=6, exposure_ms=10.0)  # ~90 entries, fixed exposure
-
-
-@pytest.fixture(scope="module")
-def sim():
-    with simulator(MATERIAL, "--speed", "0", "--no-noise") as (_, url):
-        yield url
-
-
-@pytest.fixture(scope="module")
-def RE():
-    return RunEngine(context_managers=[])
-
-
-@pytest.fixture(scope="module")
-def rig(RE, sim):
-    devices = call_in_bluesky_event_loop(connect_rig(sim))
-    yield devices
-    devices.close()
-
-
-class Documents:
-    """Every document of a run, in order."""
-
-    def __init__(self):
-        self.docs = []
-
-    def __call__(self, name, doc):
-        self.docs.append((name, doc))
-
-    def pages(self, stream):
-        streams = {doc["uid"]: doc["name"] for name, doc in self.docs if name == "descriptor"}
-        return [doc for name, doc in self.docs if name == "event_page" and streams[doc["descriptor"]] == stream]
-
-    def entries(self, key):
-        return [e for page in self.pages(PRIMARY) for e in page["data"][key]]
 
 
 def _arrays(store, run_id):
@@ -105,7 +72,8 @@ def test_same_readings_and_table_as_gonio_acquire_in_pages(tmp_path, plan, RE, s
     keys = start["gonio"]["keys"]
     pages = documents.pages(PRIMARY)
     assert [len(p["time"]) for p in pages] == [50, 50, 50, len(plan) - 150]  # one page per chunk
-    assert documents.entries(keys["point"]["entry"]) == [int(e["entry"]) for e in plan.entries]  # plan order
+    entries = documents.page_values(PRIMARY, keys["point"]["entry"])
+    assert entries == [int(e["entry"]) for e in plan.entries]  # in plan order
     assert len(documents.pages(REFERENCE)) == 1 and callback.references == 1
     lamp_off = keys["reference"]["lamp_off"]  # the dark check, as gonio acquire takes it
     dark = documents.pages(REFERENCE)[0]["data"][keys["reference"]["dark"]][0]
@@ -180,7 +148,7 @@ def test_pause_and_resume_measure_each_entry_once(tmp_path, small_plan, RE, rig,
     result = callback.wait(timeout=60)
     assert result.state == RunState.COMPLETED and result.readings == len(small_plan)
     key = documents.docs[0][1]["gonio"]["keys"]["point"]["entry"]
-    emitted = documents.entries(key)
+    emitted = documents.page_values(PRIMARY, key)
     assert sorted(emitted) == sorted(small_plan.entry_ids.tolist())  # every entry emitted once, pause or not
     assert callback.duplicates == 0
     entries = callback.store.reading_arrays(callback.run_id)["entries"]
@@ -206,7 +174,7 @@ def test_stopped_fly_scan_goes_on_with_skip(tmp_path, small_plan, RE, rig):
     result = second.wait(timeout=30)
     assert result.state == RunState.COMPLETED and result.run == stopped.run
     key = documents.docs[0][1]["gonio"]["keys"]["point"]["entry"]
-    assert not set(documents.entries(key)) & done
+    assert not set(documents.page_values(PRIMARY, key)) & done
     assert sorted(second.store.reading_arrays(result.run)["entries"].tolist()) == sorted(small_plan.entry_ids.tolist())
     second.close()
 

@@ -18,9 +18,8 @@ import pytest
 
 pytest.importorskip("bluesky")  # the test command installs gonio[bluesky]; CI never skips (conftest)
 
-from bluesky import RunEngine
-from bluesky.run_engine import call_in_bluesky_event_loop
 from bluesky.utils import RunEngineInterrupted
+from bluesky_support import MATERIAL, Documents
 
 from gonio.acquisition.plan_file import PlanError
 from gonio.acquisition.planner import make_plan
@@ -29,10 +28,9 @@ from gonio.acquisition.states import RunState
 from gonio.acquisition.store import Store
 from gonio.bluesky.callback import CallbackError, GonioCallback
 from gonio.bluesky.plans import PRIMARY, REFERENCE, ScanError, brdf_scan
-from gonio.bluesky.rig_devices import connect_rig
-from gonio.sim.launch import simulator
 
-MATERIAL = "glossy-plastic"
+#: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
+pytest_plugins = ("bluesky_support",)
 
 
 @pytest.fixture(scope="module")
@@ -43,38 +41,6 @@ def plan():
 @pytest.fixture(scope="module")
 def small_plan():
     return make_plan(0.0001, seed=6, exposure_ms=10.0)
-
-
-@pytest.fixture(scope="module")
-def sim():
-    with simulator(MATERIAL, "--speed", "0", "--no-noise") as (_, url):
-        yield url
-
-
-@pytest.fixture(scope="module")
-def RE():
-    return RunEngine(context_managers=[])
-
-
-@pytest.fixture(scope="module")
-def rig(RE, sim):
-    devices = call_in_bluesky_event_loop(connect_rig(sim))
-    yield devices
-    devices.close()
-
-
-class Documents:
-    """Every document of a run, in order (a second callback beside gonio's)."""
-
-    def __init__(self):
-        self.docs = []
-
-    def __call__(self, name, doc):
-        self.docs.append((name, doc))
-
-    def events(self, stream):
-        streams = {doc["uid"]: doc["name"] for name, doc in self.docs if name == "descriptor"}
-        return [doc for name, doc in self.docs if name == "event" and streams[doc["descriptor"]] == stream]
 
 
 def _entries(store, run_id):
