@@ -6,12 +6,14 @@ acquire`` stores for the same plan (and score the same table), emit the
 readings as event pages (one per chunk) with a reference stream, honour
 the RunEngine's pause and resume (deferred: at a chunk's checkpoint;
 immediate: the chunk in progress measured again, nothing emitted twice),
-go on after ``RE.stop()`` with ``skip``, fail with the rig's error on a
-stall, and refuse bad arguments before the RunEngine runs.
+go on after ``RE.stop()`` with ``skip`` and after a kill -9 of the process
+flying it (in a new process, each reading once), fail with the rig's error
+on a stall, and refuse bad arguments before the RunEngine runs.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import numpy as np
@@ -33,6 +35,8 @@ from gonio.bluesky.errors import RigFaultError
 from gonio.bluesky.plans import PRIMARY, REFERENCE, ScanError, brdf_fly
 from gonio.bluesky.rig_devices import connect_rig
 from gonio.sim.launch import simulator
+
+from run_support import kill_when_stored
 
 #: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
 pytest_plugins = ("bluesky_support",)
@@ -177,6 +181,49 @@ def test_stopped_fly_scan_goes_on_with_skip(tmp_path, small_plan, RE, rig):
     assert not set(documents.page_values(PRIMARY, key)) & done
     assert sorted(second.store.reading_arrays(result.run)["entries"].tolist()) == sorted(small_plan.entry_ids.tolist())
     second.close()
+
+
+#: A process flying a plan into a store until it is killed (argv: simulator URL, plan file, store).
+FLY_SCRIPT = """
+import sys
+from bluesky import RunEngine
+from bluesky.run_engine import call_in_bluesky_event_loop
+from gonio.acquisition.plan import Plan
+from gonio.bluesky.callback import GonioCallback
+from gonio.bluesky.plans import brdf_fly
+from gonio.bluesky.rig_devices import connect_rig
+
+url, plan, db = sys.argv[1:]
+RE = RunEngine(context_managers=[])
+rig = call_in_bluesky_event_loop(connect_rig(url))
+RE(brdf_fly(Plan.load(plan), rig.flyer, chunk=10), GonioCallback(db, online=False))
+"""
+
+
+def test_a_killed_fly_scan_goes_on_in_a_new_process_each_reading_once(tmp_path, RE):
+    plan = make_plan(0.0004, seed=7, exposure_ms=10.0)  # ~350 entries: a few seconds at --speed 0.02
+    plan_path, db = tmp_path / "plan.json", tmp_path / "runs.sqlite"
+    plan.save(plan_path)
+    Store(db).close()  # the schema exists before the child writes, so the watcher can open it read-only
+    with simulator(MATERIAL, "--speed", "0.02", "--no-noise") as (_, url):
+        kill_when_stored([sys.executable, "-c", FLY_SCRIPT, url, plan_path, db], db, 1, 30)
+        with Store(db, read_only=True) as store:
+            before = {r["id"]: (r["entry"], tuple(r["counts"])) for r in store.readings(1, limit=100_000)}
+        assert 30 <= len(before) < len(plan)
+        devices = call_in_bluesky_event_loop(connect_rig(url))
+        try:
+            callback = GonioCallback(db, run_id=1, online=False)  # marks the dead process's run interrupted
+            RE(brdf_fly(plan, devices.flyer, chunk=10, skip=callback.measured_entries()), callback)
+            result = callback.wait(timeout=120)
+        finally:
+            devices.close()
+    assert result.state == RunState.COMPLETED and result.readings == len(plan) and callback.duplicates == 0
+    after = {r["id"]: (r["entry"], tuple(r["counts"])) for r in callback.store.readings(1, limit=100_000)}
+    assert {i: after[i] for i in before} == before, "a reading stored before the kill changed"
+    assert sorted(entry for entry, _ in after.values()) == sorted(plan.entry_ids.tolist())  # each once
+    states = [e["data"]["state"] for e in callback.store.events(1) if e["kind"] == "state"]
+    assert states[-3:] == ["interrupted", "running", "completed"]
+    callback.close()
 
 
 def test_a_stall_fails_the_run_with_the_rigs_error(tmp_path, small_plan):
