@@ -25,6 +25,7 @@ from bluesky import RunEngine
 from bluesky.run_engine import call_in_bluesky_event_loop
 from bluesky.utils import FailedStatus, RunEngineInterrupted
 from bluesky_support import MATERIAL, Documents
+from ophyd_async.core import StoppedError
 
 from gonio.acquisition.planner import make_plan
 from gonio.acquisition.session import AcquireSession
@@ -36,7 +37,7 @@ from gonio.bluesky.plans import PRIMARY, REFERENCE, ScanError, brdf_fly
 from gonio.bluesky.rig_devices import connect_rig
 from gonio.sim.launch import simulator
 
-from run_support import kill_when_stored
+from run_support import kill_when_stored, wait_for
 
 #: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
 pytest_plugins = ("bluesky_support",)
@@ -224,6 +225,36 @@ def test_a_killed_fly_scan_goes_on_in_a_new_process_each_reading_once(tmp_path, 
     states = [e["data"]["state"] for e in callback.store.events(1) if e["kind"] == "state"]
     assert states[-3:] == ["interrupted", "running", "completed"]
     callback.close()
+
+
+def test_an_abort_stops_the_chunk_in_progress_after_its_entry(tmp_path, small_plan):
+    """On hardware (the link's I/O thread) a chunk runs while the loop is free: an immediate pause lands in it,
+    and ``RE.abort()`` then ends it after the entry in progress instead of measuring the rest."""
+    RE = RunEngine(context_managers=[])
+    with simulator(MATERIAL, "--speed", "0.05", "--no-noise") as (_, url):
+        devices = call_in_bluesky_event_loop(connect_rig(url, io="thread"))
+        flyer = devices.flyer
+        try:
+            callback = GonioCallback(tmp_path / "abort.sqlite", online=False)
+
+            def pause_in_the_second_chunk():
+                wait_for(lambda: callback.session_readings >= 40 and flyer._task is not None
+                         and not flyer._task.done())
+                RE.request_pause(defer=False)
+
+            watcher = threading.Thread(target=pause_in_the_second_chunk)
+            watcher.start()
+            with pytest.raises(RunEngineInterrupted):
+                RE(brdf_fly(small_plan, flyer, chunk=40), callback)
+            watcher.join()
+            task = flyer._task
+            RE.abort()
+            wait_for(task.done)
+            assert isinstance(task.exception(), StoppedError), task.exception()
+            result = callback.wait(timeout=30)
+            assert result.state == RunState.ABORTED and result.readings == 40  # the first chunk, stored once
+        finally:
+            devices.close()
 
 
 def test_a_stall_fails_the_run_with_the_rigs_error(tmp_path, small_plan):

@@ -190,6 +190,8 @@ class RigFlyer:
         chunk = self._chunk
         chunk.rewind_policy()
         self._task = asyncio.get_running_loop().create_task(self._link.call(self._measure, chunk))
+        # a chunk abandoned by an abort ends with its error and nobody awaits it: retrieve it, no warning
+        self._task.add_done_callback(lambda task: task.cancelled() or task.exception())
 
     def complete(self) -> AsyncStatus:
         """A status done once the chunk has been measured (failed with the rig's error, if it failed)."""

@@ -108,6 +108,7 @@ class ScanError(GonioError, ValueError):
 
 
 try:
+    from bluesky.preprocessors import finalize_wrapper
     from bluesky.utils import Msg
 except ImportError as _error:  # the optional extra is not installed
     raise BlueskyMissing(_error) from _error
@@ -487,7 +488,9 @@ def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERE
     Pause and resume: ``RE.request_pause()`` stops at the next chunk's
     checkpoint; an immediate pause (Ctrl-C) measures the chunk in progress
     again after ``RE.resume()`` (its readings were never emitted).  On
-    hardware keep ``chunk`` at a few minutes of rig time.  Going on after
+    hardware keep ``chunk`` at a few minutes of rig time; however the scan
+    ends (``RE.abort()``, ``RE.stop()``, an error), a chunk still running
+    stops after the entry in progress (``Msg("stop", flyer)``).  Going on after
     the process died: ``skip=callback.measured_entries()``, as for
     :func:`brdf_scan`.  The first reference comes with the lamp-off dark check
     (``dark_check``, through the rig's driver, with or without ``lamp``).
@@ -501,4 +504,9 @@ def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERE
                             "(connect_rig(url).flyer)")
     chunk = _positive_int(chunk, "chunk", 1)
     args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
-    return _FlyScan(plan, flyer, *args, chunk, dark_check).run()
+    # however the scan ends (an abort, RE.stop(), an error), a chunk still running stops after its entry
+    return finalize_wrapper(_FlyScan(plan, flyer, *args, chunk, dark_check).run(), _stop(flyer))
+
+
+def _stop(device):
+    yield Msg("stop", device)
