@@ -136,3 +136,15 @@ def reference_plan():
 def small_plan():
     """A 0.1 % plan (``make_plan(0.001, seed=1)``, 878 entries) whose file the plan-file tests edit and break."""
     return _shared_plan(0.001, seed=1)
+
+
+@pytest.fixture(scope="session")
+def glossy_plastic_file(tmp_path_factory):
+    """The built-in glossy-plastic written once as a MERL table, for simulators: one loads it in a fraction
+    of the time it takes to build the material (about 1.5 s of CPU per simulator otherwise)."""
+    from gonio.reconstruction.materials import builtin_table
+    from gonio.reconstruction.merl import write_merl
+
+    path = tmp_path_factory.mktemp("material") / "glossy-plastic.binary"
+    write_merl(path, builtin_table("glossy-plastic"))
+    return path

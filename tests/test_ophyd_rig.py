@@ -46,7 +46,6 @@ from gonio.devices.rig_file import RigConfigError
 from gonio.devices.rig_model import RigModel
 from gonio.devices.urls import DeviceUrlError, check_device_url
 from gonio.reconstruction.materials import builtin_table
-from gonio.reconstruction.merl import write_merl
 from gonio.self_command import gonio_command
 from gonio.sim.launch import simulator
 
@@ -68,10 +67,10 @@ def write_rig(path, ophyd):
 
 
 @pytest.fixture(scope="module")
-def table_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("material") / f"{MATERIAL}.binary"
-    write_merl(path, builtin_table(MATERIAL))
-    return path
+def table_path(glossy_plastic_file):
+    """The simulator's material as a MERL table (conftest's, written once per session)."""
+    assert MATERIAL == "glossy-plastic"
+    return glossy_plastic_file
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,7 @@ from gonio.devices.calibration import Calibration, reflectance
 from gonio.devices.kinematics import cos_theta_i
 from gonio.devices.rig_model import RigModel
 from gonio.devices.serial_rig import SerialRig
-from gonio.reconstruction.materials import builtin_table
-from gonio.reconstruction.merl import read_merl, write_merl
+from gonio.reconstruction.merl import read_merl
 from gonio.sim.launch import start_simulator, stop_simulator
 
 MATERIAL = "glossy-plastic"
@@ -41,12 +40,10 @@ SIMULATORS = {
 
 
 @pytest.fixture(scope="module")
-def material_file(tmp_path_factory):
-    """The built-in material written once as a MERL table: a simulator loads it in a fraction of the
-    time it takes to build the material (about 1.5 s of CPU per simulator otherwise)."""
-    path = tmp_path_factory.mktemp("material") / f"{MATERIAL}.binary"
-    write_merl(path, builtin_table(MATERIAL))
-    return path
+def material_file(glossy_plastic_file):
+    """The simulators' material as a MERL table (conftest's, written once per session)."""
+    assert MATERIAL == "glossy-plastic"
+    return glossy_plastic_file
 
 
 @pytest.fixture(scope="module")
