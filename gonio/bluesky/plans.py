@@ -68,23 +68,27 @@ gives both; any ophyd-async devices with these names work):
 
 from __future__ import annotations
 
-import math
 import time
-from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..acquisition.exposure import ExposurePolicy, exposure_options
-from ..acquisition.plan import Plan
 from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
 from ..devices.base import AXES, Pose, Reading
 from ..devices.calibration import Calibration, check_dark
 from ..devices.kinematics import cos_theta_i
 from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
-from ..devices.rig_model import RigModel
-from ..devices.sensor import SensorModel, calibrated
-from ..errors import GonioError
+from ..devices.sensor import calibrated
+from .scan_args import (
+    DETECTOR_READINGS,
+    DETECTOR_SIGNALS,
+    ScanError,
+    as_plan,
+    check_detector,
+    check_options,
+    four_axes,
+    positive_int,
+)
 
 __all__ = ["DEFAULT_CHUNK", "DETECTOR_READINGS", "DETECTOR_SIGNALS", "PRIMARY", "REFERENCE", "REFERENCE_GAP_S",
            "BlueskyMissing", "ScanError", "brdf_fly", "brdf_scan", "require_bluesky"]
@@ -94,17 +98,10 @@ PRIMARY = "primary"
 REFERENCE = "reference"
 #: A fresh white reference before an entry when this many seconds passed since the last reading (a pause).
 REFERENCE_GAP_S = 30.0
-#: The detector's signals the plan sets, and those its reading must hold.
-DETECTOR_SIGNALS = ("exposure_ms", "mode")
-DETECTOR_READINGS = ("counts_r", "counts_g", "counts_b", "dark", "full_well", "gain", "saturated")
 #: The detector's ``mode`` values.
 SAMPLE_MODE, REFERENCE_MODE = "sample", "reference"
 #: The version of the start document's ``md["gonio"]`` layout.
 MD_VERSION = 1
-
-
-class ScanError(GonioError, ValueError):
-    """A ``brdf_scan`` argument that cannot be used; the message names it and what is accepted."""
 
 
 try:
@@ -112,59 +109,6 @@ try:
     from bluesky.utils import Msg
 except ImportError as _error:  # the optional extra is not installed
     raise BlueskyMissing(_error) from _error
-
-
-def _as_plan(plan):
-    if isinstance(plan, Plan):
-        return plan
-    if isinstance(plan, (str, Path)):
-        return Plan.load(plan)
-    if isinstance(plan, Mapping):
-        return Plan.from_dict(dict(plan), source="given to brdf_scan")
-    raise ScanError(f"plan {type(plan).__name__} is not a gonio plan; give a Plan, a plan file's path or its dict")
-
-
-def four_axes(axes):
-    """The four axes in :data:`~gonio.devices.base.AXES` order from a mapping, an object or a sequence."""
-    if isinstance(axes, Mapping):
-        missing = [name for name in AXES if name not in axes]
-        if missing:
-            raise ScanError(f"axes: no {', '.join(missing)}; give the four axes {', '.join(AXES)}")
-        found = [axes[name] for name in AXES]
-    elif isinstance(axes, Sequence) and not isinstance(axes, str):
-        if len(axes) != 4:
-            raise ScanError(f"axes: {len(axes)} given; give the four axes in the order {', '.join(AXES)}")
-        found = list(axes)
-    else:
-        missing = [name for name in AXES if not hasattr(axes, name)]
-        if missing:
-            raise ScanError(f"axes {type(axes).__name__} has no {', '.join(missing)}; give the four axes "
-                            f"{', '.join(AXES)} as a mapping, an object with those attributes or a sequence")
-        found = [getattr(axes, name) for name in AXES]
-    for name, axis in zip(AXES, found):
-        if not callable(getattr(axis, "set", None)):
-            raise ScanError(f"axis {name} ({type(axis).__name__}) is not Movable: it has no set()")
-    return found
-
-
-def _check_detector(detector):
-    missing = [name for name in DETECTOR_SIGNALS + DETECTOR_READINGS if not hasattr(detector, name)]
-    if not callable(getattr(detector, "trigger", None)):
-        missing.append("trigger()")
-    if missing:
-        raise ScanError(f"detector {type(detector).__name__} has no {', '.join(missing)}; a brdf_scan detector "
-                        f"sets {', '.join(DETECTOR_SIGNALS)} and reads {', '.join(DETECTOR_READINGS)}")
-
-
-def _sensor(plan):
-    table = (plan.rig or {}).get("sensor")
-    return RigModel.default().sensor if table is None else SensorModel.from_dict(table)
-
-
-def _positive_int(value, name, minimum):
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ScanError(f"{name} {value!r} is not a whole number >= {minimum}")
-    return value
 
 
 #: The status groups of the scan's moves, its other settings and its triggers.
@@ -393,29 +337,6 @@ class _FlyScan(_Scan):
         yield Msg("close_run")
 
 
-def _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp):
-    """The options both plans take, checked (:class:`ScanError` naming what is wrong)."""
-    references_every = _positive_int(references_every, "references_every", 0)
-    saturation_retries = _positive_int(saturation_retries, "saturation_retries", 0)
-    try:
-        skip = {int(e) for e in skip}
-    except (TypeError, ValueError):
-        raise ScanError(f"skip {skip!r} is not a collection of plan entry numbers") from None
-    if sensor is None:
-        sensor = _sensor(plan)
-    elif not isinstance(sensor, SensorModel):
-        raise ScanError(f"sensor {type(sensor).__name__} is not a gonio SensorModel")
-    if md is not None and not isinstance(md, Mapping):
-        raise ScanError(f"md {type(md).__name__} is not a mapping of metadata")
-    if exposure is not None and not (isinstance(exposure, str) or
-                                     (isinstance(exposure, (int, float)) and not isinstance(exposure, bool)
-                                      and math.isfinite(exposure))):
-        raise ScanError(f"exposure {exposure!r} is neither 'auto' nor a number of ms")
-    if lamp is not None and not callable(getattr(lamp, "set", None)):
-        raise ScanError(f"lamp {type(lamp).__name__} is not Movable: it has no set()")
-    return md, references_every, exposure, skip, saturation_retries, sensor, lamp
-
-
 def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFAULT_REFERENCE_EVERY, exposure=None,
               skip=(), saturation_retries=DEFAULT_SATURATION_RETRIES, sensor=None, name="gonio", dark_check=True):
     """A Bluesky plan measuring gonio ``plan`` on ``axes`` and ``detector`` (see the module's docstring).
@@ -457,10 +378,10 @@ def brdf_scan(plan, axes, detector, *, lamp=None, md=None, references_every=DEFA
         (:class:`ScanError`, :class:`~gonio.acquisition.plan_file.PlanError`), not when the RunEngine runs it.
     """
     require_bluesky()
-    plan = _as_plan(plan)
+    plan = as_plan(plan)
     axes = four_axes(axes)
-    _check_detector(detector)
-    args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
+    check_detector(detector)
+    args = check_options(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
     md, references_every, exposure, skip, saturation_retries, sensor, lamp = args
     scan = _Scan(plan, axes, detector, md, references_every, exposure, skip, saturation_retries, sensor, name, lamp,
                  dark_check)
@@ -497,13 +418,13 @@ def brdf_fly(plan, flyer, *, lamp=None, md=None, references_every=DEFAULT_REFERE
     The other arguments are :func:`brdf_scan`'s.
     """
     require_bluesky()
-    plan = _as_plan(plan)
+    plan = as_plan(plan)
     for method in ("prepare", "kickoff", "complete", "collect_pages", "describe_collect", "keys"):
         if not callable(getattr(flyer, method, None)):
             raise ScanError(f"flyer {type(flyer).__name__} has no {method}(); brdf_fly takes a gonio RigFlyer "
                             "(connect_rig(url).flyer)")
-    chunk = _positive_int(chunk, "chunk", 1)
-    args = _checked(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
+    chunk = positive_int(chunk, "chunk", 1)
+    args = check_options(plan, md, references_every, exposure, skip, saturation_retries, sensor, lamp)
     # however the scan ends (an abort, RE.stop(), an error), a chunk still running stops after its entry
     return finalize_wrapper(_FlyScan(plan, flyer, *args, chunk, dark_check).run(), _stop(flyer))
 
