@@ -26,6 +26,8 @@ from api_support import TIMEOUT, client, read_sse, thread_server, wait_for_run
 
 MATERIAL = "glossy-plastic"
 POLLERS = 20
+#: Seconds the whole run may take, from start to its final table.
+RUN_TIMEOUT = 300.0
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +116,10 @@ def test_a_run_through_the_api(server, tmp_path):
             assert "busy with run" in busy.json()["detail"]
         else:  # the first run was already over
             http.post(f"/runs/{other}/abort")
-        final = wait_for_run(http, run_id, lambda r: r["state"] != "running" and (r["estimate"] or {}).get("final"))
+        # the whole run and its final table, not one step of it: 90 s (api_support.TIMEOUT) was not always enough
+        # on a loaded 2-core machine, where the 20 pollers share the server's process (74 s to acquire once)
+        final = wait_for_run(http, run_id, lambda r: r["state"] != "running" and (r["estimate"] or {}).get("final"),
+                             timeout=RUN_TIMEOUT)
         stop.set()
         for poller in pollers:
             poller.join(30)
