@@ -21,10 +21,21 @@ def prior_file(tmp_path_factory):
     return path
 
 
-def test_optimal_plan_of_20_cells(tmp_path, prior_file):
-    out = tmp_path / "plan.json"
+@pytest.fixture(scope="module")
+def optimal_20(tmp_path_factory, prior_file):
+    """``gonio plan --count 20 --strategy optimal`` run once: (its CompletedProcess, the plan file it wrote).
+
+    Shared by the test of that plan and the test of the plan file's strategy fields (which needs any
+    optimal plan's file; it used to make a plan of 5 cells of its own, 12 s of the suite).
+    """
+    out = tmp_path_factory.mktemp("optimal") / "plan.json"
     result = run_gonio("plan", "--count", "20", "--strategy", "optimal", "--prior", prior_file, "--seed", "4",
                        "-o", out)
+    return result, out
+
+
+def test_optimal_plan_of_20_cells(optimal_20, prior_file):
+    result, out = optimal_20
     assert result.returncode == 0, result.stderr
     assert "20 optimal cells" in result.stdout and "small.npz" in result.stdout
     plan = Plan.load(out)
@@ -84,10 +95,11 @@ def test_random_plan_of_a_count(tmp_path):
     assert plan.counts["planned"] + plan.counts["unreachable"] == 50
 
 
-def test_plan_file_strategy_fields_are_checked(tmp_path, prior_file):
-    out = tmp_path / "plan.json"
-    assert run_gonio("plan", "--count", "5", "--strategy", "optimal", "--prior", prior_file, "-o", out).returncode == 0
+def test_plan_file_strategy_fields_are_checked(optimal_20):
+    result, out = optimal_20
+    assert result.returncode == 0, result.stderr
     data = Plan.load(out).to_dict()
+    assert data["strategy"] == "optimal" and data["prior"]["criterion"] == "iopt"
     for change, field in [({"strategy": "best"}, "strategy"), ({"prior": None}, "prior"),
                           ({"prior": {"name": "x"}}, "prior.trained_on"),
                           ({"prior": {**data["prior"], "criterion": "best"}}, "prior.criterion")]:
