@@ -4,10 +4,12 @@ Nothing is mocked: a ``gonio serve`` process over a fresh store, a simulator
 process that the service launches when the dashboard's form registers it,
 and Debian's ``chromium`` (never a browser Playwright downloads: the network
 is closed).  Through the page alone, as a person would: the controls are
-refused in words without the token (and with a wrong one), then a 5 % run on
-the built-in glossy plastic at ``--speed 0`` (43,864 readings; about a
-minute here) is planned, created and started; the progress bar advances, the
-runs list follows it live from the event stream (no reload), the run is
+refused in words without the token (and with a wrong one), then a 2 % run on
+the built-in glossy plastic at ``--speed 0`` (about 17,500 readings; the
+service makes an online estimate every fifth of a plan at any size, so a
+smaller plan shows as many estimates, sooner) is planned, created and
+started; the progress bar advances, the runs list follows it live from the
+event stream (no reload), the run is
 paused and resumed, the render loads and changes as the estimate improves,
 the run completes, the final table downloads at the size of a MERL file, and
 a screenshot of the run page is saved under ``test-artifacts/`` (its path is
@@ -33,13 +35,13 @@ from gonio.export import FORMATS
 from api_support import TOKEN, ServeProcess, client
 
 MATERIAL = "glossy-plastic"
-RATE_PERCENT = 5
+RATE_PERCENT = 2
 #: A MERL .binary: three int32 dimensions, then 90 * 90 * 180 * 3 doubles.
 TABLE_BYTES = 90 * 90 * 180 * 3 * 8 + 12
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-#: Milliseconds: the whole run takes about a minute at --speed 0; these bound each wait generously.
+#: Milliseconds: the whole run takes well under a minute at --speed 0; these bound each wait generously.
 LONG = 150_000
 SHORT = 20_000
 
@@ -118,7 +120,7 @@ def test_a_run_through_the_dashboard(chromium, service, tmp_path):
         expect(summary.locator("[data-ref=plan-cells]")).to_have_text(f"{plan['cells_planned']:,}")
         expect(summary.locator("[data-ref=plan-unreachable]")).to_contain_text(f"{plan['cells_unreachable']:,}")
         expect(summary.locator("[data-ref=plan-duration]")).to_contain_text(plan["estimated"])
-        assert plan["rate"] == RATE_PERCENT / 100 and plan["cells_planned"] > 40_000
+        assert plan["rate"] == RATE_PERCENT / 100 and plan["cells_planned"] > 17_000
 
         # Create the run (the service launches the simulator): the run page, with Start allowed only.
         page.get_by_role("button", name="Create run", exact=True).click()
