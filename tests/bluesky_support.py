@@ -2,7 +2,8 @@
 
 Import only after ``pytest.importorskip("bluesky")`` (the test command
 installs ``gonio[bluesky]``; CI never skips).  The fixtures are module
-scoped: a test file gets one simulator and one connected rig.
+scoped: a test file gets one simulator and one connected rig, and the
+scan tests' two plans.
 """
 
 from __future__ import annotations
@@ -11,11 +12,22 @@ import pytest
 from bluesky import RunEngine
 from bluesky.run_engine import call_in_bluesky_event_loop
 
+from gonio.acquisition.planner import make_plan
 from gonio.bluesky.rig_devices import connect_rig
 from gonio.sim.launch import simulator
 
 #: The simulator's material.
 MATERIAL = "glossy-plastic"
+
+
+@pytest.fixture(scope="module")
+def plan():
+    return make_plan(0.0002, seed=5)  # ~180 reachable entries, auto exposure
+
+
+@pytest.fixture(scope="module")
+def small_plan():
+    return make_plan(0.0001, seed=6, exposure_ms=10.0)  # ~90 entries, fixed exposure
 
 
 @pytest.fixture(scope="module")

@@ -39,18 +39,8 @@ from gonio.sim.launch import simulator
 
 from run_support import kill_when_stored, wait_for
 
-#: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
+#: The fixtures plan, small_plan, sim, RE and rig (one simulator process and its connected devices per module).
 pytest_plugins = ("bluesky_support",)
-
-
-@pytest.fixture(scope="module")
-def plan():
-    return make_plan(0.0002, seed=5)  # ~180 reachable entries, auto exposure
-
-
-@pytest.fixture(scope="module")
-def small_plan():
-    return make_plan(0.0001, seed=6, exposure_ms=10.0)  # ~90 entries, fixed exposure
 
 
 def _arrays(store, run_id):

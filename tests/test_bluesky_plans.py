@@ -22,25 +22,14 @@ from bluesky.utils import RunEngineInterrupted
 from bluesky_support import MATERIAL, Documents
 
 from gonio.acquisition.plan_file import PlanError
-from gonio.acquisition.planner import make_plan
 from gonio.acquisition.session import AcquireSession
 from gonio.acquisition.states import RunState
 from gonio.acquisition.store import Store
 from gonio.bluesky.callback import CallbackError, GonioCallback
 from gonio.bluesky.plans import PRIMARY, REFERENCE, ScanError, brdf_scan
 
-#: The fixtures sim, RE and rig (one simulator process and its connected devices for the module).
+#: The fixtures plan, small_plan, sim, RE and rig (one simulator process and its connected devices per module).
 pytest_plugins = ("bluesky_support",)
-
-
-@pytest.fixture(scope="module")
-def plan():
-    return make_plan(0.0002, seed=5)  # ~180 reachable entries, auto exposure
-
-
-@pytest.fixture(scope="module")
-def small_plan():
-    return make_plan(0.0001, seed=6, exposure_ms=10.0)
 
 
 def _entries(store, run_id):

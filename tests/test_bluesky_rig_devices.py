@@ -27,11 +27,13 @@ from gonio.sim.launch import simulator
 
 MATERIAL = "glossy-plastic"
 
+#: The fixture sim (one simulator process for the module).
+pytest_plugins = ("bluesky_support",)
+
 
 @pytest.fixture(scope="module")
-def sim_url():
-    with simulator(MATERIAL, "--speed", "0", "--no-noise") as (_, url):
-        yield url
+def sim_url(sim):
+    return sim
 
 
 @pytest.fixture(scope="module")
