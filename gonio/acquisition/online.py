@@ -64,9 +64,11 @@ edge blocks (and a floor calibrated on tuning materials), never measured.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import threading
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -224,6 +226,7 @@ class OnlineReconstruction:
             raise RuntimeError("the online reconstruction is already started")
         self._thread = threading.Thread(target=self._loop, name=f"gonio-online-{self.run_id}", daemon=True)
         self._thread.start()
+        _LIVE.add(self)
         return self
 
     def renew(self):
@@ -324,7 +327,11 @@ class OnlineReconstruction:
                 if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
                     self.update(one_core=self.one_core and state == RunState.RUNNING)
         except BaseException as error:  # reported by wait_final / status
-            log.exception("online reconstruction of run %s failed", self.run_id)
+            if _exiting.is_set():  # the interpreter is going down under it (see _stop_at_exit): no failure
+                log.info("online reconstruction of run %s ended by the exit (%s); a missing final table is made "
+                         "again when the run is next opened", self.run_id, error)
+            else:
+                log.exception("online reconstruction of run %s failed", self.run_id)
             self.error = error
         finally:
             self._let_go()
@@ -498,3 +505,38 @@ class OnlineReconstruction:
             self.store.add_event(self.run_id, kind, jsonable(data))
         except Exception:
             log.exception("could not store the %s event of run %s", kind, self.run_id)
+
+
+#: Started workers not yet collected: at the interpreter's exit each is stopped and joined (see below).
+_LIVE = weakref.WeakSet()
+#: How long the exit waits for each worker's reconstruction in progress.
+EXIT_WAIT_S = 60.0
+#: Set once the interpreter exits.
+_exiting = threading.Event()
+
+
+@atexit.register
+def _stop_at_exit():
+    """Stop every worker and let the reconstruction in progress end before the interpreter finalises.
+
+    The workers are daemon threads (a forgotten one never holds a process
+    open), but one still inside a solve when the interpreter finalises is
+    frozen inside scipy's C++ FFT thread pool, and the C++ runtime then
+    aborts the process (``terminate called without an active exception``):
+    ``gonio serve`` stopped while a final table was being made ended by
+    SIGABRT.  Joining them here, after the program's own shutdown, keeps the
+    exit clean; an idle worker ends at once, and one in a solve ends with
+    it (or with the error of a thread pool already shut down, which is then
+    no failure of the run: its readings are stored, and the service makes a
+    missing final table at its next start).
+    """
+    _exiting.set()
+    for online in list(_LIVE):
+        try:
+            with online._condition:
+                online._stop = True
+                online._condition.notify_all()
+            if online._thread is not None:
+                online._thread.join(EXIT_WAIT_S)
+        except Exception:  # never let one worker keep the others from stopping
+            log.exception("could not stop the online reconstruction of run %s at exit", online.run_id)
