@@ -21,27 +21,23 @@ The worker ends with its run, whatever the end: after the final table of a
 completed run; at once when the run is failed, interrupted or aborted (and
 no thread of the attached engine still holds it; a failed or interrupted run
 the attached engine has not started yet is waited for: a worker may be
-started just before the run is resumed); at :meth:`stop`.  On its
-way out it lets go of the engine's events and of its thread's store
-connection.  A failed or interrupted run that is resumed gets a worker
+started just before the run is resumed); at :meth:`stop` (and at the interpreter's exit:
+:mod:`gonio.acquisition.online_exit`).  On its way out it lets go of the engine's events and of its thread's
+store connection.  A failed or interrupted run that is resumed gets a worker
 again: :meth:`OnlineReconstruction.renew` keeps one that has not ended yet
 going (False once it has: then make a new one), as the service does on
 every start and resume.
 
-**Held-out error estimate** (no ground truth needed): a fixed random share
-(``holdout``, 5 %) of the cells, the same in every version whatever the
-order of the readings, is kept out of the intermediate reconstructions, and
-the estimate is scored at those cells against their readings (held-out log
-RMS and a render-like PSNR, :mod:`gonio.acquisition.holdout`).  Blocks of
-the cells at the edge of the reachable region are held out too, and both
-sets' residuals, less the readings' own noise (their ``sigma`` when the
-store has it), give ``estimated_render_psnr``: the predicted Metric 1 of
-the version's table against the truth, unmeasured and unreachable cells
-included (:mod:`gonio.acquisition.error_model`); the final table gets one
-from the last version's residuals.  Each version is stored as an event
-``estimate``, the final table as an event ``reconstruction`` (with its method, prior and noise, which
-its provenance record names).  Readings are corrected for lamp drift (:mod:`gonio.acquisition.drift`)
-before every reconstruction; a lamp out of range is an event ``lamp``, once.
+**Held-out error estimate** (no ground truth needed): a fixed random share (``holdout``, 5 %) of the cells, the same
+in every version whatever the order of the readings, is kept out of the intermediate reconstructions, and the
+estimate is scored at those cells against their readings (held-out log RMS and a render-like PSNR,
+:mod:`gonio.acquisition.holdout`). Blocks of the cells at the edge of the reachable region are held out too, and
+both sets' residuals, less the readings' own noise (their ``sigma`` when the store has it), give
+``estimated_render_psnr``: the predicted Metric 1 of the version's table against the truth, unmeasured and
+unreachable cells included (:mod:`gonio.acquisition.error_model`); the final table gets one from the last version's
+residuals. Each version is stored as an event ``estimate``, the final table as an event ``reconstruction`` (with its
+method, prior and noise, which its provenance record names). Readings are corrected for lamp drift
+(:mod:`gonio.acquisition.drift`) before every reconstruction; a lamp out of range is an event ``lamp``, once.
 
 Held-out readings still go into every published table (written over the
 estimate at their cells); the **final** table is a fresh cold ``fast``
@@ -53,9 +49,8 @@ is known (``reference=`` or the run's: a built-in name or a ``.binary``).
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast`` solve cut to :data:`PREVIEW_SETTINGS`
 (fewer iterations), and while the run is still measuring it runs on one core and at a lower priority in a
-worker process (:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and
-the whole GIL to the acquisition and the service (why previews are cold
-solves: docs/reconstruction.md).
+worker process (:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and the whole GIL
+to the acquisition and the service (why previews are cold solves: docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an early version is scored on the part
 of the table measured so far; how well the cells the rig cannot reach are filled in is extrapolated from the
@@ -64,11 +59,9 @@ edge blocks (and a floor calibrated on tuning materials), never measured.
 
 from __future__ import annotations
 
-import atexit
 import logging
 import threading
 import time
-import weakref
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +74,7 @@ from ..reconstruction.reconstruct import reconstruct, table_from_log
 from .drift import correct_drift, lamp_check
 from .error_model import edge_band, residual_variance, run_reach, table_psnr_estimate
 from .holdout import held_out, held_out_blocks, held_out_error
+from .online_exit import report_failure, watch
 from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
 from .states import EventKind, RunState
 
@@ -226,7 +220,7 @@ class OnlineReconstruction:
             raise RuntimeError("the online reconstruction is already started")
         self._thread = threading.Thread(target=self._loop, name=f"gonio-online-{self.run_id}", daemon=True)
         self._thread.start()
-        _LIVE.add(self)
+        watch(self)
         return self
 
     def renew(self):
@@ -327,11 +321,7 @@ class OnlineReconstruction:
                 if count - self._readings_in_estimate >= self.every and count >= self.min_readings:
                     self.update(one_core=self.one_core and state == RunState.RUNNING)
         except BaseException as error:  # reported by wait_final / status
-            if _exiting.is_set():  # the interpreter is going down under it (see _stop_at_exit): no failure
-                log.info("online reconstruction of run %s ended by the exit (%s); a missing final table is made "
-                         "again when the run is next opened", self.run_id, error)
-            else:
-                log.exception("online reconstruction of run %s failed", self.run_id)
+            report_failure(self.run_id)
             self.error = error
         finally:
             self._let_go()
@@ -505,38 +495,3 @@ class OnlineReconstruction:
             self.store.add_event(self.run_id, kind, jsonable(data))
         except Exception:
             log.exception("could not store the %s event of run %s", kind, self.run_id)
-
-
-#: Started workers not yet collected: at the interpreter's exit each is stopped and joined (see below).
-_LIVE = weakref.WeakSet()
-#: How long the exit waits for each worker's reconstruction in progress.
-EXIT_WAIT_S = 60.0
-#: Set once the interpreter exits.
-_exiting = threading.Event()
-
-
-@atexit.register
-def _stop_at_exit():
-    """Stop every worker and let the reconstruction in progress end before the interpreter finalises.
-
-    The workers are daemon threads (a forgotten one never holds a process
-    open), but one still inside a solve when the interpreter finalises is
-    frozen inside scipy's C++ FFT thread pool, and the C++ runtime then
-    aborts the process (``terminate called without an active exception``):
-    ``gonio serve`` stopped while a final table was being made ended by
-    SIGABRT.  Joining them here, after the program's own shutdown, keeps the
-    exit clean; an idle worker ends at once, and one in a solve ends with
-    it (or with the error of a thread pool already shut down, which is then
-    no failure of the run: its readings are stored, and the service makes a
-    missing final table at its next start).
-    """
-    _exiting.set()
-    for online in list(_LIVE):
-        try:
-            with online._condition:
-                online._stop = True
-                online._condition.notify_all()
-            if online._thread is not None:
-                online._thread.join(EXIT_WAIT_S)
-        except Exception:  # never let one worker keep the others from stopping
-            log.exception("could not stop the online reconstruction of run %s at exit", online.run_id)
