@@ -162,6 +162,48 @@ def test_prior_fills_the_cells_out_of_reach_from_what_it_knows(prior, tables):
     assert render_psnr(reference, combined) > render_psnr(reference, fast)
 
 
+def test_where_readings_are_dense_everywhere_the_combined_method_is_fast(prior, tables):
+    # At 5 % of every cell hardly any valid cell lies beyond PriorSettings.near steps of a reading: the prior's
+    # fit is not made.  Where the rig leaves a blind region it is, and fills it.
+    from gonio.reconstruction.prior_fit import PriorSettings
+
+    valid, cells, values = sample_reference(tables["rough-metal"], 0.05, seed=1)
+    fast = reconstruct(cells, values, method="fast", valid=valid)
+    np.testing.assert_array_equal(reconstruct(cells, values, method="prior", prior=prior, valid=valid), fast)
+    always = reconstruct(cells, values, method="prior", prior=prior, valid=valid,
+                         prior_settings=PriorSettings(min_blended_share=0.0))
+    changed = np.any(always != fast, axis=-1)
+    assert 0 < changed.sum() < 0.01 * valid.sum()
+    reach = RigModel.default().reachable_mask()
+    keep = reach.reshape(-1)[cells]
+    fast = reconstruct(cells[keep], values[keep], method="fast", valid=valid)
+    combined = reconstruct(cells[keep], values[keep], method="prior", prior=prior, valid=valid)
+    assert np.any(combined[valid & ~reach] != fast[valid & ~reach])
+
+
+def test_the_coarse_offset_spreads_residuals_as_the_full_grid_warm_start_does():
+    from gonio.reconstruction.fast import warm_start
+    from gonio.reconstruction.grid import GRID_SHAPE
+    from gonio.reconstruction.prior_fit import smooth_offset
+
+    rng = np.random.default_rng(3)
+    valid = np.flatnonzero(geometric_valid_mask())
+    cells = np.sort(rng.choice(valid, 20_000, replace=False))
+    i, j, k = np.unravel_index(cells, GRID_SHAPE)
+    # A smooth residual (what a prior's fit leaves at readings, in log units) with a wrapped phi_d term.
+    smooth = np.stack([0.3 * np.sin(i / 15.0) + 0.2 * np.cos(2 * np.pi * k / 180), 0.01 * j - 0.4,
+                       np.full(cells.size, 0.25)])
+    targets = np.sort(rng.choice(valid, 50_000, replace=False))
+    coarse = smooth_offset(cells, smooth, 3.0, targets)
+    measured = np.zeros(GRID_SHAPE, dtype=bool)
+    measured.reshape(-1)[cells] = True
+    grid = np.zeros((3,) + GRID_SHAPE, dtype=np.float32)
+    grid.reshape(3, -1)[:, cells] = smooth
+    full = warm_start(measured, grid, 3.0).reshape(3, -1)[:, targets]
+    np.testing.assert_allclose(coarse[2], 0.25, atol=1e-5)  # a constant residual is moved as it is
+    assert np.max(np.abs(coarse - full)) < 0.05 and np.sqrt(np.mean((coarse - full) ** 2)) < 0.01
+
+
 def test_map_values_refuses_cells_below_the_horizon(prior):
     below = np.flatnonzero(~geometric_valid_mask())[:3]
     assert np.all(valid_position(below) < 0)

@@ -392,6 +392,9 @@ def add_bench_prior_speed(benches):
                    help=f"the sampling rate (default {prior_speed.DEFAULT_RATE:g})")
     p.add_argument("--repeats", type=options.positive_int, default=prior_speed.DEFAULT_REPEATS, metavar="N",
                    help=f"runs of each method per material (default {prior_speed.DEFAULT_REPEATS})")
+    p.add_argument("--reach", nargs="+", choices=prior_speed.REACHES, default=list(prior_speed.REACHES),
+                   help="the samples timed: every cell of the draw (all, the target's) and the cells of it the "
+                        "reference rig reaches (reachable); default both")
     p.add_argument("--out", type=Path, default=common.DEFAULT_OUT, metavar="DIR",
                    help=f"folder of the results (default {common.DEFAULT_OUT} of the current folder)")
     p.set_defaults(func=cmd_bench_prior_speed)
@@ -403,9 +406,10 @@ def cmd_bench_prior_speed(args):
 
     for material in args.materials:
         check_material(material)
-    data = prior_speed.run(materials=args.materials, rate=args.rate, repeats=args.repeats, out=args.out,
-                           command=args.command)
-    print(f"medians: fast {common.fmt(data['fast_median_s'], '.2f')} s, prior "
-          f"{common.fmt(data['prior_median_s'], '.2f')} s = {common.fmt(data['ratio'], '.3f')}x "
-          f"({common.verdict(data['target_passed'])}: no slower than fast)")
+    data = prior_speed.run(materials=args.materials, rate=args.rate, repeats=args.repeats,
+                           reaches=tuple(dict.fromkeys(args.reach)), out=args.out, command=args.command)
+    for reach, m in data["reaches"].items():
+        print(f"medians ({reach}): fast {common.fmt(m['fast'], '.2f')} s, prior {common.fmt(m['prior'], '.2f')} s "
+              f"= {common.fmt(m['ratio'], '.3f')}x")
+    print(f"{common.verdict(data['target_passed'])}: no slower than fast ({data['judged_reach']})")
     _print_outputs(args.out, prior_speed.NAME)

@@ -99,7 +99,8 @@ class FastSettings:
 #: Share of the stability bound of the over-relaxed step that is used.
 _STABLE_SHARE = 0.95
 _AXES = (1, 2, 3)
-_EDGE_MODES = ("nearest", "nearest", "wrap")  # phi_d wraps by reciprocity
+#: Boundary modes of the grid axes in filters: theta_h and theta_d end, phi_d wraps by reciprocity.
+EDGE_MODES = ("nearest", "nearest", "wrap")
 
 
 #: Environment variable capping the solver's threads (e.g. 1 in each worker process of a cluster).
@@ -175,7 +176,7 @@ def warm_start(measured, logs, sigma, nearest=None):
     sample, from :func:`nearest_samples`) saves the distance transform.
     """
     mask = measured.astype(np.float32)
-    density = ndimage.gaussian_filter(mask, sigma, mode=_EDGE_MODES)
+    density = ndimage.gaussian_filter(mask, sigma, mode=EDGE_MODES)
     if nearest is None:
         # Flat index of every cell's nearest sample: one gather per channel
         # instead of three index arrays.
@@ -187,8 +188,8 @@ def warm_start(measured, logs, sigma, nearest=None):
     out = np.empty(logs.shape, dtype=np.float32)
     for c in range(logs.shape[0]):
         sampled = np.where(measured, logs[c], 0).astype(np.float32)
-        smooth = ndimage.gaussian_filter(sampled, sigma, mode=_EDGE_MODES)
-        far = ndimage.gaussian_filter(sampled.ravel()[nearest], 2 * sigma, mode=_EDGE_MODES)
+        smooth = ndimage.gaussian_filter(sampled, sigma, mode=EDGE_MODES)
+        far = ndimage.gaussian_filter(sampled.ravel()[nearest], 2 * sigma, mode=EDGE_MODES)
         out[c] = smooth * sharp + (1 - blend) * far
     return out
 

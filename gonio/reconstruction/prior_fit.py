@@ -34,11 +34,11 @@ import numpy as np
 
 from .fast import FastSettings, reconstruct_fast_log
 from .grid import GRID_SHAPE
-from .prior import Prior, PriorError, valid_position
+from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
 from .transforms import to_log
 
 __all__ = ["PriorSettings", "fit_coefficients", "pca_coefficients", "predict_mapped", "prior_log_table",
-           "reconstruct_prior_log"]
+           "prior_log_values", "reconstruct_prior_log", "smooth_offset"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,10 @@ class PriorSettings:
     #: 0.5 was never more than 0.3 dB below ``fast`` where 1 was up to 3.4 dB below (and gained 1.4 dB
     #: at most where 1 gained 3); at 0.1 % 1 is 0.4 dB better on average.
     share: float = 0.5
+    #: Where fewer than this share of the valid cells lie beyond ``near`` (5 % random over every cell: 0.3 %,
+    #: each at most 2.4 steps beyond), the prior's fit is not made and the table is ``fast``'s: on the tuning
+    #: materials the blend changed Metric 1 by under 0.001 dB there, for a fifth of a second of work.
+    min_blended_share: float = 0.01
 
 
 def _design(prior, cells):
@@ -121,8 +125,6 @@ def prior_log_table(prior, coefficients, eps):
     Cells below the horizon are free in the solve; they get the log of eps
     (the solve's residual there is free too).
     """
-    from .prior import _valid_flat
-
     mapped = predict_mapped(prior, coefficients)
     logs = np.empty((3,) + GRID_SHAPE, dtype=np.float32)
     flat = logs.reshape(3, -1)
@@ -150,36 +152,105 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     How: ``fast`` solves the readings as always; the prior's fit, moved
     onto the readings by a smooth offset (the fit's residual at the
     readings, spread by normalised convolution and carried outwards from
-    the nearest reading), takes over where the nearest reading is far:
-    beyond :attr:`PriorSettings.near` grid steps it blends in over
-    :attr:`PriorSettings.ramp` more, up to :attr:`PriorSettings.share`.
+    the nearest reading, :func:`smooth_offset`), takes over where the
+    nearest reading is far: beyond :attr:`PriorSettings.near` grid steps it
+    blends in over :attr:`PriorSettings.ramp` more, up to
+    :attr:`PriorSettings.share`.  The fit is evaluated only at the valid
+    cells it blends into, on a second core while ``fast`` solves; where
+    hardly any valid cell is that far from a reading
+    (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
     """
     from .fast import nearest_samples
 
     distance, nearest = nearest_samples(measured)
     fast_settings = fast_settings or FastSettings()
+    share = settings.share * np.clip((distance.reshape(-1)[_valid_flat()] - settings.near) / settings.ramp, 0.0, 1.0)
+    blended = np.flatnonzero(share > 0)
+    if blended.size <= settings.min_blended_share * share.size:
+        return reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
+                                    sigma=sigma_log, nearest=nearest)
+    targets = _valid_flat()[blended]
     # The prior's side needs nothing of fast's solve: on a second core it is ready when the solve is.
     with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
-        moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, measured, logs, nearest)
+        moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest)
         base = moved.result()
-    share = settings.share * np.clip((distance - settings.near) / settings.ramp, 0.0, 1.0)
-    base -= estimate
-    base *= share
-    estimate += base
+    flat = estimate.reshape(3, -1)
+    here = flat[:, targets]
+    flat[:, targets] = here + share[blended].astype(np.float32) * (base - here)
     return estimate
 
 
-def _moved_prior_log(prior, cells, values, sigma, settings, eps, measured, logs, nearest):
-    """The prior's fit as a log table, moved onto the readings by the smooth offset of its residual there."""
-    from .fast import warm_start
+def prior_log_values(prior, coefficients, eps, cells):
+    """``fast``'s log values ``(3, n)`` of the prior's fit at valid flat ``cells`` (as :func:`prior_log_table`)."""
+    position = valid_position(cells)
+    mapped = (coefficients.astype(np.float32) @ prior.components[:, position]).astype(np.float64)
+    mapped += prior.mean[position]
+    floor = np.log(np.asarray(eps, dtype=np.float64))[:, None]
+    if prior.mapping == "log":
+        return np.maximum(mapped, floor)
+    w = cosine_weights()[position].astype(np.float64)
+    ref = prior.reference[position].astype(np.float64)
+    weighted = np.exp(mapped) * (ref + prior.epsilon) - prior.epsilon
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(w > 0, np.maximum(weighted, 0.0) / w, 0.0)
+    return np.stack([to_log(rho[c], eps[c]) for c in range(3)])
 
+
+def _moved_prior_log(prior, cells, values, sigma, settings, eps, logs, targets):
+    """``(3, n)``: the prior's fit at the flat ``targets``, moved onto the readings by its residual's smooth offset."""
     coefficients = fit_coefficients(prior, cells, values, sigma, settings, eps)
-    base = prior_log_table(prior, coefficients, eps)
-    residual = np.zeros(logs.shape, dtype=np.float32)
-    flat_cells = np.asarray(cells, dtype=np.int64)
-    residual.reshape(3, -1)[:, flat_cells] = (logs.reshape(3, -1)[:, flat_cells]
-                                              - base.reshape(3, -1)[:, flat_cells])
-    base += warm_start(measured, residual, settings.offset_width, nearest)
-    return base
+    cells = np.asarray(cells, dtype=np.int64)
+    residual = logs.reshape(3, -1)[:, cells] - prior_log_values(prior, coefficients, eps, cells)
+    return prior_log_values(prior, coefficients, eps, targets) + smooth_offset(cells, residual,
+                                                                                 settings.offset_width, targets)
+
+
+#: The offset is smooth over several grid steps, so it is spread on a grid of this many cells per block edge.
+OFFSET_COARSENING = 2
+
+
+def smooth_offset(cells, residual, width, targets):
+    """``(3, n)``: residuals ``(3, m)`` at the flat ``cells`` spread to the flat ``targets``.
+
+    A normalised Gaussian convolution of ``width`` grid steps where readings
+    are dense, blended into the residual of the nearest reading (blurred
+    twice as wide) where they are not, as ``fast``'s warm start spreads its
+    readings.  The offset varies over several grid steps, so it is computed
+    on a grid coarser by :data:`OFFSET_COARSENING` per axis (each block
+    holding the sum of its readings' residuals) and read at the targets by
+    trilinear interpolation (``phi_d`` wraps): eight times less work than
+    on the full grid, off the full-grid spread by far less than the spread
+    itself is off the truth.
+    """
+    from scipy import ndimage
+
+    from .fast import EDGE_MODES
+
+    f = OFFSET_COARSENING
+    coarse = tuple(-(-n // f) for n in GRID_SHAPE)
+    i, j, k = np.unravel_index(np.asarray(cells, dtype=np.int64), GRID_SHAPE)
+    block = np.ravel_multi_index((i // f, j // f, k // f), coarse)
+    size = int(np.prod(coarse))
+    count = np.bincount(block, minlength=size).astype(np.float32).reshape(coarse)
+    occupied = count > 0
+    w = width / f
+    density = ndimage.gaussian_filter(count, w, mode=EDGE_MODES)
+    blend = np.clip(density / (0.5 * count.mean()), 0, 1)
+    sharp = np.where(density > 1e-6, blend / np.maximum(density, 1e-12), 0).astype(np.float32)
+    nearest = ndimage.distance_transform_edt(~occupied, return_distances=False, return_indices=True)
+    nearest = np.ravel_multi_index(tuple(nearest), coarse)
+    ti, tj, tk = np.unravel_index(np.asarray(targets, dtype=np.int64), GRID_SHAPE)
+    # A fine cell's centre in the coarse grid's coordinates; one wrapped plane on each side of phi_d.
+    at = np.stack([(ti + 0.5) / f - 0.5, (tj + 0.5) / f - 0.5, (tk + 0.5) / f - 0.5 + 1])
+    out = np.empty((residual.shape[0], at.shape[1]))
+    for c in range(residual.shape[0]):
+        sums = np.bincount(block, weights=residual[c], minlength=size).astype(np.float32).reshape(coarse)
+        mean = np.where(occupied, sums / np.maximum(count, 1), 0).astype(np.float32)
+        smooth = ndimage.gaussian_filter(sums, w, mode=EDGE_MODES)
+        far = ndimage.gaussian_filter(mean.ravel()[nearest].reshape(coarse), 2 * w, mode=EDGE_MODES)
+        offset = smooth * sharp + (1 - blend) * far
+        offset = np.concatenate([offset[..., -1:], offset, offset[..., :1]], axis=2)
+        out[c] = ndimage.map_coordinates(offset, at, order=1, mode="nearest")
+    return out
