@@ -36,7 +36,8 @@ def test_plan_acquire_and_refuse_to_redo_a_completed_run(device, tmp_path):
     assert "Traceback" not in result.stderr
     record = strict_json(result.stdout)  # stdout is pure JSON
     assert list(record) == ["run", "state", "reason", "readings", "planned", "seconds", "readings_per_s",
-                            "error_estimate", "estimated_render_psnr", "metrics", "table", "method", "provenance"]
+                            "error_estimate", "estimated_render_psnr", "metrics", "table", "method", "estimate_regions",
+                            "provenance"]
     assert record["state"] == "completed" and record["reason"] is None
     assert record["readings"] == record["planned"] == entries
     assert record["seconds"] > 0 and record["readings_per_s"] > 0

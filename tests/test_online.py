@@ -125,6 +125,13 @@ def test_reconstructs_every_k_readings_records_estimates_and_writes_the_final_ta
     status = online.status()
     assert status["final"] and status["final_path"] == str(output) and status["error"] is None
     assert status["estimated_render_psnr"] == final["estimated_render_psnr"] > 20
+    # the final figure says where its error lies: each region alone errs less than the whole table does
+    regions = final["estimate_regions"]  # exact readings: the measured cells err nowhere (inf, null in JSON)
+    assert regions["measured"] is None and status["estimate_regions"]["measured"] == float("inf")
+    assert set(regions) == {"measured", "in_reach", "out_of_reach"}
+    assert regions["in_reach"] == status["estimate_regions"]["in_reach"]
+    assert regions["in_reach"] > final["estimated_render_psnr"] - 0.5
+    assert regions["out_of_reach"] > final["estimated_render_psnr"] - 0.5
 
 
 def test_held_out_cells_are_kept_out_of_the_fit(store, plan, truth):

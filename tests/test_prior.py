@@ -280,3 +280,30 @@ def test_gonio_demo_makes_its_final_table_with_the_prior(prior_file, tmp_path):
     # the table's provenance record names the prior that filled it in
     prior = json.loads(open(record["provenance"], encoding="utf-8").read())["reconstruction"]["prior"]
     assert prior["materials"] == len(prior["trained_on"]) > 0 and prior["components"] > 0
+
+
+def test_the_combined_method_says_where_it_blended_and_how_far_the_two_fills_disagreed(prior, tables):
+    # The error estimate of a final table reads these details: at a blended cell the table lies the prior's
+    # share of the disagreement away from fast's, in fast's log domain.
+    from gonio.reconstruction.reconstruct import log_table
+
+    valid, cells, values = sample_reference(tables["glossy-plastic"], 0.05, seed=2)
+    reach = RigModel.default().reachable_mask()
+    keep = reach.reshape(-1)[cells]
+    cells, values = cells[keep], values[keep]
+    details = {}
+    combined = reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
+    fast = reconstruct(cells, values, method="fast", valid=valid)
+    blended, share, gap = details["blended"], details["share"], details["disagreement"]
+    assert gap.shape == (3, blended.size) and blended.size == share.size > 0
+    assert (gap >= 0).all() and (share > 0).all() and (share <= 0.5).all()
+    assert valid.reshape(-1)[blended].all() and not np.isin(blended, cells).any()
+    assert (~reach.reshape(-1)[blended]).mean() > 0.9  # the blind region, almost only
+    _, _, eps = log_table(cells, values)
+    moved = np.abs(np.log(combined.reshape(-1, 3)[blended] + eps) - np.log(fast.reshape(-1, 3)[blended] + eps))
+    positive = (combined.reshape(-1, 3)[blended] > 0) & (fast.reshape(-1, 3)[blended] > 0)
+    np.testing.assert_allclose(moved[positive], (share[:, None] * gap.T)[positive], atol=2e-3)
+    dense = {}
+    valid, cells, values = sample_reference(tables["rough-metal"], 0.05, seed=1)
+    reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=dense)
+    assert dense["blended"].size == 0 and dense["disagreement"].shape == (3, 0)

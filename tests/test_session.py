@@ -36,7 +36,7 @@ def test_acquire_reports_progress_and_collects_the_record(store, tmp_path):
     assert store.get_run(result.run)["readings"] == len(plan)
     assert list(result.as_dict()) == ["run", "state", "reason", "readings", "planned", "seconds",
                                       "readings_per_s", "error_estimate", "estimated_render_psnr", "metrics",
-                                      "table", "method"]
+                                      "table", "method", "estimate_regions"]
     assert result.method == "fast"  # no prior named, and none built (conftest)
     assert result.estimated_render_psnr > 20  # the final table's, from the last held-out version
 
@@ -80,7 +80,7 @@ def test_the_demo_record_keeps_the_order_of_gonio_demo_json():
                             "report", "db", "run", "state", "planned", "material", "rate", "seed", "device",
                             "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds",
                             "exposure_ms", "saturation_retries", "error_estimate", "estimated_render_psnr",
-                            "timings", "command", "exposure", "exposures", "rig_seconds", "method"]
+                            "timings", "command", "exposure", "exposures", "rig_seconds", "estimate_regions", "method"]
 
 
 def test_the_demo_report():

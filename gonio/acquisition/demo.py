@@ -92,6 +92,9 @@ class DemoResult:
     exposure: object = None
     exposures: dict | None = None
     rig_seconds: float | None = None
+    #: The final table's estimate per region (``measured``, ``in_reach``, ``out_of_reach``): the PSNR were only
+    #: that region's cells in error (:func:`gonio.acquisition.final_error.final_table_estimate`).
+    estimate_regions: dict | None = None
     #: The final table's method: ``fast``, or ``prior`` with a learned prior.
     method: str = "fast"
     #: The online reconstruction's held-out estimates, one per version (not in the record).
@@ -134,11 +137,22 @@ def demo_report(record, plan_summary, history) -> str:
     estimated = record.get("estimated_render_psnr")
     lines += ["", f"Final table from all readings: {record['final_reconstruction_seconds']:.1f} s, "
                   f"`{Path(record['table']).name}`; estimated render PSNR (no truth used): "
-                  + ("–" if estimated is None else f"{estimated:.2f} dB") + ".", "",
+                  + ("–" if estimated is None else f"{estimated:.2f} dB") + "." + _region_words(record), "",
               "## Against the truth (EVALUATION.md)", ""]
     lines += [f"- {line}" for line in metric_lines(record)]
     lines += ["", f"Total: {record['seconds']:.1f} s. Picture: `{Path(record['png']).name}`.", ""]
     return "\n".join(lines)
+
+
+def _region_words(record):
+    """Where the final table's estimated error lies: the PSNR were only one region's cells in error."""
+    regions = record.get("estimate_regions")
+    if not regions:
+        return ""
+    words = {"measured": "the measured cells", "in_reach": "the other cells in reach",
+             "out_of_reach": "the cells out of the rig's reach"}
+    parts = ", ".join(f"{words[k]} {v:.1f} dB" for k, v in regions.items() if k in words)
+    return f" Were only these in error: {parts} (the lowest is where most of the error lies)."
 
 
 def _exposure_words(record):
@@ -307,6 +321,7 @@ def run_demo(material=DEFAULT_MATERIAL, rate=DEFAULT_RATE, seed=0, exposure_ms=N
         saturation_retries=progress["saturation_retries"], exposure=plan.exposure or plan.exposure_ms,
         exposures=progress.get("exposures"), rig_seconds=_rig_seconds(plan, progress.get("exposures")),
         error_estimate=(online.history or [None])[-1], estimated_render_psnr=online.estimated_render_psnr,
+        estimate_regions=online.estimate_regions,
         timings=timings, command=command, history=online.history, method=online.method)
     plan_summary = plan.summary() if hasattr(plan, "summary") else {"entries": planned}
     report_path.write_text(demo_report(result.as_dict(), plan_summary, online.history), encoding="utf-8")

@@ -179,7 +179,7 @@ def cell_sd(measured, measured_sd, reach, interpolation, extrapolation, *, measu
 
 
 def predicted_render_psnr(table, sd, eps, seed=0, draws=DRAWS):
-    """Metric 1 of ``table`` against itself perturbed by log errors of sd ``sd`` (flat, per cell).
+    """Metric 1 of ``table`` against itself perturbed by log errors of sd ``sd`` (per cell, or per cell and channel).
 
     Each draw multiplies ``rho + eps`` of every cell by ``exp(sd * z)`` (z
     standard normal per cell and channel), renders the three spheres as
@@ -189,7 +189,8 @@ def predicted_render_psnr(table, sd, eps, seed=0, draws=DRAWS):
     averaged over the images.  ``inf`` when ``sd`` is zero wherever the renders look.
     """
     flat = np.asarray(table, dtype=float).reshape(-1, 3)
-    sd = np.asarray(sd, dtype=float).reshape(-1)
+    sd = np.asarray(sd, dtype=float)
+    sd = sd.reshape(-1, 1) if sd.ndim == 1 else sd.reshape(-1, 3)
     eps = np.asarray(eps, dtype=float).reshape(1, 3)
     geom = sphere_geometry()
     n_sphere = int(geom.mask.sum())
@@ -207,7 +208,7 @@ def predicted_render_psnr(table, sd, eps, seed=0, draws=DRAWS):
         t = np.clip(radiance / e, 0, 1) ** (1 / GAMMA)
         mse = 0.0
         for _ in range(draws):
-            z = rng.standard_normal(rho.shape) * sd[unique][:, None]
+            z = rng.standard_normal(rho.shape) * sd[unique]
             perturbed = np.where(z == 0, rho, np.maximum((rho + eps) * np.exp(z) - eps, 0.0))
             t_hat = np.clip(perturbed[inverse] * cosines[:, None] / e, 0, 1) ** (1 / GAMMA)
             mse += float(np.sum((t - t_hat) ** 2)) / (3 * n_sphere) / draws

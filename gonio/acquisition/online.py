@@ -29,23 +29,19 @@ going (False once it has: then make a new one), as the service does on
 every start and resume.
 
 **Held-out error estimate** (no ground truth needed): a fixed random share (``holdout``, 5 %) of the cells, the same
-in every version whatever the order of the readings, is kept out of the intermediate reconstructions, and the
-estimate is scored at those cells against their readings (held-out log RMS and a render-like PSNR,
-:mod:`gonio.acquisition.holdout`). Blocks of the cells at the edge of the reachable region are held out too, and
-both sets' residuals, less the readings' own noise (their ``sigma`` when the store has it), give
-``estimated_render_psnr``: the predicted Metric 1 of the version's table against the truth, unmeasured and
-unreachable cells included (:mod:`gonio.acquisition.error_model`); the final table gets one from the last version's
-residuals. Each version is stored as an event ``estimate``, the final table as an event ``reconstruction`` (with its
-method, prior and noise, which its provenance record names). Readings are corrected for lamp drift
-(:mod:`gonio.acquisition.drift`) before every reconstruction; a lamp out of range is an event ``lamp``, once.
+in every version whatever the order of the readings, and blocks of the cells at the edge of the reachable region
+are kept out of the intermediate reconstructions and scored against their readings (:mod:`.holdout`). Their
+residuals, less the readings' own noise, give each version's ``estimated_render_psnr``, the predicted Metric 1
+against the truth, unmeasured and unreachable cells included (:mod:`.error_model`); the final table's comes from
+the last version's residual maps, its change since that version and the prior's disagreement with ``fast`` out of
+reach (:mod:`.final_error`). Each version is stored as an event ``estimate``, the final table as an event
+``reconstruction`` (with its method, prior and noise, for its provenance record). Readings are corrected for lamp
+drift (:mod:`.drift`) before every reconstruction; a lamp out of range is an event ``lamp``, once.
 
-Held-out readings still go into every published table (written over the
-estimate at their cells); the **final** table is a fresh cold ``fast``
-reconstruction from all readings, each weighed by its ``sigma``
-(:func:`gonio.reconstruction.reconstruct.reconstruct`), after a last
-held-out estimate, written as MERL ``.binary`` when ``output`` is given and
-scored with :func:`gonio.reconstruction.metrics.evaluate` when a reference
-is known (``reference=`` or the run's: a built-in name or a ``.binary``).
+Held-out readings still go into every published table (written over the estimate at their cells); the
+**final** table is a fresh cold reconstruction from all readings, each weighed by its ``sigma`` (``fast``, or
+``prior`` with a prior), after a last held-out estimate, written as MERL ``.binary`` when ``output`` is given and
+scored with :func:`gonio.reconstruction.metrics.evaluate` when a reference is known (``reference=`` or the run's).
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast`` solve cut to :data:`PREVIEW_SETTINGS`
 (fewer iterations), and while the run is still measuring it runs on one core and at a lower priority in a
@@ -53,8 +49,7 @@ worker process (:mod:`gonio.acquisition.preview_worker`), leaving the rest of th
 to the acquisition and the service (why previews are cold solves: docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an early version is scored on the part
-of the table measured so far; how well the cells the rig cannot reach are filled in is extrapolated from the
-edge blocks (and a floor calibrated on tuning materials), never measured.
+of the table measured so far; the cells the rig cannot reach are never measured, only extrapolated to.
 """
 
 from __future__ import annotations
@@ -73,6 +68,7 @@ from ..reconstruction.readings import combine_readings
 from ..reconstruction.reconstruct import reconstruct, table_from_log
 from .drift import correct_drift, lamp_check
 from .error_model import edge_band, residual_variance, run_reach, table_psnr_estimate
+from .final_error import final_table_estimate, held_out_squares
 from .holdout import held_out, held_out_blocks, held_out_error
 from .online_exit import report_failure, watch
 from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
@@ -166,7 +162,8 @@ class OnlineReconstruction:
         self._valid_mask = None  # computed when first needed: a failed run without readings never needs it
         self._reach_mask = None
         self._lamp_flagged = False
-        self.estimated_render_psnr = None
+        self.estimated_render_psnr = self.estimate_regions = None
+        self._residuals = {}  # the last version's held-out squares, for the final table's estimate
         self._condition = threading.Condition()
         self._woken = False
         self._stop = False
@@ -291,6 +288,7 @@ class OnlineReconstruction:
                     "error_estimate": last, "final": self.final_table is not None,
                     "final_path": None if self.final_path is None else str(self.final_path),
                     "metrics": self.metrics, "estimated_render_psnr": self.estimated_render_psnr,
+                    "estimate_regions": self.estimate_regions,
                     "error": None if self.error is None else str(self.error)}
 
     # ------------------------------------------------------------------ the worker
@@ -398,7 +396,6 @@ class OnlineReconstruction:
         if not source:
             return None
         from ..reconstruction.materials import load_material
-
         self._reference = load_material(str(source))
         return self._reference
 
@@ -425,6 +422,8 @@ class OnlineReconstruction:
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
         def part(mask):
             return residual_variance(estimate, eps, cells[mask], values[mask], None if sigma is None else sigma[mask])
+        self._residuals = held_out_squares(estimate, eps, cells, values, sigma, {"interpolation": out,
+                                                                                 "extrapolation": edge})
         table = table_from_log(estimate, eps, self._valid, cells, values)
         table.setflags(write=False)
         record = {"readings": count, "training": int(train_cells.size), "held_out": int(out.sum()),
@@ -453,12 +452,16 @@ class OnlineReconstruction:
         if self.final_estimate and (count > self._readings_in_estimate or not self._history):
             if self.holdout > 0 and cells.size >= 2:
                 self.update()
-        t0 = time.perf_counter()
-        table = reconstruct(cells, values, method=self.method, noise=self.noise, sigma=sigma, prior=self.prior)
+        t0, details = time.perf_counter(), {}
+        table = reconstruct(cells, values, method=self.method, noise=self.noise, sigma=sigma, prior=self.prior,
+                            details=details)
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}
-        estimated = table_psnr_estimate(table, cells, values, sigma, self._reach, last, self.method)
+        figures = final_table_estimate(table, self._table if self._history else None, cells, values, sigma,
+                                       self._reach, self._residuals, details) or {}
+        estimated = figures["render_psnr"] if figures else table_psnr_estimate(table, cells, values, sigma,
+                                                                               self._reach, last, self.method)
         metrics = None
         reference = self._reference_table()
         if reference is not None:
@@ -477,7 +480,7 @@ class OnlineReconstruction:
             self.final_table = table
             self.final_path = path
             self.metrics = metrics
-            self.estimated_render_psnr = estimated
+            self.estimated_render_psnr, self.estimate_regions = estimated, figures.get("regions")
             self._readings_in_estimate = count
             if self._history:
                 self._history[-1]["final_version"] = self._version
@@ -485,7 +488,8 @@ class OnlineReconstruction:
                                         "seconds": self.final_seconds, "method": self.method, "prior": None
                                         if self.prior is None else describe_prior(self.prior),  # for provenance
                                         "path": None if path is None else str(path), "metrics": metrics,
-                                        "estimated_render_psnr": estimated})
+                                        "estimated_render_psnr": estimated,
+                                        "estimate_regions": figures.get("regions")})
         return table
 
     def _record(self, kind, data):

@@ -69,6 +69,9 @@ class AcquireResult:
     table: str | None
     #: The final table's method: ``fast``, or ``prior`` with a learned prior.
     method: str = "fast"
+    #: The final table's estimate per region (``measured``, ``in_reach``, ``out_of_reach``): the PSNR were only
+    #: that region's cells in error.
+    estimate_regions: dict | None = None
 
     @property
     def completed(self) -> bool:
@@ -205,7 +208,8 @@ class AcquireSession:
             planned=progress["planned"], seconds=seconds,
             readings_per_s=progress["session_readings"] / seconds if seconds > 0 else None,
             error_estimate=status["error_estimate"], estimated_render_psnr=status["estimated_render_psnr"],
-            metrics=status["metrics"], table=status["final_path"], method=online.method)
+            metrics=status["metrics"], table=status["final_path"], method=online.method,
+            estimate_regions=status["estimate_regions"])
 
 
 def acquire(store, device_url, plan=None, run_id=None, *, exposure_ms=None, every=DEFAULT_EVERY, reference=None,

@@ -453,7 +453,9 @@ class RunOut(_Response):
     estimate: dict | None = Field(description="the latest online estimate: version, readings, held-out error "
                                               "estimate, final, estimated_render_psnr (the predicted Metric 1 of "
                                               "the final table, else of the latest version; no truth used), "
-                                              "estimated_render_psnr_of, estimated_render_psnr_covers")
+                                              "estimated_render_psnr_of, estimated_render_psnr_covers, "
+                                              "estimated_render_psnr_regions (the final table's PSNR were only "
+                                              "the measured, in-reach or out-of-reach cells in error)")
     metrics: dict | None = Field(description="the final table against the reference (EVALUATION.md)")
 
 

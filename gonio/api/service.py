@@ -69,18 +69,21 @@ def plan_summary(plan_id, data):
 
 #: What the ``estimated_render_psnr`` of a run view covers, for a reader of the API.
 ESTIMATE_COVERS = ("predicted render PSNR (Metric 1) of the table against the truth, without the truth: held-out "
-                   "residuals less the readings' noise, extended to the unmeasured and unreachable cells")
+                   "residuals less the readings' noise, extended to the unmeasured and unreachable cells; the cells "
+                   "out of the rig's reach are predicted, never measured (typically within 3 dB, at worst 6)")
 
 
-def _estimated_psnr(last, final):
-    """The run view's ``estimated_render_psnr`` (the final table's, else the latest version's) and its scope."""
+def _estimated_psnr(last, final, regions=None):
+    """The run view's ``estimated_render_psnr`` (the final table's, else the latest version's), its scope and,
+    for the final table, ``estimated_render_psnr_regions``: the PSNR were only one region's cells in error."""
     value, of = final, "final table"
     if value is None and last:
-        value, of = last.get("estimated_render_psnr"), f"version at {last.get('readings')} readings"
+        value, of, regions = last.get("estimated_render_psnr"), f"version at {last.get('readings')} readings", None
     if value is None:
-        return {"estimated_render_psnr": None, "estimated_render_psnr_of": None, "estimated_render_psnr_covers": None}
+        return {"estimated_render_psnr": None, "estimated_render_psnr_of": None, "estimated_render_psnr_covers": None,
+                "estimated_render_psnr_regions": None}
     return {"estimated_render_psnr": value, "estimated_render_psnr_of": of,
-            "estimated_render_psnr_covers": ESTIMATE_COVERS}
+            "estimated_render_psnr_covers": ESTIMATE_COVERS, "estimated_render_psnr_regions": regions}
 
 
 class Service:
@@ -239,14 +242,16 @@ class Service:
         """A run's store row plus the last estimate and metrics recorded (for runs no reconstruction follows)."""
         version = self._row_versions.get(run_id, 0)
         row = self.store.get_run(run_id)
-        estimate = metrics = final_psnr = None
+        estimate = metrics = final_psnr = regions = None
         for event in self.store.events(run_id, limit=100_000):
             if event["kind"] == EventKind.ESTIMATE:
                 estimate = event["data"]
             elif event["kind"] == EventKind.RECONSTRUCTION:
-                metrics = (event["data"] or {}).get("metrics")
-                final_psnr = (event["data"] or {}).get("estimated_render_psnr")
+                data = event["data"] or {}
+                metrics, final_psnr, regions = data.get("metrics"), data.get("estimated_render_psnr"), data.get(
+                    "estimate_regions")
         row["_estimate"], row["_metrics"], row["_estimated_psnr"] = estimate, metrics, final_psnr
+        row["_estimate_regions"] = regions
         with self._rows_lock:
             if self._row_versions.get(run_id, 0) == version:  # no state change while we read it
                 self._rows[run_id] = row
@@ -269,7 +274,8 @@ class Service:
             estimate = {"version": status["version"], "readings": status["readings"],
                         "error_estimate": status["error_estimate"], "final": status["final"],
                         "error": status["error"],
-                        **_estimated_psnr(status["error_estimate"], status["estimated_render_psnr"])}
+                        **_estimated_psnr(status["error_estimate"], status["estimated_render_psnr"],
+                                         status["estimate_regions"])}
             metrics = status["metrics"]
             if estimate["version"] == 0 and row["_estimate"] is not None:
                 estimate["previous"] = row["_estimate"]
@@ -277,7 +283,7 @@ class Service:
             estimate = None if row["_estimate"] is None else {
                 "version": None, "readings": row["_estimate"].get("readings"), "error_estimate": row["_estimate"],
                 "final": self.reconstructions.table_path(run_id).is_file(), "error": None,
-                **_estimated_psnr(row["_estimate"], row.get("_estimated_psnr"))}
+                **_estimated_psnr(row["_estimate"], row.get("_estimated_psnr"), row.get("_estimate_regions"))}
             metrics = row["_metrics"]
         return jsonable({
             "id": run_id, "plan_id": row["plan_id"], "device": row["device"], "device_id": device_id_of(row["device"]),

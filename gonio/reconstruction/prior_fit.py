@@ -141,7 +141,7 @@ def prior_log_table(prior, coefficients, eps):
 
 
 def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, noise=0.0, sigma_log=None,
-                          sigma=None, settings=PriorSettings(), fast_settings=None, progress=None):
+                          sigma=None, settings=PriorSettings(), fast_settings=None, progress=None, details=None):
     """``fast``'s log table ``(3, *GRID_SHAPE)`` by the combined method.
 
     ``measured``, ``logs`` (the readings in ``fast``'s log domain) and
@@ -159,6 +159,13 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     cells it blends into, on a second core while ``fast`` solves; where
     hardly any valid cell is that far from a reading
     (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
+
+    ``details``: a dict to receive what the two estimates say of the
+    table's error where they are blended: ``"blended"`` (the flat cells),
+    ``"share"`` (the prior's share there) and ``"disagreement"`` (``(3, n)``
+    float32: how far the moved prior's log value lies from ``fast``'s),
+    the error estimate's measure of the cells no reading shows
+    (:mod:`gonio.acquisition.error_model`).  Empty arrays where nothing is blended.
     """
     from .fast import nearest_samples
 
@@ -167,6 +174,8 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     share = settings.share * np.clip((distance.reshape(-1)[_valid_flat()] - settings.near) / settings.ramp, 0.0, 1.0)
     blended = np.flatnonzero(share > 0)
     if blended.size <= settings.min_blended_share * share.size:
+        if details is not None:
+            details.update(blended=np.zeros(0, np.int64), share=np.zeros(0), disagreement=np.zeros((3, 0), np.float32))
         return reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                     sigma=sigma_log, nearest=nearest)
     targets = _valid_flat()[blended]
@@ -179,6 +188,8 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     flat = estimate.reshape(3, -1)
     here = flat[:, targets]
     flat[:, targets] = here + share[blended].astype(np.float32) * (base - here)
+    if details is not None:
+        details.update(blended=targets, share=share[blended], disagreement=np.abs(base - here).astype(np.float32))
     return estimate
 
 

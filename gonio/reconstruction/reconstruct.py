@@ -73,7 +73,7 @@ def _check(cells, values, valid, method, noise):
 
 
 def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, valid=None,
-                progress=None, sigma=None, prior=None, **options):
+                progress=None, sigma=None, prior=None, details=None, **options):
     """Full table ``(90, 90, 180, 3)`` from readings of some of its cells.
 
     Parameters
@@ -108,6 +108,10 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         the same table as without it.
     prior : :class:`~gonio.reconstruction.prior.Prior`, optional
         The learned prior of ``pca`` and ``prior``.
+    details : dict, optional
+        With ``prior``: filled with where the prior's fit was blended in and
+        how far it disagreed with ``fast`` there
+        (:func:`~.prior_fit.reconstruct_prior_log`); other methods leave it empty.
     **options
         For ``paper``: ``block``.  For ``pca`` and ``prior``: ``prior_settings``
         (a :class:`~gonio.reconstruction.prior_fit.PriorSettings`).  For ``fast``: ``settings`` (a
@@ -127,7 +131,7 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
                                         progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
     elif method in PRIOR_METHODS:
         estimate = _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress,
-                                       options)
+                                       options, details)
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
@@ -140,7 +144,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     return table_from_log(estimate, eps, valid, cells, values, keep)
 
 
-def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress, options):
+def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress, options,
+                        details=None):
     """The log estimate ``(3, *GRID_SHAPE)`` of the methods that use a learned prior (``pca``, ``prior``)."""
     from .prior_fit import PriorSettings, pca_coefficients, prior_log_table, reconstruct_prior_log
 
@@ -155,7 +160,7 @@ def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise
         report = None if progress is None else (lambda n: progress(n / FastSettings().iterations))
         estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
                                          sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
-                                         settings=settings, progress=report)
+                                         settings=settings, progress=report, details=details)
     return estimate
 
 

@@ -431,7 +431,10 @@ function renderRunHead(run) {
     : estimate.version ? `version ${estimate.version}, ${fmt(estimate.readings)} readings` : "none yet";
   ref("heldout").textContent = db(heldOut(run))
     + (run.estimate?.estimated_render_psnr_of ? ` (${run.estimate.estimated_render_psnr_of})` : "");
-  ref("heldout").title = run.estimate?.estimated_render_psnr_covers ?? "";
+  const regions = run.estimate?.estimated_render_psnr_regions;
+  ref("heldout").title = (run.estimate?.estimated_render_psnr_covers ?? "") + (regions
+    ? `. Were only these cells in error: measured ${db(regions.measured)}, in reach ${db(regions.in_reach)}, `
+      + `out of reach ${db(regions.out_of_reach)}` : "");
   const metrics = run.metrics;
   ref("metrics-item").hidden = !metrics;
   if (metrics) {
