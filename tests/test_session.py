@@ -90,5 +90,9 @@ def test_the_demo_report():
     assert "- run 1: completed, 90 readings of 100 planned, stored in `demo.sqlite`" in text
     assert "| 1 | 50 | 0.5000 | – | – | 1.00 |" in text
     assert "estimated render PSNR (no truth used): 41.25 dB." in text
+    regions = {"measured": float("inf"), "in_reach": 55.24, "out_of_reach": 47.06}
+    located = demo_report({**result.as_dict(), "estimate_regions": regions}, {"rate": 0.05, "entries": 100}, [])
+    assert ("41.25 dB. Were only these in error: the measured cells no error, the other cells in reach 55.2 dB, "
+            "the cells out of the rig's reach 47.1 dB") in located
     assert "- render PSNR (metric 1)  40.50 dB" in text and "- log RMSE (metric 3)     0.3500" in text
     assert text.endswith("Total: 12.0 s. Picture: `comparison.png`.\n")

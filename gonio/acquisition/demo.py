@@ -151,7 +151,8 @@ def _region_words(record):
         return ""
     words = {"measured": "the measured cells", "in_reach": "the other cells in reach",
              "out_of_reach": "the cells out of the rig's reach"}
-    parts = ", ".join(f"{words[k]} {v:.1f} dB" for k, v in regions.items() if k in words)
+    parts = ", ".join(f"{words[k]} " + ("no error" if v is None or v == float("inf") else f"{v:.1f} dB")
+                      for k, v in regions.items() if k in words)
     return f" Were only these in error: {parts} (the lowest is where most of the error lies)."
 
 
