@@ -162,8 +162,7 @@ class OnlineReconstruction:
         self._valid_mask = None  # computed when first needed: a failed run without readings never needs it
         self._reach_mask = None
         self._lamp_flagged = False
-        self.estimated_render_psnr = self.estimate_regions = None
-        self._residuals = {}  # the last version's held-out squares, for the final table's estimate
+        self.estimated_render_psnr, self.estimate_regions, self._residuals = None, None, {}  # last held-out squares
         self._condition = threading.Condition()
         self._woken = False
         self._stop = False
