@@ -26,7 +26,7 @@ Each region's error variance is a weighted sum of its signals' squares
 materials no target scores; the table perturbed by the map is rendered as
 the protocol renders (:func:`.error_model.predicted_render_psnr`).  The
 figure per region (the PSNR were only that region in error) says where the
-error lies: almost always out of reach, which no reading shows::
+error lies: mostly out of reach, which no reading shows, else between the readings in reach::
 
     residuals = held_out_squares(estimate, eps, cells, values, sigma, {"interpolation": out, "extrapolation": edge})
     details = {}
