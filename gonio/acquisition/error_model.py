@@ -45,7 +45,8 @@ from ..reconstruction.metrics import EXPOSURE_PERCENTILE, GAMMA, sphere_geometry
 from ..reconstruction.transforms import floored, to_log
 
 __all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", "edge_band", "log_eps",
-           "log_sigma", "predicted_render_psnr", "residual_variance", "run_reach", "table_psnr_estimate"]
+           "log_residuals", "log_sigma", "predicted_render_psnr", "residual_variance", "run_reach",
+           "table_psnr_estimate"]
 
 #: Width (grid steps) of the band of reachable cells next to the unreachable ones held out as extrapolation.
 EDGE_WIDTH = 3.0
@@ -126,6 +127,15 @@ def edge_band(reach, width=EDGE_WIDTH):
     return _edge_band(reach.tobytes(), float(width))
 
 
+def log_residuals(estimate, eps, cells, values, sigma=None):
+    """``(residual, noise)``, both ``(n, 3)``: a log estimate ``(3, *GRID)`` at ``cells`` minus the readings
+    ``values`` in the log domain, and the readings' own log sd there (:func:`log_sigma`; 0 without sigma)."""
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+    values = np.asarray(values, dtype=float).reshape(-1, 3)
+    predicted = estimate.reshape(3, -1)[:, cells].T.astype(np.float64)
+    return predicted - to_log(values, eps), log_sigma(values, sigma, eps)
+
+
 def residual_variance(estimate, eps, cells, values, sigma=None):
     """The held-out log residual of a log estimate ``(3, *GRID)`` at ``cells`` with readings ``values``.
 
@@ -134,15 +144,11 @@ def residual_variance(estimate, eps, cells, values, sigma=None):
     :func:`log_sigma`), and the fit's error against the truth, ``raw -
     noise`` floored at a tenth of ``raw``.  None without cells.
     """
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-    if cells.size == 0:
+    if np.size(cells) == 0:
         return None
-    values = np.asarray(values, dtype=float).reshape(-1, 3)
-    predicted = estimate.reshape(3, -1)[:, cells].T.astype(np.float64)
-    diff = predicted - to_log(values, eps)
-    raw = float(np.mean(diff * diff))
-    noise = float(np.mean(log_sigma(values, sigma, eps) ** 2))
-    return {"cells": int(cells.size), "raw": raw, "noise": noise, "model": max(raw - noise, 0.1 * raw)}
+    diff, sd = log_residuals(estimate, eps, cells, values, sigma)
+    raw, noise = float(np.mean(diff * diff)), float(np.mean(sd * sd))
+    return {"cells": int(np.size(cells)), "raw": raw, "noise": noise, "model": max(raw - noise, 0.1 * raw)}
 
 
 def cell_sd(measured, measured_sd, reach, interpolation, extrapolation, *, measured_gain=None,

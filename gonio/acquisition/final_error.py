@@ -42,8 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..reconstruction.geometry import geometric_valid_mask
-from ..reconstruction.transforms import to_log
-from .error_model import _distance_to_reach, log_eps, log_sigma, predicted_render_psnr
+from .error_model import _distance_to_reach, log_eps, log_residuals, log_sigma, predicted_render_psnr
 
 __all__ = ["FinalGains", "SPREAD_WIDTH", "final_error_sd", "final_table_estimate", "held_out_squares"]
 
@@ -89,9 +88,9 @@ def held_out_squares(estimate, eps, cells, values, sigma, masks):
     values = np.asarray(values, dtype=float).reshape(-1, 3)
     out = {}
     for name, mask in masks.items():
-        held, v = cells[mask], values[mask]
-        diff = estimate.reshape(3, -1)[:, held].T.astype(np.float64) - to_log(v, eps)
-        noise = log_sigma(v, None if sigma is None else np.asarray(sigma).reshape(-1, 3)[mask], eps)
+        held = cells[mask]
+        diff, noise = log_residuals(estimate, eps, held, values[mask],
+                                    None if sigma is None else np.asarray(sigma).reshape(-1, 3)[mask])
         out[name] = (held, np.maximum(diff * diff - noise * noise, 0.0).T)
     return out
 
