@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from gonio.acquisition.exposure import (
+    ALLOCATION_POWER,
     AUTO,
     PRE_EXPOSURE_MS,
     ExposureError,
@@ -29,9 +32,9 @@ def sensor(rate, exposure_ms):
     return Reading((DARK + peak, DARK + peak / 10, DARK + peak / 10), DARK, WELL, exposure_ms, 1, flags)
 
 
-def take(policy, rate, pose=POSE, retries=8):
+def take(policy, rate, pose=POSE, retries=8, cell=None):
     """One entry through the policy as the run loop drives it: the exposures taken, the reading kept."""
-    policy.begin_entry(pose)
+    policy.begin_entry(pose, cell)
     exposures = [policy.first()]
     reading = sensor(rate, exposures[-1])
     tries = 0
@@ -124,6 +127,53 @@ def test_auto_gives_dim_entries_more_of_the_budget():
     assert sum(dim) / len(dim) > 3 * sum(bright) / len(bright)
     assert sum(dim) / len(dim) > 100.0  # more than the average allowance: the bright ones left it
     assert policy.spent_ms <= n * 150.0
+
+
+def _cell(theta_d_index):
+    """A cell at theta_h 0, phi_d 0: its incoming angle is theta_d (index x 1 degree)."""
+    return theta_d_index * 180
+
+
+def test_auto_shares_the_budget_by_brightness_to_the_power():
+    """Neighbours of one brightness: exposures go as brightness ** -ALLOCATION_POWER, the budget spent."""
+    n = 300
+    policy = ExposurePolicy(ExposureSpec.auto(budget_ms=150.0), entries=n)
+    kept = {}
+    for i in range(n):
+        rate = 5_000.0 if (i // 30) % 2 else 500.0
+        exposures, _ = take(policy, rate, pose=[i * 0.1, 10.0, 180.0, 20.0])
+        kept.setdefault(rate, []).append(exposures[-1])
+    dim = sorted(kept[500.0])[len(kept[500.0]) // 2]
+    bright = sorted(kept[5_000.0])[len(kept[5_000.0]) // 2]
+    assert dim / bright == pytest.approx(10.0 ** ALLOCATION_POWER, rel=0.15)
+    assert 0.9 * n * 150.0 <= policy.spent_ms <= n * 150.0
+
+
+def test_auto_forecasts_the_entries_left_from_their_cells():
+    """A tour of bright cells first, then grazing dim ones: with the cells, the first half does not
+    spend what the second needs (exposures as if the whole run were known); without them it does."""
+    n, lamp_rho = 400, 2_000.0
+    near, grazing = _cell(10), _cell(80)
+    cos = {near: math.cos(math.radians(10.0)), grazing: math.cos(math.radians(80.0))}
+    tour = [near] * (n // 2) + [grazing] * (n // 2)
+
+    def run(cells):
+        policy = ExposurePolicy(ExposureSpec.auto(budget_ms=150.0), entries=n, cells=cells)
+        kept = {near: [], grazing: []}
+        for i, cell in enumerate(tour):
+            exposures, _ = take(policy, lamp_rho * cos[cell], pose=[i * 0.1, 10.0, 180.0, 20.0], cell=cell)
+            kept[cell].append(exposures[-1])
+        assert policy.spent_ms <= n * 150.0
+        return [sorted(v)[len(v) // 2] for v in (kept[near], kept[grazing])]
+
+    # the whole run known: 100 ms of exposure per entry on average, shared as cos ** -0.75
+    ratio = (cos[near] / cos[grazing]) ** ALLOCATION_POWER
+    ideal_near = 200.0 / (1.0 + ratio)
+    near_ms, grazing_ms = run(tour)
+    assert near_ms == pytest.approx(ideal_near, rel=0.15)
+    assert grazing_ms == pytest.approx(ideal_near * ratio, rel=0.15)
+    blind_near, blind_grazing = run(None)
+    assert blind_near > 1.15 * near_ms and blind_grazing < 0.85 * grazing_ms
 
 
 def test_budget_of_a_plan_is_the_ratio_of_the_fixed_plan():

@@ -2,30 +2,39 @@
 
 A run's exposure is either **fixed** (every reading at ``exposure_ms``, a
 saturated one again at a quarter of it, as the plan says) or **auto**: the
-exposure of each entry is chosen so that its brightest channel lands near
-``target`` of the sensor's full well, predicted from the reading taken just
-before (the plan is tour-ordered, so the previous entry is a neighbour of
-this one), with
+exposure of each entry is chosen from the brightness of the reading taken
+just before (the plan is tour-ordered, so the previous entry is a neighbour
+of this one) so that the run spends its **time budget** where it buys the
+most: ``budget_ms`` of exposure + readout per entry on average (each
+exposure costs the plan's ``readout_ms`` too).  An entry whose brightest
+channel reads ``rate`` counts per ms gets
+
+    exposure = scale * rate ** -ALLOCATION_POWER,
+
+capped where the brightest channel would reach ``target`` of the sensor's
+full well and at ``max_exposure_ms``; ``scale`` is set, entry by entry, so
+that what the entries seen so far would take at it, over the entries left,
+spends what remains of the budget.  Dim entries so get longer exposures
+than bright ones, but not so long that all reach the same counts (power 1,
+equal relative noise): measured on the tuning materials at the default
+budget (``gonio trial`` readings, reachable cells, 5 %), power 0.75 gives
+the best mean render PSNR, 0.4-1.7 dB above one exposure for every entry,
+and loses less than power 1 where the material has bright peaks.  Besides:
 
 - a short pre-exposure (:data:`PRE_EXPOSURE_MS`) where nothing is known yet:
   the first entry of a session, after a lamp reference, after a jump of the
   arms (more than :data:`JUMP_DEG` on an axis) or after a reading that stayed
   saturated;
-- a re-measure at a longer exposure when a reading comes back darker than
-  ``target / 4`` of full well and a longer exposure is allowed (at least
-  twice the one taken);
-- the run's re-measure at a quarter of the exposure while saturated;
+- a re-measure at a longer exposure when a reading comes back so dark that
+  the allocation wants at least :data:`REMEASURE_FACTOR` times the exposure
+  taken (the neighbour predicted it badly);
+- the run's re-measure at a quarter of the exposure while saturated.
 
-every exposure bounded by ``max_exposure_ms`` and by a **time budget**:
-``budget_ms`` of exposure + readout per entry (each exposure costs the
-plan's ``readout_ms`` too).  The budget is enforced as a running total: an
-exposure is taken only if what remains of the session's budget still pays
-a shortest reading (:data:`MIN_EXPOSURE_MS` + readout) for every entry
-left, so a plan's auto estimate (moves + entries x ``budget_ms``) is a true
-bound on its rig time besides homing, calibration and link retries.
-Within the budget an entry's exposure is capped at the average allowance
-plus a part of what earlier entries left unspent (bright cells need
-little), so the dim stretches of the tour share what the bright ones saved.
+The budget is enforced as a running total: an exposure is taken only if
+what remains of the session's budget still pays a shortest reading
+(:data:`MIN_EXPOSURE_MS` + readout) for every entry left, so a plan's auto
+estimate (moves + entries x ``budget_ms``) is a true bound on its rig time
+besides homing, calibration and link retries.
 
 Use::
 
@@ -51,10 +60,10 @@ from dataclasses import dataclass
 
 from ..errors import GonioError
 
-__all__ = ["AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS", "DEFAULT_TARGET", "JUMP_DEG", "MAX_AUTO_EXPOSURE_MS",
-           "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS", "ExposureError", "ExposurePolicy", "ExposureSpec",
-           "auto_budget_ms", "check_budget_ratio", "check_target", "expose_entry", "exposure_options",
-           "parse_exposure"]
+__all__ = ["ALLOCATION_POWER", "AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS", "DEFAULT_TARGET", "JUMP_DEG",
+           "MAX_AUTO_EXPOSURE_MS", "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS", "REMEASURE_FACTOR", "ExposureError",
+           "ExposurePolicy", "ExposureSpec", "auto_budget_ms", "check_budget_ratio", "check_target", "expose_entry",
+           "exposure_options", "parse_exposure"]
 
 #: The word for the automatic policy (run option / plan field ``exposure``).
 AUTO = "auto"
@@ -78,8 +87,10 @@ BUDGET_RATIO = 1.15
 BUDGET_RATIO_RANGE = (0.5, 100.0)
 #: Bounds of ``target``.
 TARGET_RANGE = (0.01, 0.95)
-#: Entries over which unspent budget is shared out (the cap of one entry: allowance + bank / this).
-_HORIZON = 20.0
+#: An entry's exposure goes as its brightness to minus this power (see the module's docstring).
+ALLOCATION_POWER = 0.75
+#: A reading is taken again, longer, when the allocation wants at least this many times its exposure.
+REMEASURE_FACTOR = 3.0
 
 
 def _ms(value):
@@ -228,16 +239,87 @@ def exposure_options(options, plan, default_ms):
         target=DEFAULT_TARGET if target is None else check_target(target))
 
 
+#: Bins of the demand forecast: a cell's theta_h and theta_d grid indices over this (a 9 x 9 grid).
+FORECAST_BIN = 10
+_GRID_THETA_D, _GRID_PHI_D = 90, 180
+
+
+class DemandForecast:
+    """What the entries left of a session will ask of the budget, from their cells and what was measured so far.
+
+    The allocation's scale needs the demand of the entries *left*, but a
+    tour visits the table region by region (often the bright ones first),
+    so the entries measured so far predict the rest badly.  Here each entry
+    left has a geometric weight ``g = cos(theta_i) ** -ALLOCATION_POWER``,
+    known from its cell in advance, and a bin of (theta_h, theta_d)
+    (:data:`FORECAST_BIN` grid steps square); a bin's demand per unit of
+    ``g`` is learned from the entries kept in it, and a bin nobody has
+    measured yet takes the mean over all of them.  Every update and
+    :meth:`demand_left` are a few float operations.
+    """
+
+    def __init__(self, cells):
+        import numpy as np
+
+        from ..reconstruction.geometry import incoming_cosine
+
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+        cos = np.clip(incoming_cosine(cells), 1e-3, 1.0) if cells.size else np.zeros(0)
+        weights = cos ** -ALLOCATION_POWER
+        plane = _GRID_THETA_D * _GRID_PHI_D
+        bins = (cells // plane // FORECAST_BIN) * (_GRID_THETA_D // FORECAST_BIN + 1) \
+            + (cells // _GRID_PHI_D % _GRID_THETA_D) // FORECAST_BIN
+        self.entry = dict(zip(cells.tolist(), zip(bins.tolist(), weights.tolist())))
+        size = int(bins.max()) + 1 if cells.size else 1
+        self.left = np.bincount(bins, weights=weights, minlength=size).tolist()  # sum of g left per bin
+        self.ratio_sum = [0.0] * size
+        self.count = [0] * size
+        self.seen_sum = 0.0  # what the seen bins' entries left will take
+        self.unseen = float(sum(self.left))  # sum of g left in bins never measured
+        self.total_ratio = 0.0
+        self.total_count = 0
+
+    def _rate(self, b):
+        return self.ratio_sum[b] / self.count[b]
+
+    def demand_left(self):
+        """Expected demand of the entries left (at scale 1), or None before the first entry is kept."""
+        if not self.total_count:
+            return None
+        return max(self.seen_sum + self.unseen * self.total_ratio / self.total_count, 0.0)
+
+    def kept(self, cell, demand):
+        """The entry of ``cell`` was kept with ``demand``: it leaves, and its bin learns from it."""
+        found = self.entry.get(cell)
+        if found is None:
+            return
+        b, weight = found
+        if self.count[b]:
+            self.seen_sum -= self.left[b] * self._rate(b)
+        else:
+            self.unseen -= self.left[b]
+        self.left[b] = max(self.left[b] - weight, 0.0)
+        ratio = demand / weight
+        self.ratio_sum[b] += ratio
+        self.count[b] += 1
+        self.seen_sum += self.left[b] * self._rate(b)
+        self.total_ratio += ratio
+        self.total_count += 1
+
+
 class ExposurePolicy:
     """The exposures of one session of a run (see the module's docstring); counts what it did.
 
     ``entries`` is how many entries the session has left to measure (the
-    budget is ``entries`` x ``spec.budget_ms``).  Counters: ``pre``,
+    budget is ``entries`` x ``spec.budget_ms``); ``cells``, their flat grid
+    cells, lets the allocation forecast what the entries left will take
+    (:class:`DemandForecast`; without them, as much as those seen so far),
+    and :meth:`begin_entry` is then told each entry's cell.  Counters: ``pre``,
     ``remeasured_dark``, ``remeasured_saturated``, ``exposures`` (every
     exposure taken) and ``spent_ms`` (exposure + readout of them all).
     """
 
-    def __init__(self, spec, entries):
+    def __init__(self, spec, entries, cells=None):
         self.spec = spec
         self.auto = spec.is_auto
         self.left = int(entries)
@@ -251,7 +333,13 @@ class ExposurePolicy:
         self.well = None  # (full well - dark) of that reading
         self.pose = None
         self._stage = None  # "pre", "main" or "again" for the reading of the entry just taken
-        self._cap = 0.0
+        # The allocation: the kept entries' exposures over the scale they were chosen at, summed
+        # (what they would take at scale 1, caps included), and how many.
+        self._demand = 0.0
+        self._demanded = 0
+        self._entry_demand = None
+        self.cell = None
+        self.forecast = DemandForecast(cells) if cells is not None and self.auto else None
 
     # -- bookkeeping ------------------------------------------------------
 
@@ -274,19 +362,35 @@ class ExposurePolicy:
                 "remeasured_saturated": self.remeasured_saturated, "exposures": self.exposures,
                 "exposure_seconds": self.spent_ms / 1000.0}
 
-    # -- one entry --------------------------------------------------------
+    # -- the allocation ---------------------------------------------------
 
-    def begin_entry(self, pose_deg):
-        """The arms are at ``pose_deg`` (four angles) for the next entry: a jump forgets the prediction."""
-        last, self.pose = self.pose, pose_deg
-        if last is not None and self.rate is not None:
-            if max(abs(a - b) for a, b in zip(pose_deg, last)) > JUMP_DEG:
-                self.rate = None
+    def _affordable(self):
+        """Exposure ms per entry left that the rest of the budget pays (a readout each, pre-exposures as so far)."""
+        left = max(self.left, 1)
+        pre_share = self.pre / self.started if self.started else 0.0
+        per_entry = (self.total_ms - self.spent_ms) / left - self.readout
+        return max(per_entry - pre_share * (PRE_EXPOSURE_MS + self.readout), MIN_EXPOSURE_MS)
+
+    def _ceiling(self, rate):
+        """The longest useful exposure at ``rate``: the brightest channel at ``target`` of full well."""
+        highest = self.spec.max_exposure_ms
+        return min(self.spec.target * self.well / rate, highest) if rate > 0 else highest
 
     def _wanted(self, rate):
-        """The exposure putting the brightest channel at ``target`` of full well, within the caps."""
-        wanted = self.spec.target * self.well / rate if rate > 0 else self.spec.max_exposure_ms
-        return max(MIN_EXPOSURE_MS, min(wanted, self.spec.max_exposure_ms, self._cap))
+        """The allocation's exposure at ``rate`` counts/ms (see the module's docstring), within the caps."""
+        ceiling = self._ceiling(rate)
+        weight = rate ** -ALLOCATION_POWER if rate > 0 else math.inf
+        affordable = self._affordable()
+        demand_left = self.forecast.demand_left() if self.forecast is not None else None
+        if demand_left is None and self._demanded:
+            demand_left = max(self.left, 1) * self._demand / self._demanded
+        if demand_left:
+            scale = affordable * max(self.left, 1) / demand_left
+        else:  # the first entry: its weight alone sets the scale
+            scale = affordable / weight if weight < math.inf else 1.0
+        wanted = min(scale * weight, ceiling)
+        self._entry_demand = min(weight, ceiling / scale)
+        return max(MIN_EXPOSURE_MS, wanted)
 
     def _predict(self, reading):
         """The peak rate (counts / ms at gain 1) of an unsaturated reading; sets the full well it is scaled to."""
@@ -294,14 +398,22 @@ class ExposurePolicy:
         self.well = (reading.full_well - reading.dark) / gain
         return max(max(reading.counts) - reading.dark, 0.0) / reading.exposure_ms / gain
 
+    # -- one entry --------------------------------------------------------
+
+    def begin_entry(self, pose_deg, cell=None):
+        """The arms are at ``pose_deg`` (four angles) for the next entry, of ``cell``: a jump forgets the prediction."""
+        self.cell = None if cell is None else int(cell)
+        last, self.pose = self.pose, pose_deg
+        if last is not None and self.rate is not None:
+            if max(abs(a - b) for a, b in zip(pose_deg, last)) > JUMP_DEG:
+                self.rate = None
+
     def first(self):
         """The first exposure of the entry (a pre-exposure when nothing predicts it)."""
         if not self.auto:
             return self._spend(self.spec.exposure_ms)
-        allowance = self.spec.budget_ms - self.readout
-        bank = self.started * self.spec.budget_ms - self.spent_ms
         self.started += 1
-        self._cap = max(MIN_EXPOSURE_MS, allowance + bank / _HORIZON)
+        self._entry_demand = None
         room = self._room()
         if self.rate is None and room - PRE_EXPOSURE_MS >= self.shortest:  # pre-exposure + a reading
             self._stage = "pre"
@@ -309,7 +421,7 @@ class ExposurePolicy:
             return self._spend(PRE_EXPOSURE_MS)
         self._stage = "main"
         if self.rate is None:
-            exposure = min(self.spec.exposure_ms, self._cap)
+            exposure = min(self.spec.exposure_ms, self._affordable())
         else:
             exposure = self._wanted(self.rate)
         return self._spend(max(MIN_EXPOSURE_MS, _ms(min(exposure, room))))
@@ -318,8 +430,9 @@ class ExposurePolicy:
         """The exposure to take the entry again at after ``reading``, or None to keep ``reading``.
 
         Saturated: a quarter of its exposure (fixed: always; auto: when the
-        budget pays it), while ``retries_left``.  Auto, too dark (brightest
-        channel under ``target / 4`` of full well): once, longer.
+        budget pays it), while ``retries_left``.  Auto, too dark (the
+        allocation wants :data:`REMEASURE_FACTOR` times its exposure or
+        more): once, longer.
         """
         if reading.saturated:
             if not retries_left:
@@ -334,8 +447,6 @@ class ExposurePolicy:
             return self._spend(shorter)
         if not self.auto or self._stage == "again":
             return None
-        well = reading.full_well - reading.dark
-        peak = max(reading.counts) - reading.dark
         longer = self._wanted(self._predict(reading))
         if self._stage == "pre":
             if longer <= 2.0 * reading.exposure_ms:
@@ -345,10 +456,8 @@ class ExposurePolicy:
                 return None  # the budget pays no second reading: keep the pre-exposure
             self._stage = "main"
             return self._spend(max(MIN_EXPOSURE_MS, _ms(min(longer, room))))
-        if peak >= self.spec.target / 4.0 * well or longer < 2.0 * reading.exposure_ms:
-            return None
         longer = min(longer, self._room())
-        if longer < 2.0 * reading.exposure_ms:
+        if longer < REMEASURE_FACTOR * reading.exposure_ms:
             return None
         self.remeasured_dark += 1
         self._stage = "again"
@@ -364,6 +473,12 @@ class ExposurePolicy:
             self.rate = None
             return
         self.rate = self._predict(reading)
+        if self._entry_demand is None:  # kept without an allocated exposure (a pre-exposure, a shortened one)
+            self._wanted(self.rate)
+        self._demand += self._entry_demand
+        self._demanded += 1
+        if self.forecast is not None and self.cell is not None:
+            self.forecast.kept(self.cell, self._entry_demand)
 
 
 def expose_entry(measure, policy: ExposurePolicy, retries: int, on_saturated_retry=None):

@@ -164,8 +164,8 @@ class RunLoop:
         """Every entry not stored yet, in plan order; True when an abort stopped the walk."""
         live = self.live
         measured = self.store.measured_entries(live.run_id)
-        self.policy = live.exposure_policy = ExposurePolicy(
-            self.settings.exposure_spec(), sum(int(e["entry"]) not in measured for e in self.entries))
+        todo = [int(e["cell"]) for e in self.entries if int(e["entry"]) not in measured]
+        self.policy = live.exposure_policy = ExposurePolicy(self.settings.exposure_spec(), len(todo), cells=todo)
         self.link = self._link_trouble(None)
         for entry in self.entries:
             index = int(entry["entry"])
@@ -175,7 +175,7 @@ class RunLoop:
                 return True
             self._refresh_reference()
             pose = Pose.from_degrees(entry["pose_deg"])
-            self.policy.begin_entry(entry["pose_deg"])
+            self.policy.begin_entry(entry["pose_deg"], entry["cell"])
             self.device.move_to(pose)
             if live.abort_requested:
                 return True

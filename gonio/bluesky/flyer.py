@@ -270,7 +270,7 @@ class RigFlyer:
                                        f"for plan entry {entry['entry']}: {reason}", reason=reason)
             driver.move_to(pose)
             last = degrees
-            chunk.policy.begin_entry(degrees)
+            chunk.policy.begin_entry(degrees, entry["cell"])
             reading = expose_entry(driver.measure, chunk.policy, chunk.retries)
             rho, sigma = calibrated(reading, self.calibration, cos_theta_i(pose), sensor)
             values = {"entry": int(entry["entry"]), "cell": int(entry["cell"]),

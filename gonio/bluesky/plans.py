@@ -196,7 +196,7 @@ class _Scan:
             yield Msg("wait", None, group=_SETUP)
         self.references = 0
         calibration = yield from self.take_reference(reference_point, lamp_off)
-        policy = ExposurePolicy(self.spec, len(self.todo))
+        policy = ExposurePolicy(self.spec, len(self.todo), cells=[int(e["cell"]) for e in self.todo])
         since = 0
         last = time.monotonic()
         readables = [self.detector, *self.readable_axes]
@@ -207,7 +207,7 @@ class _Scan:
                 policy.forget()
                 since = 0
             pose_deg = [float(a) for a in entry["pose_deg"]]
-            policy.begin_entry(pose_deg)
+            policy.begin_entry(pose_deg, entry["cell"])
             exposure = policy.first()
             if exposure != self.exposure:  # the exposure is set with the move, in one message
                 yield Msg("set", pose, [*pose_deg, exposure], group=_MOVE)
@@ -310,7 +310,7 @@ class _FlyScan(_Scan):
         if self.lamp is not None:
             yield Msg("set", self.lamp, True, group=_SETUP)
             yield Msg("wait", None, group=_SETUP)
-        policy = ExposurePolicy(self.spec, len(self.todo))
+        policy = ExposurePolicy(self.spec, len(self.todo), cells=[int(e["cell"]) for e in self.todo])
         every, since, references = self.references_every, 0, 0
         last = None
         start = 0
