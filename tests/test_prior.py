@@ -296,7 +296,10 @@ def test_the_combined_method_says_where_it_blended_and_how_far_the_two_fills_dis
     fast = reconstruct(cells, values, method="fast", valid=valid)
     blended, share, gap = details["blended"], details["share"], details["disagreement"]
     assert gap.shape == (3, blended.size) and blended.size == share.size > 0
-    assert (gap >= 0).all() and (share > 0).all() and (share <= 0.5).all()
+    # the blind region is a rig's: the prior's share there was measured on a held-out band of readings
+    top = details["top_share"]
+    assert details["band_share"] is not None and 0 < top <= 1
+    assert (gap >= 0).all() and (share > 0).all() and (share <= top + 1e-12).all() and share.max() == top
     assert valid.reshape(-1)[blended].all() and not np.isin(blended, cells).any()
     assert (~reach.reshape(-1)[blended]).mean() > 0.9  # the blind region, almost only
     _, _, eps = log_table(cells, values)
@@ -307,3 +310,19 @@ def test_the_combined_method_says_where_it_blended_and_how_far_the_two_fills_dis
     valid, cells, values = sample_reference(tables["rough-metal"], 0.05, seed=1)
     reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=dense)
     assert dense["blended"].size == 0 and dense["disagreement"].shape == (3, 0)
+
+
+def test_the_prior_share_is_measured_on_held_out_readings_and_fixed_without_them(prior, tables):
+    # Next to a rig's blind region the share comes from a band of held-out readings: a prior that
+    # knows the material (trained on it) earns a large share.  At a tiny budget the blind region is
+    # everywhere, no band can be held out, and the fixed share holds.
+    valid, cells, values = sample_reference(tables["glossy-plastic"], 0.05, seed=2)
+    keep = RigModel.default().reachable_mask().reshape(-1)[cells]
+    details = {}
+    reconstruct(cells[keep], values[keep], method="prior", prior=prior, valid=valid, details=details)
+    assert details["band_share"] > 0.7 and details["top_share"] == pytest.approx(
+        min(1.0, 0.6 * (details["band_share"] - 0.1) / 0.9))
+    valid, cells, values = sample_reference(tables["glossy-plastic"], 0.001, seed=2)
+    details = {}
+    reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
+    assert details["band_share"] is None and details["top_share"] == 0.5 and details["share"].max() == 0.5

@@ -66,6 +66,22 @@ class PriorSettings:
     #: 0.5 was never more than 0.3 dB below ``fast`` where 1 was up to 3.4 dB below (and gained 1.4 dB
     #: at most where 1 gained 3); at 0.1 % 1 is 0.4 dB better on average.
     share: float = 0.5
+    #: The prior's share is measured per material where a blind region is (a rig's reach): the readings
+    #: within ``band_width`` grid steps of the cells beyond ``near + ramp`` are held out, ``fast`` (its warm
+    #: start) and the moved prior predict them from the rest, and the share of the prior that best predicts
+    #: them, ``s``, sets the share: ``band_gain * (s - band_offset) / (1 - band_offset)``, in
+    #: [0, 1].  Chosen on the 16 tuning materials of docs/error-estimate.md (a prior trained without them),
+    #: at 5 % of the reachable cells read through the sensor model: +0.13 dB mean over the fixed ``share``,
+    #: at worst 0.19 dB below it (the fixed share was up to 1.9 dB below the best one).  Held out (the six
+    #: seeds and the built-ins, default prior): +0.49 dB mean, at worst 0.24 dB below; fabric +3.1 dB and
+    #: chrome-steel +1.4 dB, whose grazing cells the database describes badly.
+    band_width: float = 10.0
+    band_gain: float = 0.6
+    band_offset: float = 0.1
+    #: No band test where the band would hold more than this share of the readings (a tiny budget: the blind
+    #: region is everywhere) or fewer than ``band_min`` readings: there the fixed ``share`` holds.
+    band_max_share: float = 0.3
+    band_min: int = 200
     #: Where fewer than this share of the valid cells lie beyond ``near`` (5 % random over every cell: 0.3 %,
     #: each at most 2.4 steps beyond), the prior's fit is not made and the table is ``fast``'s: on the tuning
     #: materials the blend changed Metric 1 by under 0.001 dB there, for a fifth of a second of work.
@@ -154,8 +170,10 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     readings, spread by normalised convolution and carried outwards from
     the nearest reading, :func:`smooth_offset`), takes over where the
     nearest reading is far: beyond :attr:`PriorSettings.near` grid steps it
-    blends in over :attr:`PriorSettings.ramp` more, up to
-    :attr:`PriorSettings.share`.  The fit is evaluated only at the valid
+    blends in over :attr:`PriorSettings.ramp` more, up to a share measured
+    on a band of held-out readings next to that region (see
+    :attr:`PriorSettings.band_width`), or :attr:`PriorSettings.share` where
+    no band can be held out.  The fit is evaluated only at the valid
     cells it blends into, on a second core while ``fast`` solves; where
     hardly any valid cell is that far from a reading
     (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
@@ -164,33 +182,80 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     table's error where they are blended: ``"blended"`` (the flat cells),
     ``"share"`` (the prior's share there) and ``"disagreement"`` (``(3, n)``
     float32: how far the moved prior's log value lies from ``fast``'s),
-    the error estimate's measure of the cells no reading shows
+    ``"band_share"`` (the share the band measured, None without a test)
+    and ``"top_share"`` (the share used far from every reading): the error
+    estimate's measure of the cells no reading shows
     (:mod:`gonio.acquisition.error_model`).  Empty arrays where nothing is blended.
     """
     from .fast import nearest_samples
 
     distance, nearest = nearest_samples(measured)
     fast_settings = fast_settings or FastSettings()
-    share = settings.share * np.clip((distance.reshape(-1)[_valid_flat()] - settings.near) / settings.ramp, 0.0, 1.0)
-    blended = np.flatnonzero(share > 0)
-    if blended.size <= settings.min_blended_share * share.size:
+    ramp = np.clip((distance.reshape(-1)[_valid_flat()] - settings.near) / settings.ramp, 0.0, 1.0)
+    blended = np.flatnonzero(ramp > 0)
+    if blended.size <= settings.min_blended_share * ramp.size:
         if details is not None:
             details.update(blended=np.zeros(0, np.int64), share=np.zeros(0), disagreement=np.zeros((3, 0), np.float32))
         return reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                     sigma=sigma_log, nearest=nearest)
     targets = _valid_flat()[blended]
+    cells = np.asarray(cells, dtype=np.int64)
     # The prior's side needs nothing of fast's solve: on a second core it is ready when the solve is.
     with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
         moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
+        tested = pool.submit(_band_share, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
+                             fast_settings.warm_start_sigma)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest)
         base = moved.result()
+        band = tested.result()
+    top, measured_share = settings.share, None
+    if band is not None:
+        measured_share = band
+        top = float(np.clip(settings.band_gain * (band - settings.band_offset) / (1 - settings.band_offset), 0.0, 1.0))
+    share = top * ramp[blended]
     flat = estimate.reshape(3, -1)
     here = flat[:, targets]
-    flat[:, targets] = here + share[blended].astype(np.float32) * (base - here)
+    flat[:, targets] = here + share.astype(np.float32) * (base - here)
     if details is not None:
-        details.update(blended=targets, share=share[blended], disagreement=np.abs(base - here).astype(np.float32))
+        details.update(blended=targets, share=share, disagreement=np.abs(base - here).astype(np.float32),
+                       band_share=measured_share, top_share=top)
     return estimate
+
+
+def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp, warm_sigma):
+    """The prior's share that best predicts a band of held-out readings next to the blind region, or None.
+
+    The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
+    ramp``; None where there are too few or too many of them for a test.  ``fast``'s prediction of
+    them is its warm start from the other readings (:func:`~.fast.warm_start`): on the tuning materials
+    the share it gives is within 0.05 of the one a 12-iteration solve gives, at a tenth of the cost.
+    The share is the least-squares mix of the two predictions, in [0, 1].
+    """
+    from scipy import ndimage
+
+    from .fast import warm_start
+
+    far = np.zeros(distance.size, dtype=bool)
+    far[_valid_flat()] = ramp >= 1.0
+    if not far.any():
+        return None
+    to_far = ndimage.distance_transform_edt(~far.reshape(distance.shape)).reshape(-1)
+    band = np.flatnonzero(to_far[cells] <= settings.band_width)
+    if band.size < settings.band_min or band.size > settings.band_max_share * cells.size:
+        return None
+    rest = np.ones(cells.size, dtype=bool)
+    rest[band] = False
+    held = cells[band]
+    moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
+                             eps, logs, held)
+    measured = np.zeros(distance.size, dtype=bool)
+    measured[cells[rest]] = True
+    fast = warm_start(measured.reshape(distance.shape), logs, warm_sigma).reshape(3, -1)[:, held].astype(np.float64)
+    y = logs.reshape(3, -1)[:, held]
+    d = moved - fast
+    norm = float(np.sum(d * d))
+    return float(np.clip(np.sum(d * (y - fast)) / norm, 0.0, 1.0)) if norm > 0 else 0.0
 
 
 def prior_log_values(prior, coefficients, eps, cells):
