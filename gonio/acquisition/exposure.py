@@ -11,15 +11,19 @@ channel reads ``rate`` counts per ms gets
 
     exposure = scale * rate ** -ALLOCATION_POWER,
 
-capped where the brightest channel would reach ``target`` of the sensor's
-full well and at ``max_exposure_ms``; ``scale`` is set, entry by entry, so
-that what the entries seen so far would take at it, over the entries left,
-spends what remains of the budget.  Dim entries so get longer exposures
-than bright ones, but not so long that all reach the same counts (power 1,
-equal relative noise): measured on the tuning materials at the default
-budget (``gonio trial`` readings, reachable cells, 5 %), power 0.75 gives
-the best mean render PSNR, 0.4-1.7 dB above one exposure for every entry,
-and loses less than power 1 where the material has bright peaks.  Besides:
+kept within :data:`ALLOCATION_SPREAD` times the exposure the budget
+affords an entry on average, either way, and capped where the brightest
+channel would reach ``target`` of the sensor's full well and at
+``max_exposure_ms``; ``scale`` is set, entry by entry, so that what the
+entries left will take at it spends what remains of the budget, as
+:class:`DemandForecast` predicts it from their cells and the readings so
+far (a tour visits the table region by region: the entries seen so far
+alone predict the rest badly).  Dim entries so get longer exposures than
+bright ones, but not so long that all reach the same counts (power 1,
+equal relative noise): on 7 tuning materials at the default budget
+(the sensor model's readings, reachable cells, 5 %), power 0.75 gave the
+best mean render PSNR, 0.4-1.7 dB above one exposure for every entry, and
+lost less than power 1 where the material has bright peaks.  Besides:
 
 - a short pre-exposure (:data:`PRE_EXPOSURE_MS`) where nothing is known yet:
   the first entry of a session, after a lamp reference, after a jump of the
@@ -60,10 +64,10 @@ from dataclasses import dataclass
 
 from ..errors import GonioError
 
-__all__ = ["ALLOCATION_POWER", "AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS", "DEFAULT_TARGET", "JUMP_DEG",
-           "MAX_AUTO_EXPOSURE_MS", "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS", "REMEASURE_FACTOR", "ExposureError",
-           "ExposurePolicy", "ExposureSpec", "auto_budget_ms", "check_budget_ratio", "check_target", "expose_entry",
-           "exposure_options", "parse_exposure"]
+__all__ = ["ALLOCATION_POWER", "ALLOCATION_SPREAD", "AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS",
+           "DEFAULT_TARGET", "JUMP_DEG", "MAX_AUTO_EXPOSURE_MS", "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS",
+           "REMEASURE_FACTOR", "DemandForecast", "ExposureError", "ExposurePolicy", "ExposureSpec", "auto_budget_ms",
+           "check_budget_ratio", "check_target", "expose_entry", "exposure_options", "parse_exposure"]
 
 #: The word for the automatic policy (run option / plan field ``exposure``).
 AUTO = "auto"
@@ -89,6 +93,11 @@ BUDGET_RATIO_RANGE = (0.5, 100.0)
 TARGET_RANGE = (0.01, 0.95)
 #: An entry's exposure goes as its brightness to minus this power (see the module's docstring).
 ALLOCATION_POWER = 0.75
+#: ... within this factor of the exposure the budget affords an entry on average, either way.  Without it a
+#: material of extreme range starves most of its cells for its darkest ones: black-obsidian (not scored by
+#: any target) fell from 32.4 dB at one exposure for all to 7.7 dB; within 4x it keeps 32.4, and the
+#: tuning materials keep their gain (brass and silver-metallic-paint lose 0.3-0.5 dB of it).
+ALLOCATION_SPREAD = 4.0
 #: A reading is taken again, longer, when the allocation wants at least this many times its exposure.
 REMEASURE_FACTOR = 3.0
 
@@ -388,8 +397,8 @@ class ExposurePolicy:
             scale = affordable * max(self.left, 1) / demand_left
         else:  # the first entry: its weight alone sets the scale
             scale = affordable / weight if weight < math.inf else 1.0
-        wanted = min(scale * weight, ceiling)
-        self._entry_demand = min(weight, ceiling / scale)
+        wanted = min(max(affordable / ALLOCATION_SPREAD, min(scale * weight, affordable * ALLOCATION_SPREAD)), ceiling)
+        self._entry_demand = wanted / scale
         return max(MIN_EXPOSURE_MS, wanted)
 
     def _predict(self, reading):
