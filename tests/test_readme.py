@@ -49,7 +49,7 @@ SOURCES = {
     "rig-report": ("gonio rig", "gonio rig --json", "gonio plan --rate 0.05"),
     "rig-bench": ("rig",),
     "service-bench": ("service", "service_before"),
-    "sim-quality": ("sim_quality", "sim_quality_before", "gonio rig", "gonio rig --json"),
+    "sim-quality": ("sim_quality", "sim_quality_before", "sim_quality_previous", "gonio rig", "gonio rig --json"),
     "prior-bench": ("prior", "prior_speed"),
     "bluesky-bench": ("bluesky",),
 }
