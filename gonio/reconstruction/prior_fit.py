@@ -67,8 +67,8 @@ class PriorSettings:
     #: at most where 1 gained 3); at 0.1 % 1 is 0.4 dB better on average.
     share: float = 0.5
     #: The prior's share is measured per material where a blind region is (a rig's reach): the readings
-    #: within ``band_width`` grid steps of the cells beyond ``near + ramp`` are held out, ``fast`` (its warm
-    #: start) and the moved prior predict them from the rest, and the share of the prior that best predicts
+    #: within ``band_width`` grid steps of the cells beyond ``near + ramp`` are held out, ``fast``'s smooth
+    #: continuation and the moved prior predict them from the rest, and the share of the prior that best predicts
     #: them, ``s``, sets the share: ``band_gain * (s - band_offset) / (1 - band_offset)``, in
     #: [0, 1].  Chosen on the 16 tuning materials of docs/error-estimate.md (a prior trained without them),
     #: at 5 % of the reachable cells read through the sensor model: +0.13 dB mean over the fixed ``share``,
@@ -227,21 +227,27 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     """The prior's share that best predicts a band of held-out readings next to the blind region, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
-    ramp``; None where there are too few or too many of them for a test.  ``fast``'s prediction of
-    them is its warm start from the other readings (:func:`~.fast.warm_start`): on the tuning materials
-    the share it gives is within 0.05 of the one a 12-iteration solve gives, at a tenth of the cost.
-    The share is the least-squares mix of the two predictions, in [0, 1].
+    ramp`` (distances on a grid coarser by :data:`OFFSET_COARSENING`); None where there are too few or
+    too many of them for a test.  ``fast``'s prediction of them is its smooth continuation from the
+    other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
+    themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
+    solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
+    is the least-squares mix of the two predictions, in [0, 1].
     """
     from scipy import ndimage
-
-    from .fast import warm_start
 
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
     if not far.any():
         return None
-    to_far = ndimage.distance_transform_edt(~far.reshape(distance.shape)).reshape(-1)
-    band = np.flatnonzero(to_far[cells] <= settings.band_width)
+    f = OFFSET_COARSENING
+    coarse = tuple(-(-n // f) for n in GRID_SHAPE)
+    i, j, k = np.unravel_index(np.flatnonzero(far), GRID_SHAPE)
+    blocks = np.zeros(coarse, dtype=bool)
+    blocks[i // f, j // f, k // f] = True
+    to_far = f * ndimage.distance_transform_edt(~blocks)
+    i, j, k = np.unravel_index(cells, GRID_SHAPE)
+    band = np.flatnonzero(to_far[i // f, j // f, k // f] <= settings.band_width)
     if band.size < settings.band_min or band.size > settings.band_max_share * cells.size:
         return None
     rest = np.ones(cells.size, dtype=bool)
@@ -249,10 +255,9 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     held = cells[band]
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
                              eps, logs, held)
-    measured = np.zeros(distance.size, dtype=bool)
-    measured[cells[rest]] = True
-    fast = warm_start(measured.reshape(distance.shape), logs, warm_sigma).reshape(3, -1)[:, held].astype(np.float64)
-    y = logs.reshape(3, -1)[:, held]
+    known = logs.reshape(3, -1)
+    fast = smooth_offset(cells[rest], known[:, cells[rest]], warm_sigma, held)
+    y = known[:, held]
     d = moved - fast
     norm = float(np.sum(d * d))
     return float(np.clip(np.sum(d * (y - fast)) / norm, 0.0, 1.0)) if norm > 0 else 0.0
