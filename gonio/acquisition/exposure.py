@@ -63,6 +63,7 @@ import math
 from dataclasses import dataclass
 
 from ..errors import GonioError
+from .exposure_forecast import DemandForecast
 
 __all__ = ["ALLOCATION_POWER", "ALLOCATION_SPREAD", "AUTO", "BUDGET_RATIO", "DEFAULT_MAX_EXPOSURE_MS",
            "DEFAULT_TARGET", "JUMP_DEG", "MAX_AUTO_EXPOSURE_MS", "MIN_EXPOSURE_MS", "PRE_EXPOSURE_MS",
@@ -248,74 +249,6 @@ def exposure_options(options, plan, default_ms):
         target=DEFAULT_TARGET if target is None else check_target(target))
 
 
-#: Bins of the demand forecast: a cell's theta_h and theta_d grid indices over this (a 9 x 9 grid).
-FORECAST_BIN = 10
-_GRID_THETA_D, _GRID_PHI_D = 90, 180
-
-
-class DemandForecast:
-    """What the entries left of a session will ask of the budget, from their cells and what was measured so far.
-
-    The allocation's scale needs the demand of the entries *left*, but a
-    tour visits the table region by region (often the bright ones first),
-    so the entries measured so far predict the rest badly.  Here each entry
-    left has a geometric weight ``g = cos(theta_i) ** -ALLOCATION_POWER``,
-    known from its cell in advance, and a bin of (theta_h, theta_d)
-    (:data:`FORECAST_BIN` grid steps square); a bin's demand per unit of
-    ``g`` is learned from the entries kept in it, and a bin nobody has
-    measured yet takes the mean over all of them.  Every update and
-    :meth:`demand_left` are a few float operations.
-    """
-
-    def __init__(self, cells):
-        import numpy as np
-
-        from ..reconstruction.geometry import incoming_cosine
-
-        cells = np.asarray(cells, dtype=np.int64).reshape(-1)
-        cos = np.clip(incoming_cosine(cells), 1e-3, 1.0) if cells.size else np.zeros(0)
-        weights = cos ** -ALLOCATION_POWER
-        plane = _GRID_THETA_D * _GRID_PHI_D
-        bins = (cells // plane // FORECAST_BIN) * (_GRID_THETA_D // FORECAST_BIN + 1) \
-            + (cells // _GRID_PHI_D % _GRID_THETA_D) // FORECAST_BIN
-        self.entry = dict(zip(cells.tolist(), zip(bins.tolist(), weights.tolist())))
-        size = int(bins.max()) + 1 if cells.size else 1
-        self.left = np.bincount(bins, weights=weights, minlength=size).tolist()  # sum of g left per bin
-        self.ratio_sum = [0.0] * size
-        self.count = [0] * size
-        self.seen_sum = 0.0  # what the seen bins' entries left will take
-        self.unseen = float(sum(self.left))  # sum of g left in bins never measured
-        self.total_ratio = 0.0
-        self.total_count = 0
-
-    def _rate(self, b):
-        return self.ratio_sum[b] / self.count[b]
-
-    def demand_left(self):
-        """Expected demand of the entries left (at scale 1), or None before the first entry is kept."""
-        if not self.total_count:
-            return None
-        return max(self.seen_sum + self.unseen * self.total_ratio / self.total_count, 0.0)
-
-    def kept(self, cell, demand):
-        """The entry of ``cell`` was kept with ``demand``: it leaves, and its bin learns from it."""
-        found = self.entry.get(cell)
-        if found is None:
-            return
-        b, weight = found
-        if self.count[b]:
-            self.seen_sum -= self.left[b] * self._rate(b)
-        else:
-            self.unseen -= self.left[b]
-        self.left[b] = max(self.left[b] - weight, 0.0)
-        ratio = demand / weight
-        self.ratio_sum[b] += ratio
-        self.count[b] += 1
-        self.seen_sum += self.left[b] * self._rate(b)
-        self.total_ratio += ratio
-        self.total_count += 1
-
-
 class ExposurePolicy:
     """The exposures of one session of a run (see the module's docstring); counts what it did.
 
@@ -348,7 +281,7 @@ class ExposurePolicy:
         self._demanded = 0
         self._entry_demand = None
         self.cell = None
-        self.forecast = DemandForecast(cells) if cells is not None and self.auto else None
+        self.forecast = DemandForecast(cells, ALLOCATION_POWER) if cells is not None and self.auto else None
 
     # -- bookkeeping ------------------------------------------------------
 
