@@ -132,3 +132,29 @@ def test_threads_share_a_store(store, plan):
     assert sum(isinstance(o, int) for o in outcomes) == 1
     assert sum(isinstance(o, DuplicateReading) for o in outcomes) == 3
     assert store.reading_count(run_id) == 49
+
+
+def test_closing_the_store_while_another_thread_writes_stops_that_thread_cleanly(tmp_path, plan):
+    # The online reconstruction writes its events from its own thread; a caller closing the store
+    # meanwhile must not close the connection under a running statement (SQLite crashes then): the
+    # thread finishes what it was doing and its next use raises StoreError.
+    store = Store(tmp_path / "gonio.db")
+    run_id = store.create_run(store.add_plan(plan), "sim:fabric")
+    started, outcome = threading.Event(), []
+
+    def write_events():
+        try:
+            while True:
+                store.add_event(run_id, "note", {"text": "x" * 200})
+                started.set()
+        except StoreError as error:
+            outcome.append(error)
+
+    writer = threading.Thread(target=write_events)
+    writer.start()
+    assert started.wait(10)
+    store.close()
+    writer.join(10)
+    assert not writer.is_alive() and outcome and "closed" in str(outcome[0])
+    with Store(tmp_path / "gonio.db") as again:  # every event it stored is there, the file intact
+        assert len(again.events(run_id)) > 0

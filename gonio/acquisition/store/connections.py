@@ -12,7 +12,7 @@ transaction is explicit::
     with connections.read() as conn:        # one consistent snapshot for several SELECTs
         ...
     connections.release()                   # this thread's connection (a thread about to end)
-    connections.close()                     # every thread's connection
+    connections.close()                     # no thread may use it any more
 
 A thread gets its own connection on first use.  A thread that ends should
 :meth:`~Connections.release` its connection; one it left open is closed
@@ -58,7 +58,7 @@ class Connections:
             target, uri, journal = self.path, False, "PRAGMA journal_mode = WAL"
         try:
             conn = sqlite3.connect(target, timeout=BUSY_TIMEOUT_S, isolation_level=None, uri=uri,
-                                   check_same_thread=False)  # only close() touches it from another thread
+                                   check_same_thread=False)  # get() may close a dead thread's
             conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
             mode = conn.execute(journal).fetchone()[0]  # reads the header: a file that is not SQLite fails here
             conn.execute("PRAGMA synchronous = FULL")
@@ -74,6 +74,9 @@ class Connections:
     def get(self) -> sqlite3.Connection:
         """This thread's connection (opened on first use)."""
         if self._closed:
+            conn, self._local.conn = getattr(self._local, "conn", None), None
+            if conn is not None:  # left open by close(): this thread may have been using it then
+                conn.close()
             raise StoreError(f"store {self.path} is closed")
         conn = getattr(self._local, "conn", None)
         if conn is None:
@@ -116,15 +119,26 @@ class Connections:
         return Transaction(self.get(), "BEGIN")
 
     def close(self):
-        """Close every connection (any thread's); further use raises :class:`StoreError`."""
+        """Close the store's connections; further use raises :class:`StoreError` in every thread.
+
+        This thread's connection and those of threads that ended are closed
+        at once.  A live thread's is closed by that thread, at its next use
+        (which raises) or when it ends: it may be in the middle of a
+        statement, and SQLite crashes on a connection closed under it.
+        """
         with self._lock:
             self._closed = True
             connections, self._connections = self._connections, []
-        for _, conn in connections:
-            try:
-                conn.close()
-            except sqlite3.Error:  # pragma: no cover
-                pass
+        me = threading.current_thread()
+        for ref, conn in connections:
+            thread = ref()
+            if thread is None or thread is me or not thread.is_alive():
+                try:
+                    conn.close()
+                except sqlite3.Error:  # pragma: no cover
+                    pass
+        if getattr(self._local, "conn", None) is not None:
+            self._local.conn = None
 
 
 class Transaction:

@@ -136,7 +136,10 @@ class Store(DeviceRecords, CalibrationRecords, EventRecords):
         return self._conn().execute("PRAGMA journal_mode").fetchone()[0]
 
     def close(self):
-        """Close every connection (any thread's), let go of the writer lock; further calls raise StoreError.
+        """Close the connections, let go of the writer lock; further calls raise StoreError in every thread.
+
+        A thread using the store at that moment finishes its statement; its
+        connection closes at its next call (which raises) or when it ends.
 
         A store garbage collected is closed the same way; one left open at exit lets go as its process ends.
         """
