@@ -72,9 +72,9 @@ class PriorSettings:
     #: them, ``s``, sets the share: ``band_gain * (s - band_offset) / (1 - band_offset)``, in
     #: [0, 1].  Chosen on the 16 tuning materials of docs/error-estimate.md (a prior trained without them),
     #: at 5 % of the reachable cells read through the sensor model: +0.13 dB mean over the fixed ``share``,
-    #: at worst 0.19 dB below it (the fixed share was up to 1.9 dB below the best one).  Held out (the six
-    #: seeds and the built-ins, default prior): +0.49 dB mean, at worst 0.24 dB below; fabric +3.1 dB and
-    #: chrome-steel +1.4 dB, whose grazing cells the database describes badly.
+    #: at worst 0.16 dB below it (the fixed share was up to 1.9 dB below the best one).  Held out (the six
+    #: seeds and the built-ins, default prior): +0.50 dB mean, at worst 0.24 dB below; fabric +3.2 dB and
+    #: chrome-steel +1.3 dB, whose grazing cells the database describes badly.
     band_width: float = 10.0
     band_gain: float = 0.6
     band_offset: float = 0.1
