@@ -16,7 +16,6 @@ __all__ = ["DemandForecast", "FORECAST_BIN"]
 
 #: Bins of the demand forecast: a cell's theta_h and theta_d grid indices over this (a 9 x 9 grid).
 FORECAST_BIN = 10
-_GRID_THETA_D, _GRID_PHI_D = 90, 180
 
 
 class DemandForecast:
@@ -38,13 +37,13 @@ class DemandForecast:
         import numpy as np
 
         from ..reconstruction.geometry import incoming_cosine
+        from ..reconstruction.grid import GRID_SHAPE
 
         cells = np.asarray(cells, dtype=np.int64).reshape(-1)
         cos = np.clip(incoming_cosine(cells), 1e-3, 1.0) if cells.size else np.zeros(0)
         weights = cos ** -power
-        plane = _GRID_THETA_D * _GRID_PHI_D
-        bins = (cells // plane // FORECAST_BIN) * (_GRID_THETA_D // FORECAST_BIN + 1) \
-            + (cells // _GRID_PHI_D % _GRID_THETA_D) // FORECAST_BIN
+        theta_h, theta_d, _ = np.unravel_index(cells, GRID_SHAPE)
+        bins = (theta_h // FORECAST_BIN) * (GRID_SHAPE[1] // FORECAST_BIN + 1) + theta_d // FORECAST_BIN
         self.entry = dict(zip(cells.tolist(), zip(bins.tolist(), weights.tolist())))
         size = int(bins.max()) + 1 if cells.size else 1
         self.left = np.bincount(bins, weights=weights, minlength=size).tolist()  # sum of g left per bin

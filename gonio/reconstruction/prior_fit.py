@@ -240,14 +240,11 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     far[_valid_flat()] = ramp >= 1.0
     if not far.any():
         return None
-    f = OFFSET_COARSENING
-    coarse = tuple(-(-n // f) for n in GRID_SHAPE)
-    i, j, k = np.unravel_index(np.flatnonzero(far), GRID_SHAPE)
+    coarse, far_blocks = _coarse_blocks(np.flatnonzero(far))
     blocks = np.zeros(coarse, dtype=bool)
-    blocks[i // f, j // f, k // f] = True
-    to_far = f * ndimage.distance_transform_edt(~blocks)
-    i, j, k = np.unravel_index(cells, GRID_SHAPE)
-    band = np.flatnonzero(to_far[i // f, j // f, k // f] <= settings.band_width)
+    blocks[far_blocks] = True
+    to_far = OFFSET_COARSENING * ndimage.distance_transform_edt(~blocks)
+    band = np.flatnonzero(to_far[_coarse_blocks(cells)[1]] <= settings.band_width)
     if band.size < settings.band_min or band.size > settings.band_max_share * cells.size:
         return None
     rest = np.ones(cells.size, dtype=bool)
@@ -292,6 +289,13 @@ def _moved_prior_log(prior, cells, values, sigma, settings, eps, logs, targets):
 OFFSET_COARSENING = 2
 
 
+def _coarse_blocks(flat):
+    """``(coarse shape, (i, j, k))``: the grid coarser by :data:`OFFSET_COARSENING` and the blocks of ``flat`` cells."""
+    f = OFFSET_COARSENING
+    i, j, k = np.unravel_index(flat, GRID_SHAPE)
+    return tuple(-(-n // f) for n in GRID_SHAPE), (i // f, j // f, k // f)
+
+
 def smooth_offset(cells, residual, width, targets):
     """``(3, n)``: residuals ``(3, m)`` at the flat ``cells`` spread to the flat ``targets``.
 
@@ -310,9 +314,8 @@ def smooth_offset(cells, residual, width, targets):
     from .fast import EDGE_MODES
 
     f = OFFSET_COARSENING
-    coarse = tuple(-(-n // f) for n in GRID_SHAPE)
-    i, j, k = np.unravel_index(np.asarray(cells, dtype=np.int64), GRID_SHAPE)
-    block = np.ravel_multi_index((i // f, j // f, k // f), coarse)
+    coarse, blocks = _coarse_blocks(np.asarray(cells, dtype=np.int64))
+    block = np.ravel_multi_index(blocks, coarse)
     size = int(np.prod(coarse))
     count = np.bincount(block, minlength=size).astype(np.float32).reshape(coarse)
     occupied = count > 0

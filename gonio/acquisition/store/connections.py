@@ -137,8 +137,7 @@ class Connections:
                     conn.close()
                 except sqlite3.Error:  # pragma: no cover
                     pass
-        if getattr(self._local, "conn", None) is not None:
-            self._local.conn = None
+        self._local.conn = None
 
 
 class Transaction:
