@@ -39,8 +39,9 @@ __all__ = ["PREVIEW_SETTINGS", "solve_in_background", "solve_preview"]
 
 log = logging.getLogger(__name__)
 
-#: The intermediate (preview) solve: the cold fast solve, cut short.
-PREVIEW_SETTINGS = FastSettings(iterations=12)
+#: The intermediate (preview) solve: the cold fast solve, cut short, without the coarse-grid fill of a blind
+#: region (its band test and solve would cost two to four times the preview itself; the final table has it).
+PREVIEW_SETTINGS = FastSettings(iterations=12, coarse_factor=1)
 
 _lock = threading.Lock()
 _worker = None

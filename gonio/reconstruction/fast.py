@@ -26,12 +26,13 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.fft
 from scipy import ndimage
 
+from .geometry import geometric_valid_mask
 from .grid import GRID_SHAPE
 
 
@@ -94,6 +95,36 @@ class FastSettings:
     #: continuation, so the coarse early iterations still reach real peaks.
     #: On readings without glitches it costs at most 0.15 dB against no clip.
     huber: float = 3.0
+    #: Where readings leave a blind region (a rig's reach, a sparse draw),
+    #: the solve starts there from a solve on a grid ``coarse_factor`` times
+    #: coarser in each axis, run for ``coarse_iterations``: FISTA fills
+    #: cells no reading touches only through the transform, a few cells per
+    #: iteration, so 36 iterations leave the far cells near the warm start's
+    #: blur (on the tuning materials, reachable 5 %, 150 fine iterations
+    #: gained 1-3 dB over 36 and were still rising).  A coarse iteration
+    #: costs an eighth of a fine one and reaches twice as far.
+    coarse_factor: int = 2
+    coarse_iterations: int = 300
+    #: The coarse fill replaces the warm start beyond ``coarse_near`` grid
+    #: steps from the nearest reading, ramped in over ``coarse_ramp`` more;
+    #: near readings the coarse grid is too blunt (used everywhere it cost
+    #: 2.6-3.4 dB at 1 %).  Below ``coarse_min_share`` of the valid cells
+    #: that far, the coarse solve is skipped (a dense draw: nothing to gain).
+    coarse_near: float = 2.0
+    coarse_ramp: float = 4.0
+    coarse_min_share: float = 0.01
+    #: The converged fill is not always the better one: on smooth dielectrics
+    #: with a sharp peak (maroon-plastic, blue-acrylic, specular-blue-phenolic)
+    #: it cost 0.4-4.7 dB where it gained 1-5 dB on metals, wood and fabric.
+    #: So the readings within ``coarse_band_width`` grid steps of the far
+    #: cells are held out and predicted from the rest by a fill of
+    #: ``coarse_test_short`` and one of ``coarse_iterations`` iterations, on a
+    #: grid ``coarse_test_factor`` times coarser; the coarse fill is used only
+    #: where the converged one predicts them better.
+    coarse_band_width: float = 10.0
+    coarse_band_max_share: float = 0.6
+    coarse_test_factor: int = 3
+    coarse_test_short: int = 50
 
 
 #: Share of the stability bound of the over-relaxed step that is used.
@@ -129,9 +160,9 @@ class _RowPool:
     core as the transforms already do.
     """
 
-    def __init__(self):
+    def __init__(self, rows=GRID_SHAPE[0]):
         workers = _workers()
-        edges = np.linspace(0, GRID_SHAPE[0], workers + 1).round().astype(int)
+        edges = np.linspace(0, rows, workers + 1).round().astype(int)
         self._bands = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
         self._pool = ThreadPoolExecutor(workers) if workers > 1 else None
 
@@ -150,9 +181,13 @@ class _RowPool:
             self._pool.shutdown()
 
 
-def frequency_weights(weight):
-    """Penalty weight of every DCT coefficient: ``1 + weight * |f| / f_max`` per axis."""
-    f = [np.arange(n, dtype=np.float32) / np.float32(2 * n) for n in GRID_SHAPE]
+def frequency_weights(weight, shape=GRID_SHAPE, step=1):
+    """Penalty weight of every DCT coefficient: ``1 + weight * |f| / f_max`` per axis.
+
+    ``shape``, ``step``: a grid ``step`` times coarser than the table's; a
+    coefficient there weighs as the table's coefficient of the same frequency.
+    """
+    f = [np.arange(n, dtype=np.float32) / np.float32(2 * n * step) for n in shape]
     radius = np.sqrt(f[0][:, None, None] ** 2 + f[1][None, :, None] ** 2 + f[2][None, None, :] ** 2)
     return (1 + np.float32(2 * weight) * radius).astype(np.float32)
 
@@ -214,7 +249,7 @@ def _weighted_data(sigma, flat_measured, noise, settings):
 
 
 def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None,
-                         nearest=None):
+                         nearest=None, distance=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -232,9 +267,9 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         without it, or with every reading exact, the solve is today's.
     progress : callable, optional
         Called with the number of iterations done.
-    nearest : int array of ``GRID_SHAPE``, optional
-        Each cell's nearest measured cell (:func:`nearest_samples`), if the
-        caller has it already.
+    nearest, distance : arrays of ``GRID_SHAPE``, optional
+        Each cell's nearest measured cell and its distance to it
+        (:func:`nearest_samples`), if the caller has them already.
 
     Returns
     -------
@@ -255,10 +290,89 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     passes on all cores, with no gather, no residual array and no
     allocation at all (fresh 17 MB arrays each iteration cost page faults).
     """
+    if nearest is None or distance is None:
+        distance, nearest = nearest_samples(measured)
+    start = warm_start(measured, logs, settings.warm_start_sigma, nearest)
+    fill = coarse_fill(measured, logs, distance, settings)
+    if fill is not None:
+        ramp = np.clip((distance - np.float32(settings.coarse_near)) / np.float32(settings.coarse_ramp), 0, 1)
+        start += ramp * (fill - start)
+    return _solve(measured, logs, start, noise, settings, progress, sigma)
+
+
+def coarse_fill(measured, logs, distance, settings=FastSettings()):
+    """The log table's fill far from the readings, from a solve on a coarser grid; None where none is wanted.
+
+    None where few valid cells are far (:attr:`FastSettings.coarse_min_share`)
+    or where a held-out band at the blind region's edge says the short
+    continuation predicts it better than the converged one
+    (:func:`converged_fill_predicts_better`).  :attr:`FastSettings.coarse_factor`
+    says why the fill is needed.
+    """
+    valid = geometric_valid_mask()
+    far = (distance >= settings.coarse_near + settings.coarse_ramp) & valid
+    if settings.coarse_factor <= 1 or np.count_nonzero(far) < settings.coarse_min_share * np.count_nonzero(valid):
+        return None
+    if not converged_fill_predicts_better(measured, logs, np.flatnonzero(far), settings):
+        return None
+    return _coarse_solve(measured, logs, settings.coarse_factor, settings.coarse_iterations, settings)
+
+
+def converged_fill_predicts_better(measured, logs, far, settings=FastSettings()):
+    """Whether the converged coarse fill predicts the readings at the blind region's edge better than a short one.
+
+    The readings next to the ``far`` flat cells are held out
+    (:func:`~.blind_band.band_readings`); both fills are made from the rest
+    on a grid :attr:`FastSettings.coarse_test_factor` coarser (a quarter of
+    the work of the fill itself) and blended into the warm start as the
+    solve blends them.  True where no band can be held out.
+    """
+    from .blind_band import band_readings
+
+    cells = np.flatnonzero(measured)
+    band = band_readings(cells, far, settings.coarse_band_width, max_share=settings.coarse_band_max_share)
+    if band is None:
+        return True
+    held = cells[band]
+    rest = measured.copy()
+    rest.reshape(-1)[held] = False
+    distance, nearest = nearest_samples(rest)
+    start = warm_start(rest, logs, settings.warm_start_sigma, nearest).reshape(logs.shape[0], -1)[:, held]
+    ramp = np.clip((distance.reshape(-1)[held] - settings.coarse_near) / settings.coarse_ramp, 0, 1)
+    observed = logs.reshape(logs.shape[0], -1)[:, held]
+    errors = []
+    for iterations in (settings.coarse_test_short, settings.coarse_iterations):
+        fill = _coarse_solve(rest, logs, settings.coarse_test_factor, iterations, settings)
+        predicted = start + ramp * (fill.reshape(fill.shape[0], -1)[:, held] - start)
+        errors.append(float(np.mean((predicted - observed) ** 2)))
+    return errors[1] < errors[0]
+
+
+def _coarse_solve(measured, logs, factor, iterations, settings):
+    """``fast`` on a grid ``factor`` times coarser per axis (the readings averaged per block, taken as exact: a
+    block's mean is less noisy than its readings, and the fine solve weighs them), brought back to the table's
+    grid by linear interpolation."""
+    if any(n % factor for n in measured.shape):
+        raise ValueError(f"coarse factor {factor} does not divide the grid {measured.shape}")
+    coarse = tuple(n // factor for n in measured.shape)
+    blocks = (coarse[0], factor, coarse[1], factor, coarse[2], factor)
+    counts = measured.reshape(blocks).sum(axis=(1, 3, 5), dtype=np.float32)
+    sums = np.where(measured, logs, 0).reshape((logs.shape[0],) + blocks).sum(axis=(2, 4, 6), dtype=np.float64)
+    coarse_measured = counts > 0
+    coarse_logs = (sums / np.maximum(counts, 1)).astype(np.float32)
+    _, nearest = nearest_samples(coarse_measured)
+    start = warm_start(coarse_measured, coarse_logs, settings.warm_start_sigma / factor, nearest)
+    solved = _solve(coarse_measured, coarse_logs, start, 0.0, replace(settings, iterations=iterations), step=factor)
+    return np.stack([ndimage.zoom(channel, factor, order=1, mode="nearest", grid_mode=True) for channel in solved])
+
+
+def _solve(measured, logs, start, noise, settings, progress=None, sigma=None, step=1):
+    """FISTA with continuation from the table ``start`` (see :func:`reconstruct_fast_log`), on a grid of any
+    shape ``step`` times coarser than the table's."""
     channels = logs.shape[0]
     flat_measured = np.flatnonzero(measured)
     observed = logs.reshape(channels, -1)[:, flat_measured].astype(np.float32)
-    coef = _dct(warm_start(measured, logs, settings.warm_start_sigma, nearest))
+    coef = _dct(np.ascontiguousarray(start, dtype=np.float32))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     weighted = None if sigma is None else _weighted_data(sigma, flat_measured, noise, settings)
     level = noise if weighted is None else weighted[2]
@@ -266,7 +380,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     final = max(settings.final_penalty * scale, factor * level)
     start = max(settings.start_penalty * scale, final)
     penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
-    weights = frequency_weights(settings.frequency_weight)
+    weights = frequency_weights(settings.frequency_weight, measured.shape, step)
     relaxation = np.float32(settings.relaxation if noise == 0 and weighted is None else 1.0)
     estimate = _idct(coef)        # idct(c), exact up to rounding (coef is not needed again)
     momentum_point = estimate.copy()
@@ -289,7 +403,7 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         old *= -f
         old += new_estimate[:, rows]
 
-    with _RowPool() as rows:
+    with _RowPool(measured.shape[0]) as rows:
         for n, penalty in enumerate(penalties, start=1):
             at_cells = momentum_point.reshape(channels, -1)
             step_length = min(relaxation, np.float32(1 + _STABLE_SHARE / (1 + 2 * momentum)))

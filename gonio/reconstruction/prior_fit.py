@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blind_band import BAND_COARSENING, band_readings, coarse_blocks
 from .fast import FastSettings, reconstruct_fast_log
 from .grid import GRID_SHAPE
 from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
@@ -197,7 +198,7 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
         if details is not None:
             details.update(blended=np.zeros(0, np.int64), share=np.zeros(0), disagreement=np.zeros((3, 0), np.float32))
         return reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                    sigma=sigma_log, nearest=nearest)
+                                    sigma=sigma_log, nearest=nearest, distance=distance)
     targets = _valid_flat()[blended]
     cells = np.asarray(cells, dtype=np.int64)
     # The prior's side needs nothing of fast's solve: on a second core it is ready when the solve is.
@@ -206,7 +207,7 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
         tested = pool.submit(_band_share, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
                              fast_settings.warm_start_sigma)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                        sigma=sigma_log, nearest=nearest)
+                                        sigma=sigma_log, nearest=nearest, distance=distance)
         base = moved.result()
         band = tested.result()
     top, measured_share = settings.share, None
@@ -227,25 +228,17 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     """The prior's share that best predicts a band of held-out readings next to the blind region, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
-    ramp`` (distances on a grid coarser by :data:`OFFSET_COARSENING`); None where there are too few or
-    too many of them for a test.  ``fast``'s prediction of them is its smooth continuation from the
+    ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
+    test.  ``fast``'s prediction of them is its smooth continuation from the
     other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
     themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
     solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
     is the least-squares mix of the two predictions, in [0, 1].
     """
-    from scipy import ndimage
-
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
-    if not far.any():
-        return None
-    coarse, far_blocks = _coarse_blocks(np.flatnonzero(far))
-    blocks = np.zeros(coarse, dtype=bool)
-    blocks[far_blocks] = True
-    to_far = OFFSET_COARSENING * ndimage.distance_transform_edt(~blocks)
-    band = np.flatnonzero(to_far[_coarse_blocks(cells)[1]] <= settings.band_width)
-    if band.size < settings.band_min or band.size > settings.band_max_share * cells.size:
+    band = band_readings(cells, np.flatnonzero(far), settings.band_width, settings.band_min, settings.band_max_share)
+    if band is None:
         return None
     rest = np.ones(cells.size, dtype=bool)
     rest[band] = False
@@ -286,14 +279,7 @@ def _moved_prior_log(prior, cells, values, sigma, settings, eps, logs, targets):
 
 
 #: The offset is smooth over several grid steps, so it is spread on a grid of this many cells per block edge.
-OFFSET_COARSENING = 2
-
-
-def _coarse_blocks(flat):
-    """``(coarse shape, (i, j, k))``: the grid coarser by :data:`OFFSET_COARSENING` and the blocks of ``flat`` cells."""
-    f = OFFSET_COARSENING
-    i, j, k = np.unravel_index(flat, GRID_SHAPE)
-    return tuple(-(-n // f) for n in GRID_SHAPE), (i // f, j // f, k // f)
+OFFSET_COARSENING = BAND_COARSENING
 
 
 def smooth_offset(cells, residual, width, targets):
@@ -314,7 +300,7 @@ def smooth_offset(cells, residual, width, targets):
     from .fast import EDGE_MODES
 
     f = OFFSET_COARSENING
-    coarse, blocks = _coarse_blocks(np.asarray(cells, dtype=np.int64))
+    coarse, blocks = coarse_blocks(np.asarray(cells, dtype=np.int64))
     block = np.ravel_multi_index(blocks, coarse)
     size = int(np.prod(coarse))
     count = np.bincount(block, minlength=size).astype(np.float32).reshape(coarse)
