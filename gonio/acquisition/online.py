@@ -45,8 +45,9 @@ scored with :func:`gonio.reconstruction.metrics.evaluate` when a reference is kn
 
 **Cost**: an intermediate reconstruction is a *preview*, the cold ``fast`` solve cut to :data:`PREVIEW_SETTINGS`
 (fewer iterations), and while the run is still measuring it runs on one core and at a lower priority in a
-worker process (:mod:`gonio.acquisition.preview_worker`), leaving the rest of the CPU and the whole GIL
-to the acquisition and the service (why previews are cold solves: docs/reconstruction.md).
+worker process (:mod:`gonio.acquisition.preview_worker`), without the blind region's coarse fill, leaving the
+rest of the CPU and the whole GIL to the acquisition and the service (why previews are cold solves:
+docs/reconstruction.md).
 
 The held-out cells lie where readings are, so with a tour-ordered plan an early version is scored on the part
 of the table measured so far; the cells the rig cannot reach are never measured, only extrapolated to.
@@ -71,7 +72,7 @@ from .error_model import edge_band, residual_variance, run_reach, table_psnr_est
 from .final_error import final_table_estimate, held_out_squares
 from .holdout import held_out, held_out_blocks, held_out_error
 from .online_exit import report_failure, watch
-from .preview_worker import PREVIEW_SETTINGS, solve_in_background, solve_preview
+from .preview_worker import BACKGROUND_PREVIEW_SETTINGS, PREVIEW_SETTINGS, solve_in_background, solve_preview
 from .states import EventKind, RunState
 
 __all__ = ["DEFAULT_EVERY", "DEFAULT_HOLDOUT", "MIN_READINGS", "OnlineReconstruction", "POLL_INTERVAL",
@@ -172,8 +173,7 @@ class OnlineReconstruction:
         self._lock = threading.Lock()
         self._table = None
         self._version = 0
-        self._readings_in_estimate = 0
-        self._history = []
+        self._readings_in_estimate, self._history, self._full_preview = 0, [], False  # full: with the blind fill
         self.final_table = None
         self.final_path = None
         self.metrics = None
@@ -415,7 +415,7 @@ class OnlineReconstruction:
         train_cells, train_values = cells[train], values[train]
         train_sigma = None if sigma is None else sigma[train]
         if one_core:
-            estimate, eps = solve_in_background(train_cells, train_values, PREVIEW_SETTINGS, sigma=train_sigma)
+            estimate, eps = solve_in_background(train_cells, train_values, BACKGROUND_PREVIEW_SETTINGS, train_sigma)
         else:
             estimate, eps = self._solve(train_cells, train_values, train_sigma)
         log_rmse, psnr = held_out_error(estimate, eps, cells[out], values[out])
@@ -439,7 +439,7 @@ class OnlineReconstruction:
         with self._lock:
             self._version += 1
             record["version"] = self._version
-            self._table = table
+            self._table, self._full_preview = table, not one_core
             self._readings_in_estimate = count
             self._history.append(record)
         self._record(EventKind.ESTIMATE, record)
@@ -448,7 +448,7 @@ class OnlineReconstruction:
     def finish(self):
         """The final table from all readings (after a last held-out estimate); writes and scores it."""
         cells, values, sigma, count = self._load()
-        if self.final_estimate and (count > self._readings_in_estimate or not self._history):
+        if self.final_estimate and (count > self._readings_in_estimate or not self._full_preview):
             if self.holdout > 0 and cells.size >= 2:
                 self.update()
         t0, details = time.perf_counter(), {}

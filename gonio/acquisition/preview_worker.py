@@ -28,6 +28,7 @@ import pickle
 import subprocess
 import sys
 import threading
+from dataclasses import replace
 
 import numpy as np
 
@@ -35,13 +36,19 @@ from ..reconstruction.fast import FastSettings, reconstruct_fast_log
 from ..reconstruction.reconstruct import log_sigma_table, log_table
 from .background import background, background_process
 
-__all__ = ["PREVIEW_SETTINGS", "solve_in_background", "solve_preview"]
+__all__ = ["BACKGROUND_PREVIEW_SETTINGS", "PREVIEW_SETTINGS", "solve_in_background", "solve_preview"]
 
 log = logging.getLogger(__name__)
 
-#: The intermediate (preview) solve: the cold fast solve, cut short, without the coarse-grid fill of a blind
-#: region (its band test and solve would cost two to four times the preview itself; the final table has it).
-PREVIEW_SETTINGS = FastSettings(iterations=12, coarse_factor=1)
+#: The intermediate (preview) solve: the cold fast solve, cut short.  It keeps the coarse-grid fill of a blind
+#: region (:func:`~gonio.reconstruction.fast.coarse_fill`): the final table's error estimate reads the change
+#: from the last preview as a measure of how much a cell depends on the readings, which a fill the final
+#: table has and the preview lacks would swamp out of reach (dark-red-paint: estimated 5.7 dB low).
+PREVIEW_SETTINGS = FastSettings(iterations=12)
+#: The previews made in the background while the run measures skip that fill: its band test and coarse solve
+#: cost three to five times the preview, on the core the acquisition shares.  The last preview, made when the
+#: run has ended, is a full one.
+BACKGROUND_PREVIEW_SETTINGS = replace(PREVIEW_SETTINGS, coarse_factor=1)
 
 _lock = threading.Lock()
 _worker = None

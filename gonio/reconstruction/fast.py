@@ -13,7 +13,10 @@ mapping for callers that hold reflectances::
 How it works: a smooth warm start (normalised Gaussian convolution of the
 samples), then FISTA with continuation on one global 3-D DCT of the log
 table, with an l1 penalty that grows with frequency; cells below the horizon
-are free variables.  :class:`FastSettings` holds the knobs (the defaults are
+are free variables.  Where the readings leave a blind region (a rig's reach,
+a tiny budget), the warm start there comes from a solve on a coarser grid
+(:func:`coarse_fill`) when a held-out band at the region's edge says it
+predicts better.  :class:`FastSettings` holds the knobs (the defaults are
 what every benchmark uses).  With ``noise > 0`` the final penalty is raised
 to the noise level and measured cells keep the denoised value.  With
 per-reading standard deviations (``sigma``, log domain) each reading's data
@@ -115,7 +118,7 @@ class FastSettings:
     coarse_min_share: float = 0.01
     #: The converged fill is not always the better one: on smooth dielectrics
     #: with a sharp peak (maroon-plastic, blue-acrylic, specular-blue-phenolic)
-    #: it cost 0.4-4.7 dB where it gained 1-5 dB on metals, wood and fabric.
+    #: it cost 1.6-4.7 dB where it gained 1-5 dB on metals, wood and fabric.
     #: So the readings within ``coarse_band_width`` grid steps of the far
     #: cells are held out and predicted from the rest by a fill of
     #: ``coarse_test_short`` and one of ``coarse_iterations`` iterations, on a
