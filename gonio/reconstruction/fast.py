@@ -369,13 +369,13 @@ def _coarse_solve(measured, logs, factor, iterations, settings):
     return np.stack([ndimage.zoom(channel, factor, order=1, mode="nearest", grid_mode=True) for channel in solved])
 
 
-def _solve(measured, logs, start, noise, settings, progress=None, sigma=None, step=1):
-    """FISTA with continuation from the table ``start`` (see :func:`reconstruct_fast_log`), on a grid of any
+def _solve(measured, logs, first, noise, settings, progress=None, sigma=None, step=1):
+    """FISTA with continuation from the table ``first`` (see :func:`reconstruct_fast_log`), on a grid of any
     shape ``step`` times coarser than the table's."""
     channels = logs.shape[0]
     flat_measured = np.flatnonzero(measured)
     observed = logs.reshape(channels, -1)[:, flat_measured].astype(np.float32)
-    coef = _dct(np.ascontiguousarray(start, dtype=np.float32))
+    coef = _dct(np.ascontiguousarray(first, dtype=np.float32))
     scale = float(np.mean(np.abs(coef[:, 1:, 1:, 1:])))
     weighted = None if sigma is None else _weighted_data(sigma, flat_measured, noise, settings)
     level = noise if weighted is None else weighted[2]
