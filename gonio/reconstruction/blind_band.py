@@ -26,9 +26,8 @@ __all__ = ["BAND_COARSENING", "band_readings", "coarse_blocks"]
 BAND_COARSENING = 2
 
 
-def coarse_blocks(flat):
-    """``(coarse shape, (i, j, k))``: the grid coarser by :data:`BAND_COARSENING` and the blocks of ``flat`` cells."""
-    f = BAND_COARSENING
+def coarse_blocks(flat, f=BAND_COARSENING):
+    """``(coarse shape, (i, j, k))``: the grid coarser by ``f`` per axis and the blocks of ``flat`` cells."""
     i, j, k = np.unravel_index(flat, GRID_SHAPE)
     return tuple(-(-n // f) for n in GRID_SHAPE), (i // f, j // f, k // f)
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blind_band import BAND_COARSENING, band_readings, coarse_blocks
+from .blind_band import band_readings, coarse_blocks
 from .fast import FastSettings, reconstruct_fast_log
 from .grid import GRID_SHAPE
 from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
@@ -279,7 +279,7 @@ def _moved_prior_log(prior, cells, values, sigma, settings, eps, logs, targets):
 
 
 #: The offset is smooth over several grid steps, so it is spread on a grid of this many cells per block edge.
-OFFSET_COARSENING = BAND_COARSENING
+OFFSET_COARSENING = 2
 
 
 def smooth_offset(cells, residual, width, targets):
@@ -300,7 +300,7 @@ def smooth_offset(cells, residual, width, targets):
     from .fast import EDGE_MODES
 
     f = OFFSET_COARSENING
-    coarse, blocks = coarse_blocks(np.asarray(cells, dtype=np.int64))
+    coarse, blocks = coarse_blocks(np.asarray(cells, dtype=np.int64), f)
     block = np.ravel_multi_index(blocks, coarse)
     size = int(np.prod(coarse))
     count = np.bincount(block, minlength=size).astype(np.float32).reshape(coarse)
