@@ -326,3 +326,34 @@ def test_the_prior_share_is_measured_on_held_out_readings_and_fixed_without_them
     details = {}
     reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
     assert details["band_share"] is None and details["top_share"] == 0.5 and details["share"].max() == 0.5
+
+
+def test_the_prior_share_is_measured_against_fasts_own_continuation_of_the_band(prior, tables):
+    # Where fast fills the blind region from its converged coarse solve, that fill is what the prior has to
+    # beat on the held-out band: a fill that predicts the band exactly leaves the prior no share, while a
+    # fast that keeps its short continuation is judged by the smooth proxy as before.
+    from gonio.reconstruction import prior_fit
+    from gonio.reconstruction.fast import BlindFill, FastSettings, FillTest, nearest_samples
+    from gonio.reconstruction.reconstruct import log_table
+
+    valid, cells, values = sample_reference(tables["glossy-plastic"], 0.05, seed=2)
+    keep = RigModel.default().reachable_mask().reshape(-1)[cells]
+    cells, values = cells[keep], values[keep]
+    measured, logs, eps = log_table(cells, values)
+    distance, _ = nearest_samples(measured)
+    settings = prior_fit.PriorSettings()
+    ramp = np.clip((distance.reshape(-1)[geometric_valid_mask().reshape(-1)] - settings.near) / settings.ramp, 0, 1)
+
+    def share(fill):
+        return prior_fit._band_share(prior, cells, values, None, settings, eps, logs, distance, ramp,
+                                     FastSettings().warm_start_sigma, fill)
+
+    proxy = share(None)
+    assert proxy > 0.7  # the prior knows the material: it predicts the band better than a smooth continuation
+    held = np.unique(cells)
+    observed = logs.reshape(3, -1)[:, held]
+    exact = FillTest(held, observed, short=observed + 1.0, converged=observed.copy())
+    assert share(BlindFill(True, exact)) == 0.0
+    assert share(BlindFill(False, exact)) == proxy  # fast keeps its short continuation: the proxy judges
+    partial = FillTest(held[::2], observed[:, ::2], short=observed[:, ::2], converged=observed[:, ::2])
+    assert share(BlindFill(True, partial)) == proxy  # a test that did not hold out the same band says nothing

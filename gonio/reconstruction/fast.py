@@ -252,7 +252,7 @@ def _weighted_data(sigma, flat_measured, noise, settings):
 
 
 def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None,
-                         nearest=None, distance=None):
+                         nearest=None, distance=None, fill=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -273,6 +273,9 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     nearest, distance : arrays of ``GRID_SHAPE``, optional
         Each cell's nearest measured cell and its distance to it
         (:func:`nearest_samples`), if the caller has them already.
+    fill : BlindFill, optional
+        The decision on the blind region's coarse fill
+        (:func:`decide_coarse_fill`), if the caller has made it already.
 
     Returns
     -------
@@ -296,59 +299,110 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     if nearest is None or distance is None:
         distance, nearest = nearest_samples(measured)
     start = warm_start(measured, logs, settings.warm_start_sigma, nearest)
-    fill = coarse_fill(measured, logs, distance, settings)
+    fill = coarse_fill(measured, logs, distance, settings, fill)
     if fill is not None:
         ramp = np.clip((distance - np.float32(settings.coarse_near)) / np.float32(settings.coarse_ramp), 0, 1)
         start += ramp * (fill - start)
     return _solve(measured, logs, start, noise, settings, progress, sigma)
 
 
-def coarse_fill(measured, logs, distance, settings=FastSettings()):
-    """The log table's fill far from the readings, from a solve on a coarser grid; None where none is wanted.
+@dataclass(frozen=True)
+class FillTest:
+    """What a held-out band at the blind region's edge says of the two fills (:func:`fill_band_test`).
 
-    None where few valid cells are far (:attr:`FastSettings.coarse_min_share`)
+    ``held``: the flat cells of the held-out readings (sorted); ``observed``
+    their log readings ``(3, n)``; ``short`` and ``converged`` the two
+    fills' predictions of them, each blended into the warm start as the
+    solve blends it.
+    """
+
+    held: np.ndarray
+    observed: np.ndarray
+    short: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def converged_better(self) -> bool:
+        """Whether the converged fill predicts the held-out readings better (mean squared log error)."""
+        return bool(np.mean((self.converged - self.observed) ** 2) < np.mean((self.short - self.observed) ** 2))
+
+
+@dataclass(frozen=True)
+class BlindFill:
+    """Whether the solve starts the blind region from the coarse fill, and the band test behind it.
+
+    ``test`` is None where none was made (nothing far, no band to hold out,
+    the fill switched off).  The ``prior`` blend reads the test to know how
+    well ``fast`` itself continues into the blind region.
+    """
+
+    wanted: bool
+    test: FillTest | None = None
+
+
+def decide_coarse_fill(measured, logs, distance, settings=FastSettings()):
+    """The :class:`BlindFill` for these readings.
+
+    No fill where few valid cells are far (:attr:`FastSettings.coarse_min_share`)
     or where a held-out band at the blind region's edge says the short
     continuation predicts it better than the converged one
-    (:func:`converged_fill_predicts_better`).  :attr:`FastSettings.coarse_factor`
-    says why the fill is needed.
+    (:func:`fill_band_test`); the fill where no band can be held out.
+    :attr:`FastSettings.coarse_factor` says why the fill is needed.
     """
     valid = geometric_valid_mask()
     far = (distance >= settings.coarse_near + settings.coarse_ramp) & valid
     if settings.coarse_factor <= 1 or np.count_nonzero(far) < settings.coarse_min_share * np.count_nonzero(valid):
-        return None
-    if not converged_fill_predicts_better(measured, logs, np.flatnonzero(far), settings):
+        return BlindFill(False)
+    test = fill_band_test(measured, logs, np.flatnonzero(far), settings)
+    return BlindFill(test is None or test.converged_better, test)
+
+
+def coarse_fill(measured, logs, distance, settings=FastSettings(), decision=None):
+    """The log table's fill far from the readings, from a solve on a coarser grid; None where none is wanted.
+
+    ``decision``: the :class:`BlindFill` (:func:`decide_coarse_fill` makes
+    it where it is not given).
+    """
+    decision = decision or decide_coarse_fill(measured, logs, distance, settings)
+    if not decision.wanted:
         return None
     return _coarse_solve(measured, logs, settings.coarse_factor, settings.coarse_iterations, settings)
 
 
 def converged_fill_predicts_better(measured, logs, far, settings=FastSettings()):
-    """Whether the converged coarse fill predicts the readings at the blind region's edge better than a short one.
+    """Whether the converged coarse fill predicts the readings next to the ``far`` flat cells better than a short
+    one; True where no band can be held out (:func:`fill_band_test`)."""
+    test = fill_band_test(measured, logs, far, settings)
+    return test is None or test.converged_better
 
-    The readings next to the ``far`` flat cells are held out
-    (:func:`~.blind_band.band_readings`); both fills are made from the rest
-    on a grid :attr:`FastSettings.coarse_test_factor` coarser (a quarter of
-    the work of the fill itself) and blended into the warm start as the
-    solve blends them.  True where no band can be held out.
+
+def fill_band_test(measured, logs, far, settings=FastSettings()):
+    """The :class:`FillTest` of the readings next to the ``far`` flat cells, or None where no band can be held out.
+
+    The band (:func:`~.blind_band.band_readings`) is predicted from the
+    other readings by a fill of :attr:`FastSettings.coarse_test_short` and
+    one of :attr:`FastSettings.coarse_iterations` iterations, each on a grid
+    :attr:`FastSettings.coarse_test_factor` coarser (a quarter of the work
+    of the fill itself) and blended into the warm start as the solve
+    blends it.
     """
     from .blind_band import band_readings
 
     cells = np.flatnonzero(measured)
     band = band_readings(cells, far, settings.coarse_band_width, max_share=settings.coarse_band_max_share)
     if band is None:
-        return True
+        return None
     held = cells[band]
     rest = measured.copy()
     rest.reshape(-1)[held] = False
     distance, nearest = nearest_samples(rest)
     start = warm_start(rest, logs, settings.warm_start_sigma, nearest).reshape(logs.shape[0], -1)[:, held]
     ramp = np.clip((distance.reshape(-1)[held] - settings.coarse_near) / settings.coarse_ramp, 0, 1)
-    observed = logs.reshape(logs.shape[0], -1)[:, held]
-    errors = []
+    predictions = []
     for iterations in (settings.coarse_test_short, settings.coarse_iterations):
         fill = _coarse_solve(rest, logs, settings.coarse_test_factor, iterations, settings)
-        predicted = start + ramp * (fill.reshape(fill.shape[0], -1)[:, held] - start)
-        errors.append(float(np.mean((predicted - observed) ** 2)))
-    return errors[1] < errors[0]
+        predictions.append(start + ramp * (fill.reshape(fill.shape[0], -1)[:, held] - start))
+    return FillTest(held, logs.reshape(logs.shape[0], -1)[:, held], *predictions)
 
 
 def _coarse_solve(measured, logs, factor, iterations, settings):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .blind_band import band_readings, coarse_blocks
-from .fast import FastSettings, reconstruct_fast_log
+from .fast import FastSettings, decide_coarse_fill, reconstruct_fast_log
 from .grid import GRID_SHAPE
 from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
 from .transforms import to_log
@@ -201,13 +201,15 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
                                     sigma=sigma_log, nearest=nearest, distance=distance)
     targets = _valid_flat()[blended]
     cells = np.asarray(cells, dtype=np.int64)
-    # The prior's side needs nothing of fast's solve: on a second core it is ready when the solve is.
+    # The prior's side needs nothing of fast's solve but its blind-region decision: on a second core it is
+    # ready when the solve is.
     with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
         moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
+        fill = decide_coarse_fill(measured, logs, distance, fast_settings)
         tested = pool.submit(_band_share, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
-                             fast_settings.warm_start_sigma)
+                             fast_settings.warm_start_sigma, fill)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                        sigma=sigma_log, nearest=nearest, distance=distance)
+                                        sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
         base = moved.result()
         band = tested.result()
     top, measured_share = settings.share, None
@@ -224,12 +226,14 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     return estimate
 
 
-def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp, warm_sigma):
+def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp, warm_sigma, fill=None):
     """The prior's share that best predicts a band of held-out readings next to the blind region, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
     ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
-    test.  ``fast``'s prediction of them is its smooth continuation from the
+    test.  ``fast``'s prediction of them is the one its own continuation makes: where it fills the blind
+    region from the coarse grid (``fill``, a :class:`~.fast.BlindFill`), the converged fill's prediction
+    of the same band, which its test has made already; elsewhere its smooth continuation from the
     other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
     themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
     solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
@@ -246,11 +250,24 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
                              eps, logs, held)
     known = logs.reshape(3, -1)
-    fast = smooth_offset(cells[rest], known[:, cells[rest]], warm_sigma, held)
+    fast = _fast_band_prediction(fill, held)
+    if fast is None:
+        fast = smooth_offset(cells[rest], known[:, cells[rest]], warm_sigma, held)
     y = known[:, held]
     d = moved - fast
     norm = float(np.sum(d * d))
     return float(np.clip(np.sum(d * (y - fast)) / norm, 0.0, 1.0)) if norm > 0 else 0.0
+
+
+def _fast_band_prediction(fill, held):
+    """``(3, n)``: the converged coarse fill's prediction at the flat ``held`` cells, where ``fast`` takes that
+    fill and its band test holds out every one of them; else None."""
+    if fill is None or not fill.wanted or fill.test is None:
+        return None
+    at = np.searchsorted(fill.test.held, held)
+    if np.any(at >= fill.test.held.size) or np.any(fill.test.held[np.minimum(at, fill.test.held.size - 1)] != held):
+        return None
+    return fill.test.converged[:, at].astype(np.float64)
 
 
 def prior_log_values(prior, coefficients, eps, cells):
