@@ -201,17 +201,16 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
                                     sigma=sigma_log, nearest=nearest, distance=distance)
     targets = _valid_flat()[blended]
     cells = np.asarray(cells, dtype=np.int64)
-    # The prior's side needs nothing of fast's solve but its blind-region decision: on a second core it is
-    # ready when the solve is.
+    # The prior's two fits need nothing of fast's: on a second core they are ready when its solve is.  Only
+    # the share's last step, a comparison on the band, waits for fast's blind-region decision.
     with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
         moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
+        band_fit = pool.submit(_band_prior, prior, cells, values, sigma, settings, eps, logs, distance, ramp)
         fill = decide_coarse_fill(measured, logs, distance, fast_settings)
-        tested = pool.submit(_band_share, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
-                             fast_settings.warm_start_sigma, fill)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
         base = moved.result()
-        band = tested.result()
+        band = _band_share(band_fit.result(), cells, logs, fast_settings.warm_start_sigma, fill)
     top, measured_share = settings.share, None
     if band is not None:
         measured_share = band
@@ -226,18 +225,13 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     return estimate
 
 
-def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp, warm_sigma, fill=None):
-    """The prior's share that best predicts a band of held-out readings next to the blind region, or None.
+def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp):
+    """The band of held-out readings next to the blind region and the prior's moved fit there, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
     ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
-    test.  ``fast``'s prediction of them is the one its own continuation makes: where it fills the blind
-    region from the coarse grid (``fill``, a :class:`~.fast.BlindFill`), the converged fill's prediction
-    of the same band, which its test has made already; elsewhere its smooth continuation from the
-    other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
-    themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
-    solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
-    is the least-squares mix of the two predictions, in [0, 1].
+    test.  Returns ``(band, moved)``: the band's indices into ``cells`` and the ``(3, n)`` log values the
+    prior, fitted to the other readings and moved onto them (:func:`_moved_prior_log`), predicts there.
     """
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
@@ -246,12 +240,31 @@ def _band_share(prior, cells, values, sigma, settings, eps, logs, distance, ramp
         return None
     rest = np.ones(cells.size, dtype=bool)
     rest[band] = False
-    held = cells[band]
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
-                             eps, logs, held)
+                             eps, logs, cells[band])
+    return band, moved
+
+
+def _band_share(band_fit, cells, logs, warm_sigma, fill=None):
+    """The prior's share that best predicts the held-out band of ``band_fit`` (:func:`_band_prior`), or None.
+
+    ``fast``'s prediction of the band is the one its own continuation makes: where it fills the blind
+    region from the coarse grid (``fill``, a :class:`~.fast.BlindFill`), the converged fill's prediction
+    of the same band, which its test has made already; elsewhere its smooth continuation from the
+    other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
+    themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
+    solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
+    is the least-squares mix of the two predictions, in [0, 1]; None where no band could be held out.
+    """
+    if band_fit is None:
+        return None
+    band, moved = band_fit
+    held = cells[band]
     known = logs.reshape(3, -1)
     fast = _fast_band_prediction(fill, held)
     if fast is None:
+        rest = np.ones(cells.size, dtype=bool)
+        rest[band] = False
         fast = smooth_offset(cells[rest], known[:, cells[rest]], warm_sigma, held)
     y = known[:, held]
     d = moved - fast
