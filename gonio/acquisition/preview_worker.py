@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 #: region (:func:`~gonio.reconstruction.fast.coarse_fill`): the final table's error estimate reads the change
 #: from the last preview as a measure of how much a cell depends on the readings, which a fill the final
 #: table has and the preview lacks would swamp out of reach (dark-red-paint: estimated 5.7 dB low).
-PREVIEW_SETTINGS = FastSettings(iterations=12)
+PREVIEW_SETTINGS = FastSettings(iterations=12, weighted_iterations=None)
 #: The previews made in the background while the run measures skip that fill: its band test and coarse solve
 #: cost three to five times the preview, on the core the acquisition shares.  The last preview, made when the
 #: run has ended, is a full one.

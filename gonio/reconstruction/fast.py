@@ -85,6 +85,11 @@ class FastSettings:
     #: 1.2-1.9 dB; the median beat the 0.25, 0.75 and 0.9 quantiles).
     sigma_penalty: float = 0.05
     sigma_quantile: float = 0.5
+    #: ... and the solve runs this many iterations (None: ``iterations``):
+    #: the weighted step is not over-relaxed and needs more (tuning materials,
+    #: ``gonio demo`` at 5 %: 72 gained 0.55 dB mean over 36, worst -0.02,
+    #: best +1.34; 60 +0.44, 90 +0.62), for about a second more.
+    weighted_iterations: int | None = 72
     #: ... and a reading at least as precise as this quantile of them takes
     #: a full data step; a noisier one a step scaled by its inverse variance
     #: relative to it (a weighted least-squares step whose longest weight is
@@ -128,6 +133,10 @@ class FastSettings:
     coarse_band_max_share: float = 0.6
     coarse_test_factor: int = 3
     coarse_test_short: int = 50
+
+    def solve_iterations(self, weighted):
+        """Iterations of the fine solve: :attr:`weighted_iterations` where readings carry uncertainties."""
+        return self.weighted_iterations if weighted and self.weighted_iterations is not None else self.iterations
 
 
 #: Share of the stability bound of the over-relaxed step that is used.
@@ -436,7 +445,7 @@ def _solve(measured, logs, first, noise, settings, progress=None, sigma=None, st
     factor = settings.noise_penalty if weighted is None else settings.sigma_penalty
     final = max(settings.final_penalty * scale, factor * level)
     start = max(settings.start_penalty * scale, final)
-    penalties = np.geomspace(start, final, settings.iterations).astype(np.float32)
+    penalties = np.geomspace(start, final, settings.solve_iterations(weighted is not None)).astype(np.float32)
     weights = frequency_weights(settings.frequency_weight, measured.shape, step)
     relaxation = np.float32(settings.relaxation if noise == 0 and weighted is None else 1.0)
     estimate = _idct(coef)        # idct(c), exact up to rounding (coef is not needed again)

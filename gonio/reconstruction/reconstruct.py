@@ -126,7 +126,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     log_noise = float(noise)
     if method == "fast":
         settings = options.pop("settings", None) or FastSettings(**options)
-        report = None if progress is None else (lambda n: progress(n / settings.iterations))
+        count = settings.solve_iterations(_uncertain(sigma))
+        report = None if progress is None else (lambda n: progress(n / count))
         estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
                                         progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
     elif method in PRIOR_METHODS:
@@ -157,11 +158,17 @@ def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise
         if progress is not None:
             progress(1.0)
     else:
-        report = None if progress is None else (lambda n: progress(n / FastSettings().iterations))
+        count = FastSettings().solve_iterations(_uncertain(sigma))
+        report = None if progress is None else (lambda n: progress(n / count))
         estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
                                          sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
                                          settings=settings, progress=report, details=details)
     return estimate
+
+
+def _uncertain(sigma):
+    """Whether any reading carries an uncertainty (``fast`` then makes its weighted solve)."""
+    return sigma is not None and bool(np.any(sigma > 0))
 
 
 def log_sigma_table(cells, values, sigma, eps):
