@@ -107,6 +107,20 @@ def test_home_waits_until_idle_and_homed():
         rig.home(timeout=1)   # a LIMIT latched before homing is what HOME clears
 
 
+def test_home_refused_as_busy_waits_for_the_running_move_then_homes():
+    # a move an earlier host left running: the rig refuses HOME until it ends
+    with expected_protocol([("HOME", "RJ BUSY 0000 BUSY"), ("STATUS", "OK BUSY 0000"), ("STATUS", "OK IDLE 0000"),
+                            ("HOME", "OK BUSY 0001"), ("STATUS", "OK IDLE 0000")]) as rig:
+        rig.home(timeout=1)
+
+
+def test_home_refused_for_another_reason_is_device_rejected():
+    with expected_protocol([("HOME", "RJ IDLE 0008 FAULT")]) as rig:
+        with pytest.raises(DeviceRejected) as refused:
+            rig.home(timeout=1)
+    assert refused.value.reason == "FAULT"
+
+
 @pytest.mark.parametrize("flags, words", [("0004", "STALL"), ("0002", "LIMIT")])
 def test_home_ending_with_a_fault_is_a_device_fault(flags, words):
     with expected_protocol([("HOME", "OK BUSY 0001"), ("STATUS", f"OK IDLE {flags}")]) as rig:

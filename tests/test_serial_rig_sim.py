@@ -221,3 +221,22 @@ def test_a_stall_is_a_device_fault_naming_it(sims):
         rig.home()  # clears STALL
         rig.move_to(poses[3])
         assert not rig.status().faults
+
+
+def test_homing_waits_for_a_move_a_host_left_running(material_file):
+    """A host that dies mid-move leaves the rig BUSY, and the rig refuses HOME while BUSY: the next host's
+    home() waits for that move to end, then homes (a killed fly scan resumed in a new process met this)."""
+    proc, url = start_simulator(material_file, "--speed", "0.5", "--no-noise")  # a long move takes ~1 s
+    try:
+        with SerialRig(url) as first:
+            first.home()
+            first.start_move(Pose.from_degrees(170, 70, -140, 70))
+            assert first.status().busy
+        with SerialRig(url) as second:
+            assert second.status().busy  # the first host's move goes on without it
+            second.home()
+            status = second.status()
+            assert not status.busy and status.homed and not status.faults
+    finally:
+        stop_simulator(proc)
+        proc.stderr_log.close()

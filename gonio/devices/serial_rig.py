@@ -284,12 +284,25 @@ class SerialRig(Device):
             reply, _ = self._exchange("STATUS")
 
     def home(self, timeout=60.0):
-        """Home all axes; returns when IDLE and homed (DeviceFault, DeviceTimeout otherwise)."""
+        """Home all axes; returns when IDLE and homed (DeviceFault, DeviceTimeout otherwise).
+
+        A move still running (one a host that died mid-move left behind: the rig refuses HOME while BUSY)
+        is waited for first, within the same ``timeout``.
+        """
         timeout = 60.0 if timeout is None else float(timeout)
+        deadline = time.monotonic() + timeout
         self._position = None
-        first, _ = self._exchange("HOME")
+        try:
+            first, _ = self._exchange("HOME")
+        except DeviceRejected as refused:
+            if refused.reason != "BUSY":
+                raise
+            self.link.note("a move is still running: waiting for it to end before HOME")
+            running, _ = self._exchange("STATUS")
+            self._wait_idle(deadline, "the move running before homing", running, faults=Flag.NONE)
+            first, _ = self._exchange("HOME")
         # a latched LIMIT or STALL is what HOME clears: judge the flags once homing has ended
-        reply = self._wait_idle(time.monotonic() + timeout, "homing", first, faults=Flag.NONE)
+        reply = self._wait_idle(deadline, "homing", first, faults=Flag.NONE)
         if reply.flags & (Flag.LIMIT | Flag.STALL):
             raise self._fault(reply.flags, "homing")
         if Flag.NOT_HOMED in reply.flags:
