@@ -58,7 +58,7 @@ def test_the_band_test_keeps_the_short_fill_where_the_converged_one_predicts_the
     measured = _draw(0.05, blind_from=60)
     distance, _ = nearest_samples(measured)
     far = np.flatnonzero(VALID & (distance >= 6))
-    assert fast.converged_fill_predicts_better(measured, logs, far)
+    assert fast.fill_band_test(measured, logs, far).converged_better
     # A "converged" fill that is the short one plus a bias far from the readings predicts the edge worse.
     solve = fast._coarse_solve
 
@@ -67,7 +67,7 @@ def test_the_band_test_keeps_the_short_fill_where_the_converged_one_predicts_the
         return fill + (5.0 if iterations == settings.coarse_iterations else 0.0)
 
     monkeypatch.setattr(fast, "_coarse_solve", biased)
-    assert not fast.converged_fill_predicts_better(measured, logs, far)
+    assert not fast.fill_band_test(measured, logs, far).converged_better
     assert coarse_fill(measured, logs, distance) is None
 
 
@@ -76,7 +76,8 @@ def test_without_a_band_to_hold_out_the_coarse_fill_is_used():
     distance, _ = nearest_samples(measured)
     far = np.flatnonzero(VALID & (distance >= 6))
     assert band_readings(np.flatnonzero(measured), far, 10.0, max_share=0.6) is None
-    assert fast.converged_fill_predicts_better(measured, _smooth_log_table(), far)
+    assert fast.fill_band_test(measured, _smooth_log_table(), far) is None
+    assert fast.decide_coarse_fill(measured, _smooth_log_table(), distance) == fast.BlindFill(True, None)
 
 
 def test_the_band_holds_the_readings_next_to_the_far_cells_only():

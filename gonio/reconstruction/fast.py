@@ -378,13 +378,6 @@ def coarse_fill(measured, logs, distance, settings=FastSettings(), decision=None
     return _coarse_solve(measured, logs, settings.coarse_factor, settings.coarse_iterations, settings)
 
 
-def converged_fill_predicts_better(measured, logs, far, settings=FastSettings()):
-    """Whether the converged coarse fill predicts the readings next to the ``far`` flat cells better than a short
-    one; True where no band can be held out (:func:`fill_band_test`)."""
-    test = fill_band_test(measured, logs, far, settings)
-    return test is None or test.converged_better
-
-
 def fill_band_test(measured, logs, far, settings=FastSettings()):
     """The :class:`FillTest` of the readings next to the ``far`` flat cells, or None where no band can be held out.
 
