@@ -344,10 +344,11 @@ def test_the_prior_share_is_measured_against_fasts_own_continuation_of_the_band(
     settings = prior_fit.PriorSettings()
     ramp = np.clip((distance.reshape(-1)[geometric_valid_mask().reshape(-1)] - settings.near) / settings.ramp, 0, 1)
 
-    band_fit = prior_fit._band_prior(prior, cells, values, None, settings, eps, logs, distance, ramp)
+    band_fit = prior_fit._band_prior(prior, cells, values, None, settings, eps, logs, distance, ramp,
+                                     FastSettings().warm_start_sigma)
 
     def share(fill):
-        return prior_fit._band_share(band_fit, cells, logs, FastSettings().warm_start_sigma, fill)
+        return prior_fit._band_share(band_fit, logs, fill)
 
     proxy = share(None)
     assert proxy > 0.7  # the prior knows the material: it predicts the band better than a smooth continuation

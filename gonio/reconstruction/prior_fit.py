@@ -205,12 +205,13 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     # the share's last step, a comparison on the band, waits for fast's blind-region decision.
     with ThreadPoolExecutor(1, thread_name_prefix="gonio-prior-fit") as pool:
         moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
-        band_fit = pool.submit(_band_prior, prior, cells, values, sigma, settings, eps, logs, distance, ramp)
+        band_fit = pool.submit(_band_prior, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
+                               fast_settings.warm_start_sigma)
         fill = decide_coarse_fill(measured, logs, distance, fast_settings)
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
         base = moved.result()
-        band = _band_share(band_fit.result(), cells, logs, fast_settings.warm_start_sigma, fill)
+        band = _band_share(band_fit.result(), logs, fill)
     top, measured_share = settings.share, None
     if band is not None:
         measured_share = band
@@ -225,13 +226,17 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     return estimate
 
 
-def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp):
-    """The band of held-out readings next to the blind region and the prior's moved fit there, or None.
+def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp, warm_sigma):
+    """The band of held-out readings next to the blind region and both fits' predictions there, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
     ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
-    test.  Returns ``(band, moved)``: the band's indices into ``cells`` and the ``(3, n)`` log values the
-    prior, fitted to the other readings and moved onto them (:func:`_moved_prior_log`), predicts there.
+    test.  Returns ``(held, moved, smooth)``: the band's flat cells, the ``(3, n)`` log values the prior,
+    fitted to the other readings and moved onto them (:func:`_moved_prior_log`), predicts there, and
+    ``fast``'s smooth continuation of the other readings there (:func:`smooth_offset` of the readings
+    themselves, spread as its warm start spreads them): on the tuning materials the share it gives is
+    within 0.05 of the one a 12-iteration solve gives, and within 0.02 of the full-grid warm start's, at a
+    tenth of either's cost.
     """
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
@@ -240,33 +245,28 @@ def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp
         return None
     rest = np.ones(cells.size, dtype=bool)
     rest[band] = False
+    held = cells[band]
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
-                             eps, logs, cells[band])
-    return band, moved
+                             eps, logs, held)
+    smooth = smooth_offset(cells[rest], logs.reshape(3, -1)[:, cells[rest]], warm_sigma, held)
+    return held, moved, smooth
 
 
-def _band_share(band_fit, cells, logs, warm_sigma, fill=None):
+def _band_share(band_fit, logs, fill=None):
     """The prior's share that best predicts the held-out band of ``band_fit`` (:func:`_band_prior`), or None.
 
     ``fast``'s prediction of the band is the one its own continuation makes: where it fills the blind
     region from the coarse grid (``fill``, a :class:`~.fast.BlindFill`), the converged fill's prediction
-    of the same band, which its test has made already; elsewhere its smooth continuation from the
-    other readings, spread as its warm start spreads them (:func:`smooth_offset` of the readings
-    themselves): on the tuning materials the share it gives is within 0.05 of the one a 12-iteration
-    solve gives, and within 0.02 of the full-grid warm start's, at a tenth of either's cost.  The share
-    is the least-squares mix of the two predictions, in [0, 1]; None where no band could be held out.
+    of the same band, which its test has made already; elsewhere its smooth continuation.  The share is
+    the least-squares mix of the two predictions, in [0, 1]; None where no band could be held out.
     """
     if band_fit is None:
         return None
-    band, moved = band_fit
-    held = cells[band]
-    known = logs.reshape(3, -1)
+    held, moved, smooth = band_fit
     fast = _fast_band_prediction(fill, held)
     if fast is None:
-        rest = np.ones(cells.size, dtype=bool)
-        rest[band] = False
-        fast = smooth_offset(cells[rest], known[:, cells[rest]], warm_sigma, held)
-    y = known[:, held]
+        fast = smooth
+    y = logs.reshape(3, -1)[:, held]
     d = moved - fast
     norm = float(np.sum(d * d))
     return float(np.clip(np.sum(d * (y - fast)) / norm, 0.0, 1.0)) if norm > 0 else 0.0
