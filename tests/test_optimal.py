@@ -74,7 +74,7 @@ def test_condition_design_beats_random_draws(prior, reach):
     best = design_condition(prior, cells, components=4)
     randoms = [design_condition(prior, r, components=4) for r in _random_draws(reach, 8)]
     assert best < min(randoms), (best, randoms)
-    assert best < 10
+    assert best < 0.5 * np.median(randoms)
 
 
 def test_bad_requests_name_what_is_accepted(prior, reach):

@@ -130,6 +130,28 @@ def test_methods_give_a_finite_table_that_keeps_exact_readings(prior, tables, me
     np.testing.assert_allclose(table.reshape(-1, 3)[cells], values)
 
 
+def test_pca_fits_as_many_scaled_components_as_readings(prior, tables):
+    # Nielsen's reference fit: n readings fit the leading n components, scaled by their training standard
+    # deviations, so the ridge costs a component the database barely varies along more.
+    from gonio.reconstruction.prior_fit import pca_coefficients
+    from gonio.reconstruction.transforms import log_offsets
+
+    valid, cells, values = sample_reference(tables["rough-metal"], 0.01, seed=3)
+    eps = log_offsets(values)
+    few = pca_coefficients(prior, cells[:4], values[:4], eps=eps)
+    assert few.shape == (3, 6) and np.all(few[:, 4:] == 0) and np.all(few[:, :4] != 0)
+    position = valid_position(cells[:4])
+    scaled = prior.components[:4, position].T.astype(np.float64) * np.sqrt(prior.variances[:4])
+    target = prior.map_values(cells[:4], values[:4], eps) - prior.mean[position, None]
+    x = np.linalg.solve(scaled.T @ scaled + 0.03 * np.eye(4), scaled.T @ target)
+    np.testing.assert_allclose(few[:, :4], (x * np.sqrt(prior.variances[:4])[:, None]).T, rtol=1e-6)
+    many = pca_coefficients(prior, cells, values, eps=eps)
+    assert np.all(many != 0)
+    # a larger ridge pulls the coefficients towards the database's mean
+    pulled = pca_coefficients(prior, cells, values, ridge=100.0, eps=eps)
+    assert np.linalg.norm(pulled / np.sqrt(prior.variances)) < np.linalg.norm(many / np.sqrt(prior.variances))
+
+
 def test_prior_methods_need_a_prior_and_refuse_foreign_options(tables):
     valid, cells, values = sample_reference(tables["fabric"], 0.01)
     with pytest.raises(ValueError, match="needs a learned prior"):
@@ -326,6 +348,24 @@ def test_the_prior_share_is_measured_on_held_out_readings_and_fixed_without_them
     details = {}
     reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
     assert details["band_share"] is None and details["top_share"] == 0.5 and details["share"].max() == 0.5
+    assert details["share_test"] is None
+
+
+def test_with_a_few_dozen_readings_the_share_is_measured_by_cross_validation(prior, tables):
+    # 40 readings: the blind region is everywhere and fast's continuation of so few readings is poor.  Each
+    # fold of the readings is predicted from the others; a prior that knows the material earns the lion's
+    # share, and the table is closer to the truth than with the fixed share.
+    from gonio.reconstruction.prior_fit import PriorSettings
+
+    reference = tables["glossy-plastic"]
+    valid, cells, values = sample_reference(reference, 0.01, seed=4)
+    cells, values = cells[::280][:40], values[::280][:40]
+    details = {}
+    measured = reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
+    assert details["share_test"] == "holdout" and details["top_share"] == details["band_share"] > 0.7
+    fixed = reconstruct(cells, values, method="prior", prior=prior, valid=valid,
+                        prior_settings=PriorSettings(holdout_folds=0))
+    assert render_psnr(reference, measured) > render_psnr(reference, fixed) + 1
 
 
 def test_the_prior_share_is_measured_against_fasts_own_continuation_of_the_band(prior, tables):

@@ -4,10 +4,12 @@ With a few dozen readings, *which* cells are read matters.  The ``pca``
 fit (:mod:`.prior_fit`) solves ridge least squares for the coefficients of
 the prior's components from the rows ``Q_S`` of the component matrix at
 the measured cells; the cells decide how well that system is posed.
-:func:`optimal_cells` chooses them greedily, one cell at a time, by one of
-three criteria (``M = Q_S^T Q_S + eta I``, ``eta`` the ``pca`` fit's ridge:
-``ridge`` times the mean diagonal of ``Q_S^T Q_S`` expected for ``count``
-cells):
+Like that fit, the design works on the components scaled by their training
+standard deviations (``Q~ = Q diag(sqrt(var))``, Nielsen's scaled
+eigenvectors), so a direction the database hardly varies along counts
+little.  :func:`optimal_cells` chooses the cells greedily, one at a time,
+by one of three criteria (``M = Q~_S^T Q~_S + eta I``, ``eta`` the ``pca``
+fit's ridge):
 
 ``"iopt"`` (the default)
     An I-optimal design: each step adds the cell that most lowers
@@ -28,15 +30,15 @@ cells):
     A greedy D-optimal design: each step adds the cell that most raises
     ``log det M``, the one of largest ``x^T M^{-1} x``.
 
-Which is best was measured with the ``pca`` method on the eight tuning
-materials held out of the prior, at 20 and 100 cells, with a prior in the
-``log`` and one in the ``nielsen`` mapping.  ``"dopt"`` and
-``"condition"`` both chase the cells where the materials differ most (large
-``theta_d``, towards grazing), where the components also explain least:
-``"dopt"`` lost to random cells of the same number in all four cases,
-``"condition"`` in three.  ``"iopt"`` scored highest of the three in all
-four, beat random cells with the ``log`` prior (at 100 cells on every
-material) and matched them with the ``nielsen`` one.
+Which is best was measured with the ``pca`` fit on the eight tuning
+materials held out of the prior (docs/prior.md), against the mean of three
+draws of as many random cells.  At 20 cells ``"iopt"`` beat them by 1.2 dB
+(on 7 of the 8 materials, over every cell and over the reference rig's
+reach alike); ``"dopt"`` and ``"condition"`` lost to them by 0.6-2.6 dB:
+both chase the cells where the materials differ most (large ``theta_d``,
+towards grazing), where the components also explain least.  At 100 cells
+``"iopt"`` and random cells are level (-0.4 dB over every cell, +0.3 on
+the reachable ones).
 
 Only the leading ``components`` of the prior enter the design (default
 ``min(count, k)``).  The candidates are the valid cells inside ``allowed``
@@ -70,8 +72,8 @@ DEFAULT_CANDIDATES = {"iopt": 20_000, "condition": 4_000, "dopt": 50_000}
 CRITERIA = ("iopt", "condition", "dopt")
 #: ``"iopt"`` estimates the weighted mean over the valid cells on every this-many-th of them.
 _AVERAGE_STRIDE = 16
-#: The ridge of the D-optimal design relative to the mean diagonal of ``Q_S^T Q_S`` (the ``pca`` fit's).
-DEFAULT_RIDGE = 0.05
+#: The ridge of the designs on the scaled components: the ``pca`` fit's (``PriorSettings.ridge``).
+DEFAULT_RIDGE = 0.03
 #: Bisection steps of the secular equation (the ``"condition"`` criterion).
 _BISECTIONS = 16
 
@@ -119,9 +121,8 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
         Leading components of the prior in the design (default
         ``min(count, k)``; at most ``k``).
     ridge : float, optional
-        ``eta`` relative to the mean diagonal of ``Q_S^T Q_S`` for
-        ``count`` cells (default :data:`DEFAULT_RIDGE`, the ``pca`` fit's);
-        not used by ``"condition"``.
+        ``eta`` on the scaled components (default :data:`DEFAULT_RIDGE`,
+        the ``pca`` fit's); not used by ``"condition"``.
     candidates : int, optional
         Candidate cells scanned at most (default :data:`DEFAULT_CANDIDATES`).
     seed : int >= 0
@@ -139,7 +140,7 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
         limit = _check_int(candidates, "candidates", 1, 10 ** 8, "an integer >= 1")
     eta = DEFAULT_RIDGE if ridge is None else ridge
     if isinstance(eta, bool) or not isinstance(eta, (int, float, np.floating)) or not (0 < eta <= 1e6):
-        raise OptimalDesignError(f"ridge {ridge!r} is not a number > 0 (relative to the mean diagonal)")
+        raise OptimalDesignError(f"ridge {ridge!r} is not a number > 0 (a variance on the scaled components)")
     cells, position, total = _candidates(allowed, limit, seed)
     count = _check_int(count, "count", 1, max(total, 1),
                        f"a number of cells in 1..{total:,} (the allowed valid cells)")
@@ -149,24 +150,23 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
     if count > cells.size:
         raise OptimalDesignError(f"count {count} is more than the {cells.size:,} candidate cells scanned; "
                                  f"give candidates >= count")
-    x = np.ascontiguousarray(prior.components[:kc, position].T, dtype=np.float64)
+    x = np.ascontiguousarray(prior.components[:kc, position].T * _scale(prior, kc), dtype=np.float64)
     if criterion == "condition":
         chosen = _greedy_condition(x, count)
     else:
-        eta = _ridge(x, count, eta)
         chosen = _greedy_log_det(x, count, eta) if criterion == "dopt" else _greedy_average(
             x, count, eta, _weighted_second_moment(prior, kc))
     return cells[chosen].astype(np.int64)
 
 
-def _ridge(x, count, relative):
-    """The absolute ridge: ``relative`` times the mean diagonal of ``X_S^T X_S`` expected for ``count`` rows."""
-    return relative * count * float(np.einsum("ij,ij->i", x, x).mean()) / x.shape[1]
+def _scale(prior, kc):
+    """The training standard deviations of the leading ``kc`` components: what scales them for the design."""
+    return np.sqrt(np.asarray(prior.variances[:kc], dtype=np.float64))
 
 
 def _weighted_second_moment(prior, kc):
-    """``A = sum_c w_c q_c q_c^T`` (``k x k``) of the leading ``kc`` components over every 16th valid cell."""
-    q = np.asarray(prior.components[:kc, ::_AVERAGE_STRIDE], dtype=np.float64)
+    """``A = sum_c w_c q~_c q~_c^T`` (``k x k``) of the leading ``kc`` scaled components over every 16th valid cell."""
+    q = np.asarray(prior.components[:kc, ::_AVERAGE_STRIDE], dtype=np.float64) * _scale(prior, kc)[:, None]
     w = cosine_weights()[::_AVERAGE_STRIDE].astype(np.float64)
     return (q * w) @ q.T
 
@@ -259,31 +259,24 @@ def _greedy_condition(x, count):
 
 
 def design_log_det(prior, cells, components=None, ridge=DEFAULT_RIDGE):
-    """``log det(Q_S^T Q_S + eta I)`` of flat ``cells`` over the leading ``components`` (the ``"dopt"`` score).
-
-    ``eta`` is ``ridge`` times the mean diagonal ``trace(Q_S^T Q_S) / k`` of the cells themselves.
-    """
+    """``log det(Q~_S^T Q~_S + eta I)`` of flat ``cells`` over the leading scaled ``components`` (``"dopt"``)."""
     q = _rows(prior, cells, components)
-    normal = q.T @ q
-    eta = ridge * float(np.trace(normal)) / normal.shape[0]
-    return float(np.linalg.slogdet(normal + eta * np.eye(normal.shape[0]))[1])
+    return float(np.linalg.slogdet(q.T @ q + ridge * np.eye(q.shape[1]))[1])
 
 
 def design_mean_variance(prior, cells, components=None, ridge=DEFAULT_RIDGE):
-    """``trace(M^-1 A)`` of flat ``cells`` (the ``"iopt"`` score, lower is better; ``eta`` as :func:`design_log_det`).
+    """``trace(M^-1 A)`` of flat ``cells`` (the ``"iopt"`` score, lower is better).
 
     The cosine-weighted mean over the valid cells of the ridge fit's
     prediction variance, for unit noise, up to a constant factor.
     """
     q = _rows(prior, cells, components)
-    normal = q.T @ q
-    eta = ridge * float(np.trace(normal)) / normal.shape[0]
     target = _weighted_second_moment(prior, q.shape[1])
-    return float(np.trace(np.linalg.solve(normal + eta * np.eye(normal.shape[0]), target)))
+    return float(np.trace(np.linalg.solve(q.T @ q + ridge * np.eye(q.shape[1]), target)))
 
 
 def design_condition(prior, cells, components=None):
-    """The condition number of ``Q_S`` (flat ``cells`` x the leading ``components``): Nielsen's score."""
+    """The condition number of ``Q~_S`` (flat ``cells`` x the leading scaled ``components``): Nielsen's score."""
     return float(np.linalg.cond(_rows(prior, cells, components)))
 
 
@@ -294,4 +287,4 @@ def _rows(prior, cells, components):
     if np.any(position < 0):
         raise OptimalDesignError("a cell of the design lies below the horizon")
     kc = min(len(position), prior.n_components) if components is None else int(components)
-    return prior.components[:kc, position].T.astype(np.float64)
+    return prior.components[:kc, position].T.astype(np.float64) * _scale(prior, kc)

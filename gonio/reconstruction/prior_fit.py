@@ -50,8 +50,10 @@ class PriorSettings:
     benchmark's folds' test materials (docs/prior.md says which).
     """
 
-    #: ``pca``: the ridge ``eta`` relative to the mean diagonal of ``Q_S^T Q_S``.
-    ridge: float = 0.05
+    #: ``pca``: the ridge ``eta`` on the components scaled by their training standard deviations (Nielsen's
+    #: "scaled eigenvectors"), a noise variance in mapped units: chosen on the eight tuning materials at 20
+    #: cells (0.01 to 1 tried; 0.03 best over all cells, within 0.2 dB of the best on the reachable ones).
+    ridge: float = 0.03
     #: ``prior``: a reading's model error variance is this times the training residual at its cell ...
     residual_gain: float = 4.0
     #: ... and at least this (mapped log units squared).
@@ -83,6 +85,13 @@ class PriorSettings:
     #: region is everywhere) or fewer than ``band_min`` readings: there the fixed ``share`` holds.
     band_max_share: float = 0.3
     band_min: int = 200
+    #: With fewer than ``band_min`` readings (a budget of a few dozen cells: the blind region is everywhere and
+    #: ``fast``'s continuation of so few readings is poor) the share is measured by cross-validation instead:
+    #: each of this many random folds of the readings is held out in turn (0 or 1: the fixed ``share``).  On
+    #: the eight tuning materials at 20 optimal cells: +9.5 dB mean over the fixed share, all cells, and +9.8
+    #: on the reachable ones (at worst -1.0, beige-fabric over all cells).  At 0.1 % and 1 % it lost 0.6-0.8
+    #: dB mean to the fixed share, up to 2.6 (its smooth proxy of ``fast`` is poor there, ``fast`` is not).
+    holdout_folds: int = 5
     #: Where fewer than this share of the valid cells lie beyond ``near`` (5 % random over every cell: 0.3 %,
     #: each at most 2.4 steps beyond), the prior's fit is not made and the table is ``fast``'s: on the tuning
     #: materials the blend changed Metric 1 by under 0.001 dB there, for a fifth of a second of work.
@@ -98,12 +107,24 @@ def _design(prior, cells):
 
 
 def pca_coefficients(prior, cells, values, ridge=PriorSettings.ridge, eps=None):
-    """Coefficients ``(3, k)`` by Nielsen's ridge: ``min ||Q_S c - (y - mu_S)||^2 + eta ||c||^2`` per channel."""
+    """Coefficients ``(3, k)`` by Nielsen's ridge on the scaled components, per channel.
+
+    As in the paper's reference code: the components are scaled by their
+    training standard deviations, ``Q~ = Q diag(sqrt(var))``, only the
+    leading ``n`` of them are used for ``n`` readings, and ``min ||Q~_S x -
+    (y - mu_S)||^2 + eta ||x||^2`` is solved for ``x`` (``c = sqrt(var) x``;
+    the coefficients past ``n`` are 0).  The scaling is what makes the ridge
+    a prior: a component the database barely varies along costs more.
+    """
     position, q = _design(prior, cells)
     target = prior.map_values(cells, values, eps) - prior.mean[position, None]
-    normal = q.T @ q
-    eta = ridge * float(np.trace(normal)) / normal.shape[0]
-    return np.linalg.solve(normal + eta * np.eye(normal.shape[0]), q.T @ target).T
+    used = min(len(position), prior.n_components)
+    scale = np.sqrt(prior.variances[:used])
+    scaled = q[:, :used] * scale
+    x = np.linalg.solve(scaled.T @ scaled + ridge * np.eye(used), scaled.T @ target)
+    out = np.zeros((3, prior.n_components))
+    out[:, :used] = (x * scale[:, None]).T
+    return out
 
 
 def fit_coefficients(prior, cells, values, sigma=None, settings=PriorSettings(), eps=None):
@@ -183,8 +204,9 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     table's error where they are blended: ``"blended"`` (the flat cells),
     ``"share"`` (the prior's share there) and ``"disagreement"`` (``(3, n)``
     float32: how far the moved prior's log value lies from ``fast``'s),
-    ``"band_share"`` (the share the band measured, None without a test)
-    and ``"top_share"`` (the share used far from every reading): the error
+    ``"band_share"`` (the share the held-out readings measured, None
+    without a test), ``"share_test"`` (``"band"``, ``"holdout"`` or None:
+    which readings were held out) and ``"top_share"`` (the share used far from every reading): the error
     estimate's measure of the cells no reading shows
     (:mod:`gonio.acquisition.error_model`).  Empty arrays where nothing is blended.
     """
@@ -211,18 +233,23 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
         base = moved.result()
-        band = _band_share(band_fit.result(), logs, fill)
+        band_fit = band_fit.result()
+    band = _band_share(band_fit, logs, fill)
     top, measured_share = settings.share, None
     if band is not None:
         measured_share = band
-        top = float(np.clip(settings.band_gain * (band - settings.band_offset) / (1 - settings.band_offset), 0.0, 1.0))
+        top = band
+        if band_fit[3] == "band":
+            top = float(np.clip(settings.band_gain * (band - settings.band_offset) / (1 - settings.band_offset),
+                                0.0, 1.0))
     share = top * ramp[blended]
     flat = estimate.reshape(3, -1)
     here = flat[:, targets]
     flat[:, targets] = here + share.astype(np.float32) * (base - here)
     if details is not None:
         details.update(blended=targets, share=share, disagreement=np.abs(base - here).astype(np.float32),
-                       band_share=measured_share, top_share=top)
+                       band_share=measured_share, share_test=None if band_fit is None else band_fit[3],
+                       top_share=top)
     return estimate
 
 
@@ -230,26 +257,57 @@ def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     """The band of held-out readings next to the blind region and both fits' predictions there, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
-    ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
-    test.  Returns ``(held, moved, smooth)``: the band's flat cells, the ``(3, n)`` log values the prior,
+    ramp`` (:func:`~.blind_band.band_readings`); where there are too few or too many of them for a test,
+    the folds of :func:`_holdout_prior` instead (None without them).  Returns ``(held, moved, smooth,
+    kind)``: the band's flat cells, the ``(3, n)`` log values the prior,
     fitted to the other readings and moved onto them (:func:`_moved_prior_log`), predicts there, and
     ``fast``'s smooth continuation of the other readings there (:func:`smooth_offset` of the readings
     themselves, spread as its warm start spreads them): on the tuning materials the share it gives is
     within 0.05 of the one a 12-iteration solve gives, and within 0.02 of the full-grid warm start's, at a
-    tenth of either's cost.
+    tenth of either's cost; ``kind`` is ``"band"`` or ``"holdout"``.
     """
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
     band = band_readings(cells, np.flatnonzero(far), settings.band_width, settings.band_min, settings.band_max_share)
     if band is None:
-        return None
+        few = far.any() and cells.size < settings.band_min
+        return _holdout_prior(prior, cells, values, sigma, settings, eps, logs, warm_sigma) if few else None
+    held, moved, smooth = _held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, band)
+    return held, moved, smooth, "band"
+
+
+def _held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, held_out):
+    """``(held, moved, smooth)`` of the readings ``held_out`` (indices into ``cells``) predicted from the others."""
     rest = np.ones(cells.size, dtype=bool)
-    rest[band] = False
-    held = cells[band]
+    rest[held_out] = False
+    held = cells[held_out]
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
                              eps, logs, held)
     smooth = smooth_offset(cells[rest], logs.reshape(3, -1)[:, cells[rest]], warm_sigma, held)
     return held, moved, smooth
+
+
+def _holdout_prior(prior, cells, values, sigma, settings, eps, logs, warm_sigma):
+    """Every reading predicted by both fills from the others, fold by fold, where no band can be held out.
+
+    With fewer than :attr:`PriorSettings.band_min` readings the blind region
+    is everywhere, so no band at its edge can be held out; each of
+    :attr:`PriorSettings.holdout_folds` random folds of the readings is
+    instead, in turn, and the share is measured on all of them together.
+    Returns ``(held, moved, smooth, "holdout")`` with ``held`` sorted (as
+    :func:`_band_share` takes it), or None without folds.
+    """
+    folds = int(settings.holdout_folds)
+    if folds < 2 or cells.size < 2 * folds:
+        return None
+    order = np.random.default_rng(cells.size).permutation(cells.size)
+    parts = [_held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, np.sort(part))
+             for part in np.array_split(order, folds)]
+    held = np.concatenate([p[0] for p in parts])
+    at = np.argsort(held)
+    moved = np.concatenate([p[1] for p in parts], axis=1)[:, at]
+    smooth = np.concatenate([p[2] for p in parts], axis=1)[:, at]
+    return held[at], moved, smooth, "holdout"
 
 
 def _band_share(band_fit, logs, fill=None):
@@ -262,7 +320,7 @@ def _band_share(band_fit, logs, fill=None):
     """
     if band_fit is None:
         return None
-    held, moved, smooth = band_fit
+    held, moved, smooth = band_fit[:3]
     fast = _fast_band_prediction(fill, held)
     if fast is None:
         fast = smooth
