@@ -348,24 +348,25 @@ def test_the_prior_share_is_measured_on_held_out_readings_and_fixed_without_them
     details = {}
     reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
     assert details["band_share"] is None and details["top_share"] == 0.5 and details["share"].max() == 0.5
-    assert details["share_test"] is None
 
 
-def test_with_a_few_dozen_readings_the_share_is_measured_by_cross_validation(prior, tables):
-    # 40 readings: the blind region is everywhere and fast's continuation of so few readings is poor.  Each
-    # fold of the readings is predicted from the others; a prior that knows the material earns the lion's
-    # share, and the table is closer to the truth than with the fixed share.
+def test_with_a_few_dozen_readings_the_prior_takes_over_next_to_them(prior, tables):
+    # 40 readings: the blind region is everywhere and fast's continuation of so few readings is poor, so the
+    # prior's fit takes the whole share from one grid step out; the table is closer to the truth than with
+    # the dense budgets' half and half beyond three steps.
     from gonio.reconstruction.prior_fit import PriorSettings
 
     reference = tables["glossy-plastic"]
     valid, cells, values = sample_reference(reference, 0.01, seed=4)
     cells, values = cells[::280][:40], values[::280][:40]
     details = {}
-    measured = reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
-    assert details["share_test"] == "holdout" and details["top_share"] == details["band_share"] > 0.7
-    fixed = reconstruct(cells, values, method="prior", prior=prior, valid=valid,
-                        prior_settings=PriorSettings(holdout_folds=0))
-    assert render_psnr(reference, measured) > render_psnr(reference, fixed) + 1
+    sparse = reconstruct(cells, values, method="prior", prior=prior, valid=valid, details=details)
+    assert details["band_share"] is None and details["top_share"] == 1.0 and details["share"].max() == 1.0
+    assert np.isin(details["blended"], cells).sum() == 0 and details["blended"].size > 0.99 * valid.sum()
+    dense_rule = PriorSettings(sparse_share=PriorSettings.share, sparse_near=PriorSettings.near,
+                               sparse_ramp=PriorSettings.ramp)
+    dense = reconstruct(cells, values, method="prior", prior=prior, valid=valid, prior_settings=dense_rule)
+    assert render_psnr(reference, sparse) > render_psnr(reference, dense) + 1
 
 
 def test_the_prior_share_is_measured_against_fasts_own_continuation_of_the_band(prior, tables):

@@ -86,12 +86,14 @@ class PriorSettings:
     band_max_share: float = 0.3
     band_min: int = 200
     #: With fewer than ``band_min`` readings (a budget of a few dozen cells: the blind region is everywhere and
-    #: ``fast``'s continuation of so few readings is poor) the share is measured by cross-validation instead:
-    #: each of this many random folds of the readings is held out in turn (0 or 1: the fixed ``share``).  On
-    #: the eight tuning materials at 20 optimal cells: +9.5 dB mean over the fixed share, all cells, and +9.8
-    #: on the reachable ones (at worst -1.0, beige-fabric over all cells).  At 0.1 % and 1 % it lost 0.6-0.8
-    #: dB mean to the fixed share, up to 2.6 (its smooth proxy of ``fast`` is poor there, ``fast`` is not).
-    holdout_folds: int = 5
+    #: ``fast``'s continuation of so few readings is poor) the prior's share far away is ``sparse_share``, and it
+    #: takes over from ``sparse_near`` grid steps, blending in over ``sparse_ramp`` more.  On the eight tuning
+    #: materials at 20 optimal cells that gained 10.2 dB mean over ``share`` from ``near`` (every cell; 10.3
+    #: on the reachable ones), and beat a share measured by a five-fold hold-out of the readings on all 16
+    #: (+0.7 and +0.5 dB mean); at 100 it was level with the hold-out (+0.2, -0.0 dB).
+    sparse_share: float = 1.0
+    sparse_near: float = 1.0
+    sparse_ramp: float = 2.0
     #: Where fewer than this share of the valid cells lie beyond ``near`` (5 % random over every cell: 0.3 %,
     #: each at most 2.4 steps beyond), the prior's fit is not made and the table is ``fast``'s: on the tuning
     #: materials the blend changed Metric 1 by under 0.001 dB there, for a fifth of a second of work.
@@ -195,7 +197,10 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     blends in over :attr:`PriorSettings.ramp` more, up to a share measured
     on a band of held-out readings next to that region (see
     :attr:`PriorSettings.band_width`), or :attr:`PriorSettings.share` where
-    no band can be held out.  The fit is evaluated only at the valid
+    no band can be held out.  With fewer readings than a band needs
+    (:attr:`PriorSettings.band_min`, a budget of a few dozen cells) it
+    takes over nearer, with the share of :attr:`PriorSettings.sparse_share`.
+    The fit is evaluated only at the valid
     cells it blends into, on a second core while ``fast`` solves; where
     hardly any valid cell is that far from a reading
     (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
@@ -204,9 +209,8 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     table's error where they are blended: ``"blended"`` (the flat cells),
     ``"share"`` (the prior's share there) and ``"disagreement"`` (``(3, n)``
     float32: how far the moved prior's log value lies from ``fast``'s),
-    ``"band_share"`` (the share the held-out readings measured, None
-    without a test), ``"share_test"`` (``"band"``, ``"holdout"`` or None:
-    which readings were held out) and ``"top_share"`` (the share used far from every reading): the error
+    ``"band_share"`` (the share the band measured, None without a test)
+    and ``"top_share"`` (the share used far from every reading): the error
     estimate's measure of the cells no reading shows
     (:mod:`gonio.acquisition.error_model`).  Empty arrays where nothing is blended.
     """
@@ -214,7 +218,9 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
 
     distance, nearest = nearest_samples(measured)
     fast_settings = fast_settings or FastSettings()
-    ramp = np.clip((distance.reshape(-1)[_valid_flat()] - settings.near) / settings.ramp, 0.0, 1.0)
+    sparse = len(cells) < settings.band_min
+    near, width = (settings.sparse_near, settings.sparse_ramp) if sparse else (settings.near, settings.ramp)
+    ramp = np.clip((distance.reshape(-1)[_valid_flat()] - near) / width, 0.0, 1.0)
     blended = np.flatnonzero(ramp > 0)
     if blended.size <= settings.min_blended_share * ramp.size:
         if details is not None:
@@ -233,23 +239,18 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
         estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
                                         sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
         base = moved.result()
-        band_fit = band_fit.result()
-    band = _band_share(band_fit, logs, fill)
-    top, measured_share = settings.share, None
+        band = _band_share(band_fit.result(), logs, fill)
+    top, measured_share = (settings.sparse_share if sparse else settings.share), None
     if band is not None:
         measured_share = band
-        top = band
-        if band_fit[3] == "band":
-            top = float(np.clip(settings.band_gain * (band - settings.band_offset) / (1 - settings.band_offset),
-                                0.0, 1.0))
+        top = float(np.clip(settings.band_gain * (band - settings.band_offset) / (1 - settings.band_offset), 0.0, 1.0))
     share = top * ramp[blended]
     flat = estimate.reshape(3, -1)
     here = flat[:, targets]
     flat[:, targets] = here + share.astype(np.float32) * (base - here)
     if details is not None:
         details.update(blended=targets, share=share, disagreement=np.abs(base - here).astype(np.float32),
-                       band_share=measured_share, share_test=None if band_fit is None else band_fit[3],
-                       top_share=top)
+                       band_share=measured_share, top_share=top)
     return estimate
 
 
@@ -257,57 +258,26 @@ def _band_prior(prior, cells, values, sigma, settings, eps, logs, distance, ramp
     """The band of held-out readings next to the blind region and both fits' predictions there, or None.
 
     The band: the readings within :attr:`PriorSettings.band_width` of the valid cells beyond ``near +
-    ramp`` (:func:`~.blind_band.band_readings`); where there are too few or too many of them for a test,
-    the folds of :func:`_holdout_prior` instead (None without them).  Returns ``(held, moved, smooth,
-    kind)``: the band's flat cells, the ``(3, n)`` log values the prior,
+    ramp`` (:func:`~.blind_band.band_readings`); None where there are too few or too many of them for a
+    test.  Returns ``(held, moved, smooth)``: the band's flat cells, the ``(3, n)`` log values the prior,
     fitted to the other readings and moved onto them (:func:`_moved_prior_log`), predicts there, and
     ``fast``'s smooth continuation of the other readings there (:func:`smooth_offset` of the readings
     themselves, spread as its warm start spreads them): on the tuning materials the share it gives is
     within 0.05 of the one a 12-iteration solve gives, and within 0.02 of the full-grid warm start's, at a
-    tenth of either's cost; ``kind`` is ``"band"`` or ``"holdout"``.
+    tenth of either's cost.
     """
     far = np.zeros(distance.size, dtype=bool)
     far[_valid_flat()] = ramp >= 1.0
     band = band_readings(cells, np.flatnonzero(far), settings.band_width, settings.band_min, settings.band_max_share)
     if band is None:
-        few = far.any() and cells.size < settings.band_min
-        return _holdout_prior(prior, cells, values, sigma, settings, eps, logs, warm_sigma) if few else None
-    held, moved, smooth = _held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, band)
-    return held, moved, smooth, "band"
-
-
-def _held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, held_out):
-    """``(held, moved, smooth)`` of the readings ``held_out`` (indices into ``cells``) predicted from the others."""
+        return None
     rest = np.ones(cells.size, dtype=bool)
-    rest[held_out] = False
-    held = cells[held_out]
+    rest[band] = False
+    held = cells[band]
     moved = _moved_prior_log(prior, cells[rest], values[rest], None if sigma is None else sigma[rest], settings,
                              eps, logs, held)
     smooth = smooth_offset(cells[rest], logs.reshape(3, -1)[:, cells[rest]], warm_sigma, held)
     return held, moved, smooth
-
-
-def _holdout_prior(prior, cells, values, sigma, settings, eps, logs, warm_sigma):
-    """Every reading predicted by both fills from the others, fold by fold, where no band can be held out.
-
-    With fewer than :attr:`PriorSettings.band_min` readings the blind region
-    is everywhere, so no band at its edge can be held out; each of
-    :attr:`PriorSettings.holdout_folds` random folds of the readings is
-    instead, in turn, and the share is measured on all of them together.
-    Returns ``(held, moved, smooth, "holdout")`` with ``held`` sorted (as
-    :func:`_band_share` takes it), or None without folds.
-    """
-    folds = int(settings.holdout_folds)
-    if folds < 2 or cells.size < 2 * folds:
-        return None
-    order = np.random.default_rng(cells.size).permutation(cells.size)
-    parts = [_held_out_predictions(prior, cells, values, sigma, settings, eps, logs, warm_sigma, np.sort(part))
-             for part in np.array_split(order, folds)]
-    held = np.concatenate([p[0] for p in parts])
-    at = np.argsort(held)
-    moved = np.concatenate([p[1] for p in parts], axis=1)[:, at]
-    smooth = np.concatenate([p[2] for p in parts], axis=1)[:, at]
-    return held[at], moved, smooth, "holdout"
 
 
 def _band_share(band_fit, logs, fill=None):
@@ -320,7 +290,7 @@ def _band_share(band_fit, logs, fill=None):
     """
     if band_fit is None:
         return None
-    held, moved, smooth = band_fit[:3]
+    held, moved, smooth = band_fit
     fast = _fast_band_prediction(fill, held)
     if fast is None:
         fast = smooth
