@@ -104,3 +104,12 @@ def test_the_predicted_psnr_is_the_protocols_render_of_a_perturbed_table(table):
     assert predicted == pytest.approx(actual, abs=0.3)
     assert em.predicted_render_psnr(table, sd * 2, eps) < predicted - 5  # twice the error: about 6 dB less
     assert em.predicted_render_psnr(table, np.zeros_like(sd), eps) == float("inf")
+
+
+def test_distance_to_reach_is_zero_inside_and_grows_outside(reach):
+    distance = em.distance_to_reach(reach)
+    flat = reach.reshape(-1)
+    assert distance.shape == flat.shape and not distance.flags.writeable
+    assert np.all(distance[flat] == 0) and np.all(distance[~flat] >= 1)
+    np.testing.assert_allclose(distance, distance_transform_edt(~reach).reshape(-1))
+    assert em.distance_to_reach(reach) is distance  # cached: a run asks it at every table

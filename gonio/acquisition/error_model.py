@@ -44,8 +44,8 @@ from ..reconstruction.geometry import geometric_valid_mask
 from ..reconstruction.metrics import EXPOSURE_PERCENTILE, GAMMA, sphere_geometry
 from ..reconstruction.transforms import floored, to_log
 
-__all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", "edge_band", "log_eps",
-           "log_residuals", "log_sigma", "predicted_render_psnr", "residual_variance", "run_reach",
+__all__ = ["EDGE_WIDTH", "EXTRAPOLATION_GAIN", "INTERPOLATION_GAIN", "cell_sd", "distance_to_reach", "edge_band",
+           "log_eps", "log_residuals", "log_sigma", "predicted_render_psnr", "residual_variance", "run_reach",
            "table_psnr_estimate"]
 
 #: Width (grid steps) of the band of reachable cells next to the unreachable ones held out as extrapolation.
@@ -91,6 +91,14 @@ def log_sigma(values, sigma, eps):
     sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
     out = sigma / (floored(values, eps) + eps)
     return np.where(np.isfinite(out), out, 0.0)
+
+
+def distance_to_reach(reach):
+    """Flat ``(N_CELLS,)`` read-only grid distances of every cell to the bool mask ``reach`` (0 inside it).
+
+    Cached per mask: a run asks it of the same rig's reach at every table.
+    """
+    return _distance_to_reach(np.ascontiguousarray(reach, dtype=bool).tobytes())
 
 
 @functools.lru_cache(maxsize=4)
@@ -170,9 +178,8 @@ def cell_sd(measured, measured_sd, reach, interpolation, extrapolation, *, measu
     power = EXTRAPOLATION_POWER if extrapolation_power is None else extrapolation_power
     floor = EXTRAPOLATION_FLOOR if extrapolation_floor is None else extrapolation_floor
     valid = geometric_valid_mask().reshape(-1)
-    reach = np.ascontiguousarray(reach, dtype=bool)
-    distance = _distance_to_reach(reach.tobytes())
-    reach = reach.reshape(-1)
+    distance = distance_to_reach(reach)
+    reach = np.asarray(reach, dtype=bool).reshape(-1)
     s_int = interpolation_gain * np.sqrt(max(float(interpolation), 0.0))
     s_ext = extrapolation_gain * np.sqrt(max(float(extrapolation), floor, 0.0))
     sd = np.zeros(valid.size)

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..reconstruction.geometry import geometric_valid_mask
-from .error_model import _distance_to_reach, log_eps, log_residuals, log_sigma, predicted_render_psnr
+from .error_model import distance_to_reach, log_eps, log_residuals, log_sigma, predicted_render_psnr
 
 __all__ = ["FinalGains", "SPREAD_WIDTH", "final_error_sd", "final_table_estimate", "held_out_squares"]
 
@@ -117,7 +117,7 @@ def final_error_sd(table, preview, cells, values, sigma, reach, residuals, detai
     """
     valid = geometric_valid_mask().reshape(-1)
     reach = np.ascontiguousarray(reach, dtype=bool)
-    distance = _distance_to_reach(reach.tobytes())
+    distance = distance_to_reach(reach)
     flat_reach = reach.reshape(-1)
     eps = log_eps(values)
     cells = np.asarray(cells, dtype=np.int64)
