@@ -61,6 +61,7 @@ import numpy as np
 from ..errors import GonioError
 from .grid import GRID_SHAPE
 from .prior import _valid_flat, cosine_weights
+from .prior_fit import PriorSettings
 
 __all__ = ["CRITERIA", "DEFAULT_CANDIDATES", "OptimalDesignError", "design_condition", "design_log_det",
            "design_mean_variance", "optimal_cells"]
@@ -72,8 +73,8 @@ DEFAULT_CANDIDATES = {"iopt": 20_000, "condition": 4_000, "dopt": 50_000}
 CRITERIA = ("iopt", "condition", "dopt")
 #: ``"iopt"`` estimates the weighted mean over the valid cells on every this-many-th of them.
 _AVERAGE_STRIDE = 16
-#: The ridge of the designs on the scaled components: the ``pca`` fit's (``PriorSettings.ridge``).
-DEFAULT_RIDGE = 0.03
+#: The ridge of the designs on the scaled components: the ``pca`` fit's.
+DEFAULT_RIDGE = PriorSettings.ridge
 #: Bisection steps of the secular equation (the ``"condition"`` criterion).
 _BISECTIONS = 16
 
@@ -150,7 +151,7 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
     if count > cells.size:
         raise OptimalDesignError(f"count {count} is more than the {cells.size:,} candidate cells scanned; "
                                  f"give candidates >= count")
-    x = np.ascontiguousarray(prior.components[:kc, position].T * _scale(prior, kc), dtype=np.float64)
+    x = _scaled_rows(prior, position, kc)
     if criterion == "condition":
         chosen = _greedy_condition(x, count)
     else:
@@ -162,6 +163,11 @@ def optimal_cells(prior, count, allowed=None, *, components=None, ridge=None, ca
 def _scale(prior, kc):
     """The training standard deviations of the leading ``kc`` components: what scales them for the design."""
     return np.sqrt(np.asarray(prior.variances[:kc], dtype=np.float64))
+
+
+def _scaled_rows(prior, position, kc):
+    """``Q~`` ``(len(position), kc)`` float64, C order: the leading ``kc`` scaled components at valid ``position``."""
+    return np.ascontiguousarray(prior.components[:kc, position].T * _scale(prior, kc), dtype=np.float64)
 
 
 def _weighted_second_moment(prior, kc):
@@ -287,4 +293,4 @@ def _rows(prior, cells, components):
     if np.any(position < 0):
         raise OptimalDesignError("a cell of the design lies below the horizon")
     kc = min(len(position), prior.n_components) if components is None else int(components)
-    return prior.components[:kc, position].T.astype(np.float64) * _scale(prior, kc)
+    return _scaled_rows(prior, position, kc)
