@@ -17,6 +17,16 @@ def test_sensor_trial_with_auto_exposure_on_the_reachable_cells():
     assert record["render_psnr"] > 30
 
 
+def test_sensor_trial_at_the_ideal_exposure_measures_every_sampled_cell():
+    result = run_gonio("trial", "--builtin", "fabric", "--rate", "0.02", "--sensor", "default",
+                       "--exposure", "ideal", "--max-exposure-ms", "200", "--method", "fast", "--json")
+    assert result.returncode == 0, result.stderr
+    record = strict_json(result.stdout)
+    assert record["exposure"] == "ideal" and "measured_share" not in record and "rig_hours" not in record
+    assert 0 < record["mean_exposure_ms"] <= 200
+    assert record["samples"] == round(0.02 * 1_111_432)
+
+
 def test_sensor_trial_ignoring_the_noise_says_so():
     result = run_gonio("trial", "--builtin", "fabric", "--rate", "0.02", "--sensor", "default",
                        "--exposure", "5", "--ignore-noise")
@@ -30,7 +40,7 @@ def test_sensor_trial_ignoring_the_noise_says_so():
     (["--sensor", "default", "--noise", "0.01"], "either --noise or --sensor"),
     (["--sensor", "default", "--method", "paper"], "--method fast"),
     (["--sensor", "default", "--exposure", "10", "--max-exposure-ms", "50"], "caps --exposure auto"),
-    (["--sensor", "default", "--exposure", "soon"], "neither 'auto' nor a number"),
+    (["--sensor", "default", "--exposure", "soon"], "is not 'auto', 'ideal' or a number of ms"),
     (["--sensor", "default", "--exposure", "0"], "outside (0, 60000]"),
     (["--sensor", "default", "--exposure", "auto", "--max-exposure-ms", "-1"], "max exposure"),
     (["--sensor", "lab"], "invalid choice"),

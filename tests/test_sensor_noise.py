@@ -45,9 +45,9 @@ def test_the_reference_noise_is_shared_by_every_reading():
     assert np.std(offsets) > 0.002
 
 
-def test_auto_exposure_fills_the_brightest_channel_to_the_target_within_the_cap():
+def test_ideal_exposure_fills_the_brightest_channel_to_the_target_within_the_cap():
     truth = np.array([[0.01, 0.02, 0.03], [5.0, 1.0, 0.5], [1e-6, 1e-6, 1e-6]])
-    values, sigma, ms = _read(truth, "auto", max_exposure_ms=500.0)
+    values, sigma, ms = _read(truth, "ideal", max_exposure_ms=500.0)
     cos = incoming_cosine(np.array([CELL]))[0]
     brightest = DEFAULT_LAMP * truth.max(axis=1) * cos * ms
     assert brightest[1] == pytest.approx(AUTO_TARGET * (DEFAULT_FULL_WELL - 100), rel=1e-9)
@@ -68,7 +68,7 @@ def test_bad_exposures_are_refused(text):
 
 
 def test_exposure_policy_spellings():
-    assert check_exposure("AUTO") == "auto"
+    assert check_exposure("IDEAL") == "ideal"
     assert check_exposure("12.5") == 12.5
     with pytest.raises(SensorNoiseError, match="max exposure"):
-        check_exposure("auto", max_exposure_ms=0)
+        check_exposure("ideal", max_exposure_ms=0)

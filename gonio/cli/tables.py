@@ -81,12 +81,18 @@ SENSORS = ("default",)
 
 
 def exposure_policy(text):
-    """``auto`` or a number of ms in (0, 60000]."""
+    """``auto`` (a run's policy), ``ideal`` or a number of ms in (0, 60000]."""
     from ..reconstruction.sensor_noise import SensorNoiseError, check_exposure
 
+    if str(text).strip().lower() == "auto":
+        return "auto"
     try:
         return check_exposure(str(text))
     except SensorNoiseError as error:
+        try:
+            float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"exposure {text!r} is not 'auto', 'ideal' or a number of ms") from None
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
@@ -97,8 +103,8 @@ def max_exposure(text):
     try:
         value = check_exposure(str(text))
     except SensorNoiseError:
-        value = "auto"
-    if value == "auto":
+        value = None
+    if not isinstance(value, float):
         raise argparse.ArgumentTypeError(f"max exposure {text!r} is not a number of ms in (0, {MAX_EXPOSURE_MS:g}]")
     return value
 
@@ -114,9 +120,13 @@ def add_trial(sub):
                "Gaussian noise drawn with numpy.random.default_rng(SEED)) and SIGMA is declared to the "
                "reconstructor. With --sensor default each sampled value is read through the rig's sensor "
                "model instead (lamp reference, shot and read noise, dark subtraction) at --exposure MS "
-               "(fixed) or --exposure auto (the policy's ideal: each reading's exposure chosen from the true "
-               "signal to fill half the full well, capped at --max-exposure-ms), and each reading's standard "
-               "deviation is given to the reconstructor (--ignore-noise: the readings are treated as exact). "
+               "(fixed), --exposure auto (a run's own policy and time budget, as gonio demo measures: the draw "
+               "is planned on --rig, default the reference rig, so only the cells it reaches are measured, in "
+               "the plan's order, each exposure chosen from the readings before it; with --seed 0 the readings "
+               "are those gonio demo at the same rate stores) or --exposure ideal (each reading's exposure "
+               "chosen from the true signal to fill half the full well, no budget), and each reading's "
+               "standard deviation is given to the reconstructor (--ignore-noise: the readings are treated as "
+               "exact). "
                "--reachable-only keeps the sampled cells the default rig can reach, as gonio demo measures. "
                "The score is always against the clean reference. " + JSON_NOTE)
     p.add_argument("reference", metavar="REFERENCE.binary", nargs="?",
@@ -141,10 +151,14 @@ def add_trial(sub):
                    help="relative Gaussian noise of each reading (default 0: exact readings)")
     p.add_argument("--sensor", choices=SENSORS, default=None,
                    help="read the samples through this sensor model (default: the simulator's sensor)")
-    p.add_argument("--exposure", type=exposure_policy, default=None, metavar="MS|auto",
-                   help="with --sensor: a fixed exposure in ms (default 10) or auto")
+    p.add_argument("--exposure", type=exposure_policy, default=None, metavar="MS|auto|ideal",
+                   help="with --sensor: a fixed exposure in ms (default 10), auto (a run's policy on a plan, "
+                        "within its time budget) or ideal (from the true signal, no budget)")
     p.add_argument("--max-exposure-ms", type=max_exposure, default=None, metavar="MS",
-                   help="with --sensor --exposure auto: the longest exposure (default 1000)")
+                   help="with --sensor --exposure auto or ideal: the longest exposure (default 1000)")
+    p.add_argument("--exposure-target", type=options.exposure_target, default=None, metavar="SHARE",
+                   help="with --sensor --exposure auto: the share of full well aimed at (default 0.5)")
+    options.add_budget_option(p)
     p.add_argument("--ignore-noise", action="store_true",
                    help="with --sensor: treat the readings as exact (no per-reading uncertainty)")
     p.add_argument("--reachable-only", action="store_true",
@@ -175,11 +189,16 @@ def _reference(args):
 
 
 def _sensor_options(args):
-    """The keyword arguments of :func:`run_trial` for the sensor flags; refuses flags that do not fit."""
+    """The keyword arguments of :func:`run_trial` for the sensor flags; refuses flags that do not fit.
+
+    ``--exposure auto`` gives ``planned``: the plan to make of the trial's draw (:func:`_planned_readings`).
+    """
     from ..reconstruction.sensor_noise import DEFAULT_MAX_EXPOSURE_MS, SensorFigures
     from ..reconstruction.trial import DEFAULT_TRIAL_EXPOSURE_MS
 
     given = [flag for flag, value in (("--exposure", args.exposure), ("--max-exposure-ms", args.max_exposure_ms),
+                                      ("--exposure-target", args.exposure_target),
+                                      ("--exposure-budget", args.exposure_budget),
                                       ("--ignore-noise", args.ignore_noise or None)) if value is not None]
     if args.sensor is None:
         if given:
@@ -190,11 +209,32 @@ def _sensor_options(args):
     if args.method not in ("fast", "prior"):
         raise UsageError("--sensor needs --method fast or prior (per-reading uncertainties are weighed by those)")
     exposure = DEFAULT_TRIAL_EXPOSURE_MS if args.exposure is None else args.exposure
-    if args.max_exposure_ms is not None and exposure != "auto":
-        raise UsageError("--max-exposure-ms caps --exposure auto; with a fixed exposure leave it out")
+    if args.max_exposure_ms is not None and not isinstance(exposure, str):
+        raise UsageError("--max-exposure-ms caps --exposure auto or ideal; with a fixed exposure leave it out")
+    for flag, value in (("--exposure-target", args.exposure_target), ("--exposure-budget", args.exposure_budget)):
+        if value is not None and exposure != "auto":
+            raise UsageError(f"{flag} is for --exposure auto (a run's policy), not --exposure {exposure}")
+    if exposure == "auto":
+        if args.reachable_only and args.rig not in (None, "default"):
+            raise UsageError("--reachable-only measures the default rig's reach; with --rig leave it out")
+        return dict(planned=dict(exposure="auto", max_exposure_ms=args.max_exposure_ms,
+                                 exposure_target=args.exposure_target, exposure_budget=args.exposure_budget),
+                    weigh=not args.ignore_noise)
     cap = DEFAULT_MAX_EXPOSURE_MS if args.max_exposure_ms is None else args.max_exposure_ms
     return dict(sensor=SensorFigures.default(), exposure=exposure, max_exposure_ms=cap,
                 weigh=not args.ignore_noise)
+
+
+def _planned_readings(reference, args, rig, exposure):
+    """``readings=`` of :func:`run_trial` for ``--exposure auto``: the trial's draw planned on ``rig`` and read
+    as a run on the simulator (``gonio sim --seed SEED``) reads it (:mod:`gonio.acquisition.offline_run`)."""
+    from ..acquisition.offline_run import PlannedReadings
+    from ..acquisition.planner import make_plan
+    from ..reconstruction.sampling import DEFAULT_BLOCK
+
+    block = DEFAULT_BLOCK if args.block is None else args.block
+    plan = make_plan(args.rate, args.seed, block=block, rig=rig, **exposure)
+    return PlannedReadings(reference, plan, seed=args.seed)
 
 
 def _rig(name):
@@ -213,11 +253,15 @@ def cmd_trial(args):
     check_output(args.png)
     args.method, prior = options.method_and_prior(args)
     extra = _sensor_options(args)
+    planned = extra.pop("planned", None)
     if prior is not None:
         extra["prior"] = prior
-    if args.reachable_only or args.rig is not None:
-        extra["measurable"] = _rig(args.rig).reachable_mask()
+    if args.reachable_only or args.rig is not None or planned is not None:
+        rig = _rig(args.rig)
+        extra["measurable"] = rig.reachable_mask()
     reference, material = _reference(args)
+    if planned is not None:
+        extra["readings"] = _planned_readings(reference, args, rig, planned)
     with common.fraction_bar(f"{args.method} {percent(args.rate)}") as progress:
         try:
             record, table = run_trial(reference, args.rate, seed=args.seed, method=args.method,
@@ -229,9 +273,12 @@ def cmd_trial(args):
         write_merl(args.output, table)
     noise = f", noise {args.noise:g}" if args.noise else ""
     if args.sensor:
-        exposure = "auto exposure" if record["exposure"] == "auto" else f"{record['exposure']:g} ms"
+        exposure = (f"{record['exposure']} exposure" if isinstance(record["exposure"], str)
+                    else f"{record['exposure']:g} ms")
+        if "rig_hours" in record:
+            exposure += f" ({record['rig_hours']:.2f} rig hours)"
         noise = f", sensor {args.sensor} at {exposure}{'' if record['weighted'] else ', noise ignored'}"
-    if args.reachable_only or args.rig is not None:
+    if "measurable" in extra:
         noise += f", reachable only ({record['measured_share']:.0%} of the sampled cells)"
     if args.png:
         title = (f"{material}: {args.method}, {percent(args.rate)} sampling "

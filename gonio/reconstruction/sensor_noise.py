@@ -8,15 +8,17 @@ noise on both, dark subtraction, the normalisation, and a standard
 deviation per channel as the run would report it::
 
     from gonio.reconstruction.sensor_noise import SensorFigures, sensor_readings
-    values, sigma, exposure = sensor_readings(truth, cells, SensorFigures.default(), "auto", rng)
+    values, sigma, exposure = sensor_readings(truth, cells, SensorFigures.default(), "ideal", rng)
 
 The exposure policy is a fixed number of milliseconds (every reading at the
 same exposure, as a run without exposure control takes them) or
-``"auto"``: the policy's *ideal*, the exposure that puts the brightest
-channel of the **true** signal at :data:`AUTO_TARGET` of full well, capped at
-``max_exposure_ms`` (a real policy only knows nearby readings or an
-estimate, so it does a little worse).  A reading that would saturate is
-taken again at a quarter of the exposure, as the run loop does.
+``"ideal"``: the exposure that puts the brightest channel of the **true**
+signal at :data:`AUTO_TARGET` of full well, capped at ``max_exposure_ms``,
+with no time budget.  A run's own policy (``auto``) knows only the readings
+before and spends a budget, so it does worse; it needs a plan's order and
+lives above this layer (:mod:`gonio.acquisition.offline_run`, ``gonio trial
+--exposure auto``).  A reading that would saturate is taken again at a
+quarter of the exposure, as the run loop does.
 
 This module holds the sensor's documented default figures (the
 simulator's: :data:`DEFAULT_LAMP` counts per ms, :data:`DEFAULT_DARK`,
@@ -39,7 +41,7 @@ from .geometry import incoming_cosine
 __all__ = ["SensorFigures", "SensorNoiseError", "sensor_readings", "reading_sigma", "signal_variance", "check_exposure",
            "DEFAULT_LAMP", "DEFAULT_DARK", "DEFAULT_FULL_WELL", "DEFAULT_READ_NOISE",
            "DEFAULT_ELECTRONS_PER_COUNT", "AUTO_TARGET", "DEFAULT_MAX_EXPOSURE_MS",
-           "DEFAULT_REFERENCE_EXPOSURE_MS", "MAX_EXPOSURE_MS"]
+           "DEFAULT_REFERENCE_EXPOSURE_MS", "IDEAL", "MAX_EXPOSURE_MS"]
 
 #: Lamp signal, counts per ms at gain 1, every channel (what ``REF`` reads above dark).
 DEFAULT_LAMP = 5000.0
@@ -51,9 +53,11 @@ DEFAULT_FULL_WELL = 1_000_000.0
 DEFAULT_READ_NOISE = 5.0
 #: Electrons per count at gain 1 (shot variance in counts = gain * signal / this).
 DEFAULT_ELECTRONS_PER_COUNT = 1.0
-#: Share of full well the ``auto`` policy aims the brightest channel at.
+#: The exposure policy of :func:`sensor_readings` that reads every cell at its ideal exposure.
+IDEAL = "ideal"
+#: Share of full well the ``ideal`` policy aims the brightest channel at.
 AUTO_TARGET = 0.5
-#: Default cap of the ``auto`` policy's exposure, ms.
+#: Default cap of the ``ideal`` policy's exposure, ms.
 DEFAULT_MAX_EXPOSURE_MS = 1000.0
 #: Exposure of the lamp reference a run takes, ms.
 DEFAULT_REFERENCE_EXPOSURE_MS = 10.0
@@ -83,20 +87,20 @@ class SensorFigures:
 
 
 def check_exposure(exposure, max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS):
-    """``"auto"`` or a float of ms in (0, :data:`MAX_EXPOSURE_MS`]; :class:`SensorNoiseError` otherwise."""
+    """``"ideal"`` or a float of ms in (0, :data:`MAX_EXPOSURE_MS`]; :class:`SensorNoiseError` otherwise."""
     if not (np.isfinite(max_exposure_ms) and 0 < max_exposure_ms <= MAX_EXPOSURE_MS):
         raise SensorNoiseError(f"max exposure {max_exposure_ms!r} ms is outside (0, {MAX_EXPOSURE_MS:g}]")
     if isinstance(exposure, str):
-        if exposure.strip().lower() == "auto":
-            return "auto"
+        if exposure.strip().lower() == IDEAL:
+            return IDEAL
         try:
             exposure = float(exposure)
         except ValueError:
-            raise SensorNoiseError(f"exposure {exposure!r} is neither 'auto' nor a number of ms") from None
+            raise SensorNoiseError(f"exposure {exposure!r} is neither 'ideal' nor a number of ms") from None
     value = float(exposure)
     if not (np.isfinite(value) and 0 < value <= MAX_EXPOSURE_MS):
         raise SensorNoiseError(f"exposure {exposure!r} ms is outside (0, {MAX_EXPOSURE_MS:g}]; "
-                               "give a number of ms or 'auto'")
+                               "give a number of ms or 'ideal'")
     return value
 
 
@@ -132,7 +136,7 @@ def sensor_readings(truth, cells, sensor, exposure, rng, *, max_exposure_ms=DEFA
         Their flat grid indices (for ``cos theta_i``).
     sensor : SensorFigures or an object with ``read_noise`` and ``electrons_per_count``
         (the lamp, dark and full well then take the defaults).
-    exposure : ``"auto"`` or float ms
+    exposure : ``"ideal"`` or float ms
     rng : numpy.random.Generator
     max_exposure_ms, reference_exposure_ms : float
     gain : float
@@ -155,7 +159,7 @@ def sensor_readings(truth, cells, sensor, exposure, rng, *, max_exposure_ms=DEFA
     ref_true = gain * reference_exposure_ms * lamp
     ref_signal = ref_true + np.sqrt(signal_variance(ref_true, gain, sensor)) * rng.standard_normal(3)
     rate = gain * lamp * truth * cos[:, None]                       # counts per ms above dark
-    if exposure == "auto":
+    if exposure == IDEAL:
         brightest = np.maximum(rate.max(axis=1), 1e-300)
         ms = np.minimum(AUTO_TARGET * (full_well - dark) / brightest, max_exposure_ms)
     else:

@@ -10,9 +10,11 @@ call to answer "how well would gonio do on this material at this rate?":
    (relative Gaussian noise, drawn by ``numpy.random.default_rng(seed)``)
    and the reconstructor is told the noise level; or, with a ``sensor``
    (:mod:`.sensor_noise`), each reading goes through the rig's sensor
-   model at a fixed or ``"auto"`` exposure and the reconstructor gets the
-   per-reading standard deviations (``weigh=True``) or treats the readings
-   as exact (``weigh=False``);
+   model at a fixed or its ``"ideal"`` exposure, or with ``readings`` (e.g.
+   :class:`gonio.acquisition.offline_run.PlannedReadings`: a run's plan and
+   exposure policy) as that says; the reconstructor gets the per-reading
+   standard deviations (``weigh=True``) or treats the readings as exact
+   (``weigh=False``);
    ``measurable`` restricts the sampled cells to those a rig can reach;
 3. the table is reconstructed on the reference's valid cells and
    4. scored against the *clean* reference with the three metrics of
@@ -122,7 +124,8 @@ def _sensor_noise(cells, values, seed, sensor, exposure, max_exposure_ms):
 
 def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOISE,
               block=None, progress=None, *, sensor=None, exposure=DEFAULT_TRIAL_EXPOSURE_MS,
-              max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS, weigh=True, measurable=None, cells=None, **options):
+              max_exposure_ms=DEFAULT_MAX_EXPOSURE_MS, weigh=True, measurable=None, cells=None, readings=None,
+              **options):
     """Sample, reconstruct and score one table.
 
     Parameters
@@ -148,13 +151,20 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         Called with the fraction of the reconstruction done.
     sensor : :class:`~.sensor_noise.SensorFigures`-like, optional
         Read the sampled cells through this sensor model (not with ``noise``).
-    exposure : ``"auto"`` or float ms
+    exposure : ``"ideal"`` or float ms
         The sensor trial's exposure policy (:mod:`.sensor_noise`).
     max_exposure_ms : float
-        Cap of the ``auto`` policy.
+        Cap of the ``ideal`` policy.
     weigh : bool
-        Give the sensor readings' standard deviations to the reconstructor
-        (True) or treat the readings as exact (False).
+        Give the readings' standard deviations (of ``sensor`` or
+        ``readings``) to the reconstructor (True) or treat the readings as
+        exact (False).
+    readings : callable, optional
+        ``readings(cells) -> (cells, values, sigma, extra)``: how the sampled
+        (and measurable) cells are read, instead of exactly or through
+        ``sensor``: the cells it read (each once, a subset of those given),
+        their values and standard deviations, and what the record should say
+        about how (a dict).
     measurable : bool array ``(90, 90, 180)``, optional
         Only sampled cells inside it are measured (e.g. a rig's reach).
     cells : int array, optional
@@ -171,8 +181,9 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         measured), ``seconds`` (reconstruction wall time only), ``method``,
         ``rate``, ``seed``, ``noise``, ``block`` (the sampling block, as
         ``"10x10x10"``), for ``paper`` ``paper_block``, and for a sensor
-        trial ``exposure`` (``"auto"`` or ms), ``mean_exposure_ms``,
-        ``weighted`` and ``median_sigma`` (median relative sd of a reading).
+        trial ``exposure`` (``"ideal"`` or ms), ``mean_exposure_ms``,
+        ``weighted`` and ``median_sigma`` (median relative sd of a reading);
+        with ``readings``, its ``extra`` and ``weighted``.
     table : array ``(90, 90, 180, 3)``
         The reconstruction.
     """
@@ -180,8 +191,8 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         raise ValueError(f"method {method!r} is unknown; choose one of {', '.join(METHODS)}")
     if method == "paper":
         options.setdefault("block", DEFAULT_PAPER_BLOCK if block is None else block)
-    if sensor is not None and noise:
-        raise ValueError("give either a relative noise or a sensor model, not both")
+    if sum(x is not None for x in (sensor, readings)) + bool(noise) > 1:
+        raise ValueError("give one of a relative noise, a sensor model and readings, not several")
     if sensor is not None:
         exposure = check_exposure(exposure, max_exposure_ms)
     block = DEFAULT_BLOCK if block is None else tuple(int(b) for b in block)
@@ -205,6 +216,9 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         relative = sigma / np.maximum(np.abs(values), 1e-12)
         extra = dict(exposure=exposure, mean_exposure_ms=float(exposure_ms.mean()), weighted=bool(weigh),
                      median_sigma=float(np.median(relative)))
+    elif readings is not None:
+        cells, values, sigma, extra = readings(cells)
+        extra = dict(extra, weighted=bool(weigh))
     start = time.perf_counter()
     table = reconstruct(cells, values, method=method, noise=float(noise), valid=valid,
                         progress=progress, sigma=sigma if weigh else None, **options)
