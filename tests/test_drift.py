@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gonio.acquisition import online as online_module
-from gonio.acquisition.drift import correct_drift, lamp_check
+from gonio.acquisition.drift import correct_drift, lamp_check, lamp_signal
 from gonio.acquisition.engine import RunEngine
 from gonio.acquisition.online import OnlineReconstruction
 from gonio.acquisition.planner import make_plan
@@ -96,8 +96,8 @@ def test_interpolated_references_beat_the_latest_reference_on_a_drifting_simulat
         drifting, calibrations = measure(drift_url, plan, tmp_path / "drift.sqlite")
     assert len(calibrations) >= 12
     np.testing.assert_array_equal(steady["entries"], drifting["entries"])
-    lamp = np.array([c["ref"][0] for c in calibrations])
-    assert lamp[-1] / lamp[0] - 1 > 0.02  # the lamp did drift
+    _, lamp = lamp_signal(calibrations)                   # per ms: each reference is exposed to half full well
+    assert lamp[-1, 0] / lamp[0, 0] - 1 > 0.02  # the lamp did drift
     truth = steady["reflectance"]
     corrected, _ = correct_drift(drifting, calibrations)
     assert np.isfinite(corrected).all()

@@ -93,6 +93,27 @@ def assert_reflectance(reading, calibration, pose, rho):
     np.testing.assert_allclose(got, rho, rtol=RTOL, atol=0)
 
 
+def test_a_reference_with_a_target_is_read_again_to_that_share_of_full_well(sims, model, table):
+    with SerialRig(sims["socket"]) as rig:
+        rig.reset()
+        rig.home()
+        plain = Calibration.take(rig, 10.0)
+        assert plain.exposure_ms == 10.0 and max(plain.signal) == pytest.approx(50_000)  # 5000 counts / ms
+        to_half = Calibration.take(rig, 10.0, dark=True, target=0.5, max_exposure_ms=1000.0)
+        assert to_half.exposure_ms == pytest.approx(100.0, abs=0.02) and to_half.dark is not None
+        assert max(to_half.reference.counts) == pytest.approx(100 + 0.5 * (1e6 - 100), rel=1e-6)
+        capped = Calibration.take(rig, 10.0, target=0.5, max_exposure_ms=40.0)
+        assert capped.exposure_ms == 40.0
+        near = Calibration.take(rig, 80.0, target=0.5, max_exposure_ms=1000.0)
+        assert near.exposure_ms == 80.0                  # not worth a second reference: within 1.5x
+        # readings are rescaled to it: the same reflectance as with a reference at their own exposure
+        ((pose, _),) = measurable_poses(model, table, 1, seed=3, exposure_ms=10.0)
+        rig.move_to(pose)
+        reading = rig.measure(10.0)
+        np.testing.assert_allclose(reflectance(reading, to_half, cos_theta_i(pose), rescale=True),
+                                   reflectance(reading, plain, cos_theta_i(pose)), rtol=1e-9)
+
+
 # --------------------------------------------------------------------------- a clean rig, socket and pty
 
 

@@ -203,6 +203,14 @@ class ExposureSpec:
     def is_auto(self):
         return self.mode == AUTO
 
+    def reference_target(self):
+        """The keywords of :meth:`Calibration.take <gonio.devices.calibration.Calibration.take>` for this
+        policy's lamp references: auto, whose readings are rescaled anyway, reads them to ``target`` of full
+        well (at most ``max_exposure_ms``); fixed, at the readings' own exposure (``{}``)."""
+        if not self.is_auto:
+            return {}
+        return {"target": self.target, "max_exposure_ms": self.max_exposure_ms}
+
     def describe(self):
         """What the connected event and a report say about the policy."""
         if not self.is_auto:

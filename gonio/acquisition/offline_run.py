@@ -6,8 +6,9 @@ or of the noise-aware reconstruction needs the same readings many times, so
 :func:`offline_readings` makes them in-process in a few seconds, the way
 :class:`~gonio.acquisition.run_loop.RunLoop` takes them:
 
-- a lamp reference and a lamp-off dark exposure at the start, a fresh
-  reference every ``reference_every`` readings (after which the policy
+- a lamp reference and a lamp-off dark exposure at the start
+  (:meth:`Calibration.take <gonio.devices.calibration.Calibration.take>`,
+  as the run takes them), a fresh reference every ``reference_every`` readings (after which the policy
   forgets its prediction and starts the next entry with a pre-exposure);
 - every plan entry in plan order at the exposures its
   :class:`~gonio.acquisition.exposure.ExposurePolicy` chooses (fixed, or
@@ -43,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..devices.base import Pose, Reading
-from ..devices.calibration import Calibration, check_dark
+from ..devices.calibration import Calibration
 from ..devices.kinematics import cos_theta_i
 from ..devices.protocol import Flag, format_number
 from ..devices.sensor import SensorModel, calibrated
@@ -80,7 +81,9 @@ class OfflineReadings:
 
 
 class _Sensor:
-    """The simulator's sensor at the arms' pose, answering as a device's ``measure`` and ``reference`` do."""
+    """The simulator's sensor at the arms' pose, answering as a device's ``set_lamp``, ``measure`` and
+    ``reference`` do (so :meth:`Calibration.take <gonio.devices.calibration.Calibration.take>` reads it as it
+    reads a rig)."""
 
     def __init__(self, optics):
         self.optics = optics
@@ -94,19 +97,14 @@ class _Sensor:
                        full_well=float(format_number(optics.full_well)), exposure_ms=float(exposure_ms), gain=1,
                        flags=Flag.SATURATED if saturated else Flag(0))
 
+    def set_lamp(self, on):
+        self.lamp_on = bool(on)
+
     def measure(self, exposure_ms):
         return self._read(exposure_ms, False)
 
-    def calibration(self, exposure_ms, dark):
-        """A lamp reference, and with ``dark`` a lamp-off exposure checked as the run checks it."""
-        reference = self._read(exposure_ms, True)
-        dark_reading = None
-        if dark:
-            self.lamp_on = False
-            dark_reading = self.measure(exposure_ms)
-            self.lamp_on = True
-            check_dark(dark_reading)
-        return Calibration(reference, dark_reading)
+    def reference(self, exposure_ms):
+        return self._read(exposure_ms, True)
 
 
 def offline_readings(table, plan, *, seed=0, noise=True, options=None, reference_every=DEFAULT_REFERENCE_EVERY,
@@ -148,11 +146,12 @@ def offline_readings(table, plan, *, seed=0, noise=True, options=None, reference
     values = np.full((cells.size, 3), np.nan)
     sigma = np.full((cells.size, 3), np.nan)
     exposure_ms = np.zeros(cells.size)
-    calibration = device.calibration(spec.exposure_ms, dark=True)
+    reference = spec.reference_target()
+    calibration = Calibration.take(device, spec.exposure_ms, dark=True, **reference)
     since_reference = 0
     for i, entry in enumerate(entries):
         if reference_every and since_reference >= reference_every:
-            calibration = device.calibration(spec.exposure_ms, dark=False)
+            calibration = Calibration.take(device, spec.exposure_ms, **reference)
             policy.forget()
             since_reference = 0
         pose = Pose.from_degrees(entry["pose_deg"])

@@ -6,7 +6,8 @@
 1. open the device (``device_factory(run["device"])``), ``connect``,
    ``identify`` (an event ``connected``), ``home``, lamp on;
 2. calibrate: a lamp-off dark check and a lamp reference
-   (:meth:`Calibration.take <gonio.devices.calibration.Calibration.take>`),
+   (:meth:`Calibration.take <gonio.devices.calibration.Calibration.take>`;
+   with the automatic exposure read to its target share of full well),
    stored with an event ``calibration``; a fresh reference every
    ``reference_every`` readings follows the lamp's drift, and one is taken
    after every pause;
@@ -236,7 +237,8 @@ class RunLoop:
 
     def _calibrate(self, dark, why):
         live = self.live
-        calibration = Calibration.take(self.device, self.settings.exposure_ms, dark=dark)
+        calibration = Calibration.take(self.device, self.settings.exposure_ms, dark=dark,
+                                       **self.settings.exposure_spec().reference_target())
         ref = calibration.reference
         record = {"exposure_ms": ref.exposure_ms, "gain": ref.gain, "counts": list(ref.counts),
                   "dark": ref.dark, "full_well": ref.full_well, "time": ref.time,

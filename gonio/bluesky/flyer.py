@@ -244,7 +244,8 @@ class RigFlyer:
         reference = None
         if chunk.reference_exposure_ms is not None:
             # CalibrationError (saturated, no signal, a light leak): the scan fails
-            self.calibration = Calibration.take(driver, chunk.reference_exposure_ms, dark=chunk.dark_check)
+            self.calibration = Calibration.take(driver, chunk.reference_exposure_ms, dark=chunk.dark_check,
+                                                **chunk.policy.spec.reference_target())
             chunk.policy.forget()
             ref, lamp_off = self.calibration.reference, self.calibration.dark
             reference = self._page(REFERENCE_FIELDS)

@@ -74,7 +74,7 @@ from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..acquisition.exposure import ExposurePolicy, exposure_options
 from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
 from ..devices.base import AXES, Pose, Reading
-from ..devices.calibration import Calibration, check_dark
+from ..devices.calibration import LONGER_FACTOR, Calibration, check_dark, reference_exposure
 from ..devices.kinematics import cos_theta_i
 from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
@@ -250,13 +250,26 @@ class _Scan:
 
     def take_reference(self, reference_point, lamp_off=None):
         """A white reference into the stream ``"reference"`` (with the ``lamp_off`` reading's counts checked
-        before it, if any); its :class:`Calibration`."""
+        before it, if any); its :class:`Calibration`.
+
+        With the automatic exposure the reference is first read at the plan's exposure outside an event
+        bundle, then, as :meth:`Calibration.take <gonio.devices.calibration.Calibration.take>` does, again
+        at the exposure that reaches the policy's target share of full well: that one is the stream's."""
         detector = self.detector
         yield Msg("set", detector.mode, REFERENCE_MODE, group=_SETUP)
         yield from self.set_exposure(self.spec.exposure_ms, _SETUP)
         yield Msg("wait", None, group=_SETUP)
         yield Msg("trigger", detector, group=_TRIGGER)
         yield Msg("wait", None, group=_TRIGGER)
+        target = self.spec.reference_target()
+        if target:
+            probe = self.reading((yield Msg("read", detector)))  # outside an event bundle: no event
+            longer = reference_exposure(probe, target["target"], target["max_exposure_ms"])
+            if not probe.saturated and longer >= LONGER_FACTOR * self.spec.exposure_ms:
+                yield from self.set_exposure(longer, _SETUP)
+                yield Msg("wait", None, group=_SETUP)
+                yield Msg("trigger", detector, group=_TRIGGER)
+                yield Msg("wait", None, group=_TRIGGER)
         reference_point.put(exposure_ms=self.exposure, index=self.references,
                             lamp_off=None if lamp_off is None else lamp_off.counts)
         yield Msg("create", name=REFERENCE)

@@ -19,6 +19,18 @@ by ``(gain * exposure) / (gain_ref * exposure_ref)``, which is exact under the
 protocol's linear sensor model (and for the simulator) but on real hardware
 trusts the sensor's linearity and the gain steps' accuracy; use it to shorten
 exposures at specular peaks without taking a reference at each exposure.
+
+The reference's own noise is shared by every reading normalised by it, so
+no averaging over readings removes it.  A run that rescales anyway (the
+automatic exposure) reads its reference to a share of full well
+(``Calibration.take(..., target=0.5)``: once at the given exposure, again
+at :func:`reference_exposure`): at 10 ms the simulator's lamp reads 50,000
+counts (0.45 % sd), at the 100 ms that reaches half of full well 0.14 %.
+On the 16 MERL materials of the error estimate's calibration (none scored
+by a target), through ``gonio demo``'s readings at 5 % (``gonio trial
+--sensor default --exposure auto``, ``fast``), that raised Metric 1 by 0.21
+dB on average and lowered it on none (orange-paint +0.76 dB, yellow-matte-
+plastic +0.00); an exact reference did at most 0.1 dB better still.
 """
 
 from __future__ import annotations
@@ -33,6 +45,18 @@ from .base import Reading
 
 #: Largest accepted |dark exposure - reported dark level|, as a fraction of full well.
 DARK_TOLERANCE = 0.01
+#: With a target, the reference is read again only when that needs this many times its first exposure.
+LONGER_FACTOR = 1.5
+
+
+def reference_exposure(reference: Reading, target, max_exposure_ms) -> float:
+    """The exposure (ms, floored to a microsecond) putting the brightest channel of a reference like
+    ``reference`` at ``target`` of its full well, at most ``max_exposure_ms``."""
+    peak = max(max(reference.counts) - reference.dark, 0.0) / reference.exposure_ms
+    room = target * (reference.full_well - reference.dark)
+    longest = float(max_exposure_ms)
+    wanted = room / peak if peak > 0 else longest
+    return math.floor(min(wanted, longest) * 1000.0) / 1000.0
 
 
 class CalibrationError(GonioError, ValueError):
@@ -84,16 +108,28 @@ class Calibration:
         return np.asarray(self.dark.counts, dtype=float) - self.dark.dark
 
     @classmethod
-    def take(cls, device, exposure_ms, dark=False, dark_tolerance=DARK_TOLERANCE):
+    def take(cls, device, exposure_ms, dark=False, dark_tolerance=DARK_TOLERANCE, target=None,
+             max_exposure_ms=None):
         """Read the lamp reference (``REF`` with the lamp on) on ``device`` at ``exposure_ms``.
 
-        With ``dark=True`` also a ``MEAS`` with the lamp off, checked against
-        the dark level the rig reports (to ``dark_tolerance`` of full well:
-        more means a light leak or a sensor fault); the lamp is on again
-        afterwards.  The gain is the device's present gain.
+        With ``target`` (a share of full well) the reference is read again at
+        :func:`reference_exposure` (capped at ``max_exposure_ms``, default
+        ``exposure_ms`` x 100) when that is at least :data:`LONGER_FACTOR`
+        times longer, and the longer one is the calibration's: readings are
+        then rescaled to it (:func:`reflectance` with ``rescale=True``).
+        With ``dark=True`` also a ``MEAS`` with the lamp off at
+        ``exposure_ms``, checked against the dark level the rig reports (to
+        ``dark_tolerance`` of full well: more means a light leak or a sensor
+        fault); the lamp is on again afterwards.  The gain is the device's
+        present gain.
         """
         device.set_lamp(True)
         reference = device.reference(exposure_ms)
+        if target is not None and not reference.saturated:
+            cap = 100.0 * exposure_ms if max_exposure_ms is None else max_exposure_ms
+            longer = reference_exposure(reference, target, cap)
+            if longer >= LONGER_FACTOR * exposure_ms:
+                reference = device.reference(longer)
         dark_reading = None
         if dark:
             device.set_lamp(False)
