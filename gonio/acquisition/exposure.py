@@ -23,7 +23,14 @@ bright ones, but not so long that all reach the same counts (power 1,
 equal relative noise): on 7 tuning materials at the default budget
 (the sensor model's readings, reachable cells, 5 %), power 0.75 gave the
 best mean render PSNR, 0.4-1.7 dB above one exposure for every entry, and
-lost less than power 1 where the material has bright peaks.  Besides:
+lost less than power 1 where the material has bright peaks.  A cell that
+reads nothing (a near-mirror's exact zeros) is weighed as the darkest and
+gets the longest exposure: on chrome-steel 18 % of the cells take 78 % of
+the exposure time.  Weighing each entry by its rate plus 1 % of the median
+rate instead (the log mapping's ``eps``) gained 1.0 dB there but lost 0.07
+dB mean on the 16 materials of the error estimate's calibration and 0.07
+on black-obsidian (the only other MERL material with zeros), so it is not
+done.  Besides:
 
 - a short pre-exposure (:data:`PRE_EXPOSURE_MS`) where nothing is known yet:
   the first entry of a session, after a lamp reference, after a jump of the
