@@ -62,8 +62,8 @@ def test_the_band_test_keeps_the_short_fill_where_the_converged_one_predicts_the
     # A "converged" fill that is the short one plus a bias far from the readings predicts the edge worse.
     solve = fast._coarse_solve
 
-    def biased(measured, logs, factor, iterations, settings):
-        fill = solve(measured, logs, factor, iterations, settings)
+    def biased(measured, logs, factor, iterations, settings, progress=None):
+        fill = solve(measured, logs, factor, iterations, settings, progress)
         return fill + (5.0 if iterations == settings.coarse_iterations else 0.0)
 
     monkeypatch.setattr(fast, "_coarse_solve", biased)
@@ -103,3 +103,35 @@ def test_a_coarse_factor_that_does_not_divide_the_grid_is_refused():
     measured = _draw(0.05, blind_from=60)
     with pytest.raises(ValueError, match="coarse factor 4 does not divide the grid"):
         fast._coarse_solve(measured, _smooth_log_table(), 4, 10, FastSettings())
+
+
+def test_progress_moves_through_the_band_test_and_the_fill_before_the_fine_solve():
+    from gonio.reconstruction.solve_progress import SolveProgress
+
+    logs = _smooth_log_table()
+    measured = _draw(0.05, blind_from=60)
+    settings = FastSettings()
+    seen = []
+    stages = SolveProgress(lambda f: seen.append((f, dict(stages.done))), settings, weighted=False)
+    reconstruct_fast_log(measured, logs, settings=settings, stages=stages)
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert stages.done == stages.units                       # every stage ran (test, fill, fine)
+    before_fine = [f for f, done in seen if done["fine"] == 0]
+    assert len(before_fine) > 300 and before_fine[-1] > 0.4  # about half the work is before the fine solve
+    # with no blind region the test and the fill count as done at once and the solve has the rest
+    seen.clear()
+    stages = SolveProgress(lambda f: seen.append((f, dict(stages.done))), settings, weighted=False)
+    reconstruct_fast_log(_draw(0.05), logs, settings=settings, stages=stages)
+    assert [f for f, _ in seen][-1] == 1.0 and len(seen) == settings.iterations + 2
+
+
+def test_reconstruct_reports_fractions_up_to_one():
+    from gonio.reconstruction.reconstruct import reconstruct
+
+    rng = np.random.default_rng(1)
+    cells = np.flatnonzero(_draw(0.02, blind_from=60))
+    values = np.exp(rng.normal(-2, 0.3, (cells.size, 3)))
+    fractions = []
+    reconstruct(cells, values, progress=fractions.append)
+    assert fractions == sorted(fractions) and 0 < fractions[0] < 0.05 and fractions[-1] == 1.0

@@ -37,6 +37,7 @@ from scipy import ndimage
 
 from .geometry import geometric_valid_mask
 from .grid import GRID_SHAPE
+from .solve_progress import SolveProgress, is_weighted
 
 
 @dataclass(frozen=True)
@@ -261,7 +262,7 @@ def _weighted_data(sigma, flat_measured, noise, settings):
 
 
 def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), progress=None, sigma=None,
-                         nearest=None, distance=None, fill=None):
+                         nearest=None, distance=None, fill=None, stages=None):
     """Log table ``(3, *GRID_SHAPE)`` from the measured cells, by weighted-l1 FISTA.
 
     Parameters
@@ -277,8 +278,9 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
         its inverse variance, with a Huber data step (see
         :attr:`FastSettings.sigma_quantile` and :attr:`FastSettings.huber`);
         without it, or with every reading exact, the solve is today's.
-    progress : callable, optional
-        Called with the number of iterations done.
+    progress, stages : callable, :class:`~.solve_progress.SolveProgress`, optional
+        Called with the fraction done over the band test, the coarse fill and the fine solve; or ``stages``
+        (shared with :func:`decide_coarse_fill`).
     nearest, distance : arrays of ``GRID_SHAPE``, optional
         Each cell's nearest measured cell and its distance to it
         (:func:`nearest_samples`), if the caller has them already.
@@ -307,22 +309,23 @@ def reconstruct_fast_log(measured, logs, noise=0.0, settings=FastSettings(), pro
     """
     if nearest is None or distance is None:
         distance, nearest = nearest_samples(measured)
+    stages = stages or SolveProgress(progress, settings, is_weighted(sigma, noise))
+    if fill is not None:
+        stages.skip("test")  # decided before this call
     start = warm_start(measured, logs, settings.warm_start_sigma, nearest)
-    fill = coarse_fill(measured, logs, distance, settings, fill)
+    fill = coarse_fill(measured, logs, distance, settings, fill, stages)
     if fill is not None:
         ramp = np.clip((distance - np.float32(settings.coarse_near)) / np.float32(settings.coarse_ramp), 0, 1)
         start += ramp * (fill - start)
-    return _solve(measured, logs, start, noise, settings, progress, sigma)
+    return _solve(measured, logs, start, noise, settings, stages.reporter("fine"), sigma)
 
 
 @dataclass(frozen=True)
 class FillTest:
     """What a held-out band at the blind region's edge says of the two fills (:func:`fill_band_test`).
 
-    ``held``: the flat cells of the held-out readings (sorted); ``observed``
-    their log readings ``(3, n)``; ``short`` and ``converged`` the two
-    fills' predictions of them, each blended into the warm start as the
-    solve blends it.
+    ``held``: the flat cells of the held-out readings (sorted); ``observed`` their log readings ``(3, n)``;
+    ``short`` and ``converged`` the two fills' predictions of them, blended into the warm start as the solve does.
     """
 
     held: np.ndarray
@@ -349,7 +352,7 @@ class BlindFill:
     test: FillTest | None = None
 
 
-def decide_coarse_fill(measured, logs, distance, settings=FastSettings()):
+def decide_coarse_fill(measured, logs, distance, settings=FastSettings(), stages=None):
     """The :class:`BlindFill` for these readings.
 
     No fill where few valid cells are far (:attr:`FastSettings.coarse_min_share`)
@@ -358,27 +361,30 @@ def decide_coarse_fill(measured, logs, distance, settings=FastSettings()):
     (:func:`fill_band_test`); the fill where no band can be held out.
     :attr:`FastSettings.coarse_factor` says why the fill is needed.
     """
+    stages = stages or SolveProgress(None, settings, False)
     valid = geometric_valid_mask()
     far = (distance >= settings.coarse_near + settings.coarse_ramp) & valid
-    if settings.coarse_factor <= 1 or np.count_nonzero(far) < settings.coarse_min_share * np.count_nonzero(valid):
-        return BlindFill(False)
-    test = fill_band_test(measured, logs, np.flatnonzero(far), settings)
-    return BlindFill(test is None or test.converged_better, test)
+    wanted = settings.coarse_factor > 1 and np.count_nonzero(far) >= settings.coarse_min_share * np.count_nonzero(valid)
+    test = fill_band_test(measured, logs, np.flatnonzero(far), settings, stages) if wanted else None
+    stages.skip("test")
+    return BlindFill(wanted and (test is None or test.converged_better), test)
 
 
-def coarse_fill(measured, logs, distance, settings=FastSettings(), decision=None):
+def coarse_fill(measured, logs, distance, settings=FastSettings(), decision=None, stages=None):
     """The log table's fill far from the readings, from a solve on a coarser grid; None where none is wanted.
 
-    ``decision``: the :class:`BlindFill` (:func:`decide_coarse_fill` makes
-    it where it is not given).
+    ``decision``: the :class:`BlindFill` (:func:`decide_coarse_fill` makes it where it is not given).
     """
-    decision = decision or decide_coarse_fill(measured, logs, distance, settings)
+    stages = stages or SolveProgress(None, settings, False)
+    decision = decision or decide_coarse_fill(measured, logs, distance, settings, stages)
     if not decision.wanted:
+        stages.skip("fill")
         return None
-    return _coarse_solve(measured, logs, settings.coarse_factor, settings.coarse_iterations, settings)
+    return _coarse_solve(measured, logs, settings.coarse_factor, settings.coarse_iterations, settings,
+                         stages.reporter("fill", settings.coarse_factor))
 
 
-def fill_band_test(measured, logs, far, settings=FastSettings()):
+def fill_band_test(measured, logs, far, settings=FastSettings(), stages=None):
     """The :class:`FillTest` of the readings next to the ``far`` flat cells, or None where no band can be held out.
 
     The band (:func:`~.blind_band.band_readings`) is predicted from the
@@ -400,14 +406,15 @@ def fill_band_test(measured, logs, far, settings=FastSettings()):
     distance, nearest = nearest_samples(rest)
     start = warm_start(rest, logs, settings.warm_start_sigma, nearest).reshape(logs.shape[0], -1)[:, held]
     ramp = np.clip((distance.reshape(-1)[held] - settings.coarse_near) / settings.coarse_ramp, 0, 1)
-    predictions = []
-    for iterations in (settings.coarse_test_short, settings.coarse_iterations):
-        fill = _coarse_solve(rest, logs, settings.coarse_test_factor, iterations, settings)
+    predictions, factor, short = [], settings.coarse_test_factor, settings.coarse_test_short
+    for iterations, offset in ((short, 0), (settings.coarse_iterations, short)):
+        report = None if stages is None else stages.reporter("test", factor, offset / factor ** 3)
+        fill = _coarse_solve(rest, logs, factor, iterations, settings, report)
         predictions.append(start + ramp * (fill.reshape(fill.shape[0], -1)[:, held] - start))
     return FillTest(held, logs.reshape(logs.shape[0], -1)[:, held], *predictions)
 
 
-def _coarse_solve(measured, logs, factor, iterations, settings):
+def _coarse_solve(measured, logs, factor, iterations, settings, progress=None):
     """``fast`` on a grid ``factor`` times coarser per axis (the readings averaged per block, taken as exact: a
     block's mean is less noisy than its readings, and the fine solve weighs them), brought back to the table's
     grid by linear interpolation."""
@@ -421,7 +428,8 @@ def _coarse_solve(measured, logs, factor, iterations, settings):
     coarse_logs = (sums / np.maximum(counts, 1)).astype(np.float32)
     _, nearest = nearest_samples(coarse_measured)
     start = warm_start(coarse_measured, coarse_logs, settings.warm_start_sigma / factor, nearest)
-    solved = _solve(coarse_measured, coarse_logs, start, 0.0, replace(settings, iterations=iterations), step=factor)
+    solved = _solve(coarse_measured, coarse_logs, start, 0.0, replace(settings, iterations=iterations), progress,
+                    step=factor)
     return np.stack([ndimage.zoom(channel, factor, order=1, mode="nearest", grid_mode=True) for channel in solved])
 
 

@@ -36,6 +36,7 @@ from .blind_band import band_readings, coarse_blocks
 from .fast import FastSettings, decide_coarse_fill, reconstruct_fast_log
 from .grid import GRID_SHAPE
 from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
+from .solve_progress import SolveProgress, is_weighted
 from .transforms import to_log
 
 __all__ = ["PriorSettings", "fit_coefficients", "pca_coefficients", "predict_mapped", "prior_log_table",
@@ -204,6 +205,8 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     cells it blends into, on a second core while ``fast`` solves; where
     hardly any valid cell is that far from a reading
     (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
+    ``progress`` is called with the fraction of ``fast``'s work done
+    (:class:`~.solve_progress.SolveProgress`).
 
     ``details``: a dict to receive what the two estimates say of the
     table's error where they are blended: ``"blended"`` (the flat cells),
@@ -235,9 +238,10 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
         moved = pool.submit(_moved_prior_log, prior, cells, values, sigma, settings, eps, logs, targets)
         band_fit = pool.submit(_band_prior, prior, cells, values, sigma, settings, eps, logs, distance, ramp,
                                fast_settings.warm_start_sigma)
-        fill = decide_coarse_fill(measured, logs, distance, fast_settings)
-        estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                        sigma=sigma_log, nearest=nearest, distance=distance, fill=fill)
+        stages = SolveProgress(progress, fast_settings, is_weighted(sigma_log, noise))
+        fill = decide_coarse_fill(measured, logs, distance, fast_settings, stages)
+        estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, sigma=sigma_log,
+                                        nearest=nearest, distance=distance, fill=fill, stages=stages)
         base = moved.result()
         band = _band_share(band_fit.result(), logs, fill)
     top, measured_share = (settings.sparse_share if sparse else settings.share), None

@@ -126,10 +126,8 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
     log_noise = float(noise)
     if method == "fast":
         settings = options.pop("settings", None) or FastSettings(**options)
-        count = settings.solve_iterations(sigma is not None)
-        report = None if progress is None else (lambda n: progress(n / count))
         estimate = reconstruct_fast_log(measured, logs, noise=log_noise, settings=settings,
-                                        progress=report, sigma=log_sigma_table(cells, values, sigma, eps))
+                                        progress=progress, sigma=log_sigma_table(cells, values, sigma, eps))
     elif method in PRIOR_METHODS:
         estimate = _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress,
                                        options, details)
@@ -158,11 +156,9 @@ def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise
         if progress is not None:
             progress(1.0)
     else:
-        count = FastSettings().solve_iterations(sigma is not None)
-        report = None if progress is None else (lambda n: progress(n / count))
         estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
                                          sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
-                                         settings=settings, progress=report, details=details)
+                                         settings=settings, progress=progress, details=details)
     return estimate
 
 
