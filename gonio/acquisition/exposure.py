@@ -30,7 +30,9 @@ the exposure time.  Weighing each entry by its rate plus 1 % of the median
 rate instead (the log mapping's ``eps``) gained 1.0 dB there but lost 0.07
 dB mean on the 16 materials of the error estimate's calibration and 0.07
 on black-obsidian (the only other MERL material with zeros), so it is not
-done.  Besides:
+done; giving the floor only to readings at noise level (under 20 counts
+above dark) gained 0.3 dB on chrome-steel: its gain is from the dim cells
+that do read something.  Besides:
 
 - a short pre-exposure (:data:`PRE_EXPOSURE_MS`) where nothing is known yet:
   the first entry of a session, after a lamp reference, after a jump of the
