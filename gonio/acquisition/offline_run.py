@@ -33,8 +33,9 @@ and the lamp drift (the lamp is steady here)::
 
 :class:`PlannedReadings` is the same as ``readings=`` of
 :func:`gonio.reconstruction.trial.run_trial`, which ``gonio trial --sensor
-default --exposure auto`` uses: with ``--seed 0`` it reads what ``gonio
-demo`` at the same rate stores, reading for reading.
+default --exposure auto`` uses with the simulator seed of ``gonio demo``
+(0): ``gonio trial --seed N`` reads what ``gonio demo --seed N`` stores at
+the same rate, reading for reading.
 """
 
 from __future__ import annotations

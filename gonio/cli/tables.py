@@ -122,9 +122,9 @@ def add_trial(sub):
                "model instead (lamp reference, shot and read noise, dark subtraction) at --exposure MS "
                "(fixed), --exposure auto (a run's own policy and time budget, as gonio demo measures: the draw "
                "is planned on --rig, default the reference rig, so only the cells it reaches are measured, in "
-               "the plan's order, each exposure chosen from the readings before it; with --seed 0 the readings "
-               "are those gonio demo at the same rate stores) or --exposure ideal (each reading's exposure "
-               "chosen from the true signal to fill half the full well, no budget), and each reading's "
+               "the plan's order, each exposure chosen from the readings before it, on gonio demo's simulator: "
+               "the readings gonio demo stores at the same rate and seed) or --exposure ideal (each reading's "
+               "exposure chosen from the true signal to fill half the full well, no budget), and each reading's "
                "standard deviation is given to the reconstructor (--ignore-noise: the readings are treated as "
                "exact). "
                "--reachable-only keeps the sampled cells the default rig can reach, as gonio demo measures. "
@@ -227,14 +227,15 @@ def _sensor_options(args):
 
 def _planned_readings(reference, args, rig, exposure):
     """``readings=`` of :func:`run_trial` for ``--exposure auto``: the trial's draw planned on ``rig`` and read
-    as a run on the simulator (``gonio sim --seed SEED``) reads it (:mod:`gonio.acquisition.offline_run`)."""
+    as a run on ``gonio demo``'s simulator (``gonio sim``, seed 0) reads it (:mod:`gonio.acquisition.offline_run`),
+    so ``gonio trial --seed N`` reads what ``gonio demo --seed N`` stores."""
     from ..acquisition.offline_run import PlannedReadings
     from ..acquisition.planner import make_plan
     from ..reconstruction.sampling import DEFAULT_BLOCK
 
     block = DEFAULT_BLOCK if args.block is None else args.block
     plan = make_plan(args.rate, args.seed, block=block, rig=rig, **exposure)
-    return PlannedReadings(reference, plan, seed=args.seed)
+    return PlannedReadings(reference, plan, seed=0)
 
 
 def _rig(name):
