@@ -48,7 +48,7 @@ from ..devices.base import Pose, Reading
 from ..devices.calibration import Calibration
 from ..devices.kinematics import cos_theta_i
 from ..devices.protocol import Flag, format_number
-from ..devices.sensor import SensorModel, calibrated
+from ..devices.sensor import calibrated
 from ..reconstruction.readings import combine_readings
 from .estimate import DEFAULT_EXPOSURE_MS
 from .exposure import ExposurePolicy, expose_entry, exposure_options
@@ -129,15 +129,14 @@ def offline_readings(table, plan, *, seed=0, noise=True, options=None, reference
         As the run's settings (:class:`~gonio.acquisition.run_loop.RunSettings`).
     sensor : :class:`~gonio.devices.sensor.SensorModel`, optional
         The noise figures each reading's sd is computed with (default: the
-        plan's rig's, else the simulator's documented sensor).
+        plan's rig's, as the run engine takes them).
 
     Returns an :class:`OfflineReadings`.
     """
     from ..sim.optics import Optics
 
     rig = plan.rig_model()
-    if sensor is None:
-        sensor = getattr(rig, "sensor", None) or SensorModel.default()
+    sensor = rig.sensor if sensor is None else sensor
     noise_stream = np.random.SeedSequence(int(seed)).spawn(2)[0]  # the simulator's (its faults take the other)
     device = _Sensor(Optics(np.asarray(table, dtype=float), rig, noise=noise, rng=np.random.default_rng(noise_stream)))
     spec = exposure_options(options, plan.to_dict(), DEFAULT_EXPOSURE_MS)

@@ -74,7 +74,7 @@ from ..acquisition.estimate import DEFAULT_EXPOSURE_MS
 from ..acquisition.exposure import ExposurePolicy, exposure_options
 from ..acquisition.run_loop import DEFAULT_REFERENCE_EVERY, DEFAULT_SATURATION_RETRIES
 from ..devices.base import AXES, Pose, Reading
-from ..devices.calibration import LONGER_FACTOR, Calibration, check_dark, reference_exposure
+from ..devices.calibration import Calibration, check_dark, reference_exposure
 from ..devices.kinematics import cos_theta_i
 from ..devices.ophyd_config import BlueskyMissing, require_bluesky
 from ..devices.protocol import Flag
@@ -265,7 +265,7 @@ class _Scan:
         if target:
             probe = self.reading((yield Msg("read", detector)))  # outside an event bundle: no event
             longer = reference_exposure(probe, target["target"], target["max_exposure_ms"])
-            if not probe.saturated and longer >= LONGER_FACTOR * self.spec.exposure_ms:
+            if longer is not None:
                 yield from self.set_exposure(longer, _SETUP)
                 yield Msg("wait", None, group=_SETUP)
                 yield Msg("trigger", detector, group=_TRIGGER)

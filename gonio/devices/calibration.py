@@ -49,14 +49,19 @@ DARK_TOLERANCE = 0.01
 LONGER_FACTOR = 1.5
 
 
-def reference_exposure(reference: Reading, target, max_exposure_ms) -> float:
-    """The exposure (ms, floored to a microsecond) putting the brightest channel of a reference like
-    ``reference`` at ``target`` of its full well, at most ``max_exposure_ms``."""
+def reference_exposure(reference: Reading, target, max_exposure_ms=None) -> float | None:
+    """The exposure (ms, floored to a microsecond) to read a lamp reference like ``reference`` again at, so
+    that its brightest channel reaches ``target`` of full well (at most ``max_exposure_ms``, default 100 x
+    its exposure); None where ``reference`` will do: saturated, or that is under :data:`LONGER_FACTOR` x its
+    exposure."""
+    if reference.saturated:
+        return None
     peak = max(max(reference.counts) - reference.dark, 0.0) / reference.exposure_ms
     room = target * (reference.full_well - reference.dark)
-    longest = float(max_exposure_ms)
+    longest = 100.0 * reference.exposure_ms if max_exposure_ms is None else float(max_exposure_ms)
     wanted = room / peak if peak > 0 else longest
-    return math.floor(min(wanted, longest) * 1000.0) / 1000.0
+    longer = math.floor(min(wanted, longest) * 1000.0) / 1000.0
+    return longer if longer >= LONGER_FACTOR * reference.exposure_ms else None
 
 
 class CalibrationError(GonioError, ValueError):
@@ -125,11 +130,9 @@ class Calibration:
         """
         device.set_lamp(True)
         reference = device.reference(exposure_ms)
-        if target is not None and not reference.saturated:
-            cap = 100.0 * exposure_ms if max_exposure_ms is None else max_exposure_ms
-            longer = reference_exposure(reference, target, cap)
-            if longer >= LONGER_FACTOR * exposure_ms:
-                reference = device.reference(longer)
+        longer = None if target is None else reference_exposure(reference, target, max_exposure_ms)
+        if longer is not None:
+            reference = device.reference(longer)
         dark_reading = None
         if dark:
             device.set_lamp(False)
