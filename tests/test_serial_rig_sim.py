@@ -261,3 +261,37 @@ def test_homing_waits_for_a_move_a_host_left_running(material_file):
     finally:
         stop_simulator(proc)
         proc.stderr_log.close()
+
+
+def test_status_is_polled_at_once_then_no_faster_than_the_protocol_allows(sims, material_file):
+    """The first STATUS follows a MOVE at once (a simulator at --speed 0 is done by then: one poll, no wait);
+    while the rig stays BUSY, the polls are at least ``POLL_INTERVAL_S`` apart, as protocol section 5 asks of
+    a host on hardware (a local simulator answers in well under a millisecond, so polling flat out would send
+    hundreds more)."""
+    import time
+
+    from gonio.devices.serial_rig import POLL_INTERVAL_S
+
+    with SerialRig(sims["socket"]) as rig:
+        assert rig.poll_interval == POLL_INTERVAL_S
+        rig.home()
+        rig.move_to(Pose.from_degrees(40, 30, -60, 30))
+        before = rig.stats["requests"]
+        rig.move_to(Pose.from_degrees(50, 30, -50, 30))
+        assert rig.stats["requests"] - before == 2  # MOVE, then one STATUS: IDLE
+    proc, url = start_simulator(material_file, "--speed", "0.2", "--no-noise")  # a rig second lasts 0.2 s
+    try:
+        with SerialRig(url) as rig:
+            rig.home()
+            rig.position()
+            before, start = rig.stats["requests"], time.monotonic()
+            rig.move_to(Pose.from_degrees(160, 70, -140, 70))
+            wall = time.monotonic() - start
+            polls = rig.stats["requests"] - before - 1
+            assert wall > 0.1  # the move took time: it was polled while BUSY
+            assert 2 <= polls <= wall / POLL_INTERVAL_S + 2
+    finally:
+        stop_simulator(proc)
+        proc.stderr_log.close()
+    with pytest.raises(ValueError, match="poll_interval"):
+        SerialRig(sims["socket"], poll_interval=-1)

@@ -270,7 +270,7 @@ class RigLink:
                 error = DeviceTimeout(f"{driver.url}: {doing} did not end in time ({timeout:.3g} s); the axes were "
                                       "stopped", driver.transcript_lines())
                 raise surface(error) from error
-            await asyncio.sleep(getattr(driver, "poll_interval", 0.0))
+            await asyncio.sleep(0.0 if first else getattr(driver, "poll_interval", 0.0))  # the first poll at once
             status = await self.call(driver.status)
             first = False
 

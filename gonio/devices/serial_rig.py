@@ -35,6 +35,10 @@ from .protocol import PROTOCOL_VERSION, Flag, format_number
 
 #: The accepted gains (protocol section 4).
 GAINS = (1, 2, 4, 8)
+#: Seconds between two ``STATUS`` polls while the axes move: the protocol's shortest interval on hardware
+#: (section 5).  The first poll follows the command at once, so a rig that is done by then (the simulator
+#: at ``--speed 0``) is never waited for.
+POLL_INTERVAL_S = 0.01
 _FAULTS = Flag.faults()
 
 #: Reject reasons in words: what the rig refused and what to do about it.
@@ -150,14 +154,16 @@ class SerialRig(Device):
         (``transcript`` is a path or a text file that logs every line sent
         and received).
     poll_interval : float
-        Seconds between ``STATUS`` polls while the axes move: 0 for the
-        simulator, 0.01 (the protocol's minimum) on hardware.
+        Seconds between two ``STATUS`` polls while the axes move (default
+        :data:`POLL_INTERVAL_S`, the protocol's minimum on hardware; 0 polls
+        as fast as the link answers).  The first poll after a ``MOVE`` or
+        ``HOME`` goes out at once.
     link : Link, optional
         The link to talk over instead of one built from ``url`` (then
         ``url`` and the link options are not given); see :meth:`over`.
     """
 
-    def __init__(self, url=None, rig=None, reply_timeout=0.5, retries=3, poll_interval=0.0, transcript=None,
+    def __init__(self, url=None, rig=None, reply_timeout=0.5, retries=3, poll_interval=POLL_INTERVAL_S, transcript=None,
                  reconnect_attempts=3, reconnect_backoff=0.05, confirm="auto", *, link=None):
         if (url is None) == (link is None):
             raise TypeError("SerialRig needs a url or a link (one of them)")
@@ -169,12 +175,14 @@ class SerialRig(Device):
         self.link = link
         self._rig = rig
         self.poll_interval = float(poll_interval)
+        if not (math.isfinite(self.poll_interval) and self.poll_interval >= 0):
+            raise ValueError(f"poll_interval {poll_interval!r} is not a number of seconds >= 0")
         self._position = None  # last known Pose (None: unknown, ask POS)
         self._gain = None      # last known gain (None: unknown, ask GET GAIN)
         self._info = None
 
     @classmethod
-    def over(cls, link, rig=None, poll_interval=0.0):
+    def over(cls, link, rig=None, poll_interval=POLL_INTERVAL_S):
         """A SerialRig talking over ``link`` (any object with the :class:`~gonio.devices.link.Link` interface)."""
         return cls(rig=rig, poll_interval=poll_interval, link=link)
 
@@ -260,7 +268,8 @@ class SerialRig(Device):
                            Flag(faults), self.transcript_lines())
 
     def _wait_idle(self, deadline, doing, first, faults=_FAULTS):
-        """Poll ``STATUS`` until IDLE.
+        """Poll ``STATUS`` until IDLE: at once after ``first`` (the command's reply), then every
+        :attr:`poll_interval` seconds while the rig reports BUSY.
 
         DeviceFault on a flag of ``faults``; DeviceTimeout (after STOP) at ``deadline``.
         """
@@ -279,7 +288,7 @@ class SerialRig(Device):
                 self.link.flush()
                 raise DeviceTimeout(f"{self.url}: {doing} did not end in time; the axes were stopped",
                                     self.transcript_lines())
-            if self.poll_interval:
+            if reply is not first and self.poll_interval:
                 time.sleep(self.poll_interval)
             reply, _ = self._exchange("STATUS")
 
