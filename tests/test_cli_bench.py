@@ -287,6 +287,11 @@ def test_sim_quality_reports_every_target_and_resumes(tmp_path):
                 "rig_seconds": 5.0 * 3600, "timings": {"setup": 4.0, "acquisition": 30.0,
                                                        "final_reconstruction": 4.5}}
 
+    def trialer(material, rate, budget):
+        name = Path(str(material)).stem
+        calls.append(f"trial {name} {budget:g}")
+        return {"render_psnr": (36.0 if name == "chrome-steel" else 38.0) + budget, "rig_hours": 5.0 * budget}
+
     for name in ("dark-red-paint", "chrome-steel", "maroon-plastic"):
         (tmp_path / f"{name}.binary").write_bytes(b"")  # table_path only checks the file is there
     policies = (("fixed 10 ms", ("--exposure", "10")), ("auto (default)", ()))
@@ -295,11 +300,13 @@ def test_sim_quality_reports_every_target_and_resumes(tmp_path):
                    reach=lambda material, rate: {"all_cells_psnr": 50.0, "reachable_only_psnr": 39.5,
                                                  "reachable_share": 0.79},
                    planner=lambda rate, opts: 16000.0 if opts else 18000.0, policies=policies,
-                   drift_materials=["dark-red-paint"], prepare=lambda: None)
+                   drift_materials=["dark-red-paint"], prepare=lambda: None,
+                   budgets=(1.15, 3.0), budget_materials=["chrome-steel", "dark-red-paint"], trialer=trialer)
     data = sim_quality.run(**options, demo_runs=3)
     assert calls == ["chrome-steel", "dark-red-paint", "glossy-plastic",  # built-ins go by name
                      "dark-red-paint --drift 0.05", "maroon-plastic --exposure 10", "maroon-plastic",
-                     "default demo", "default demo", "default demo"]
+                     "trial chrome-steel 1.15", "trial chrome-steel 3", "trial dark-red-paint 1.15",
+                     "trial dark-red-paint 3", "default demo", "default demo", "default demo"]
     targets = data["targets"]
     assert targets["dark_red"]["passed"] is True and targets["dark_red"]["value"] == 41.5
     assert targets["gap"]["passed"] is True and targets["gap"]["value"] == 1.5  # 39.5 - 38.0, chrome-steel first
@@ -315,6 +322,11 @@ def test_sim_quality_reports_every_target_and_resumes(tmp_path):
     assert "| auto (default) | (none) | 5.00 | 1.125 |" in md
     assert "| 2 | glossy-plastic | 100 | 42.0 | 4.0 | 30.0 | 800 | 4.5 |" in md
     assert "PASS (median 42.0 s, slowest 43.0 s, 3 runs)" in md
+    # the budget study: gap = the reachable ceiling (39.5) - the trial's Metric 1
+    assert "| chrome-steel | 39.50 | 37.15 (+2.35) | 39.00 (+0.50) |" in md
+    assert "| rig hours | – | 5.75 | 15.00 |" in md
+    assert "- budget 1.15x: 1 of 2 within 2 dB of the ceiling; worst gap +2.35 dB" in md
+    assert "- budget 3x: 2 of 2 within 2 dB" in md
     assert "worst +2.50 dB (glossy-plastic)" in md and "FAIL" in md
     calls.clear()
     sim_quality.run(**options, resume=True, demo_runs=3)

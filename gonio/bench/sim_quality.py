@@ -13,10 +13,12 @@ paper table's: they are what a lab gets, not what the solver can do.
 Beside each row: a noise-free ``fast`` trial on the same rate's draw, from
 every sampled cell and from the reachable ones only (the ceiling for this
 rig without prior knowledge), the same reachable-only trial by ``prior``,
-and the run's own estimate of its final table's render PSNR.  Then three studies: the same demo with the lamp
+and the run's own estimate of its final table's render PSNR.  Then four studies: the same demo with the lamp
 drifting (``gonio sim --drift``), the exposure policies on a tuning
-material (Metric 1 against rig hours), and the README's ``gonio demo``
-timed in fresh processes.  The targets and the report are in
+material (Metric 1 against rig hours), the six seeds at larger exposure
+budgets (how much of the gap to the noise-free ceiling is the photons the
+budget buys, :func:`budget_trial`), and the README's ``gonio demo`` timed
+in fresh processes.  The targets and the report are in
 :mod:`gonio.bench.sim_quality_report`.
 
 Results go to ``sim_quality.json`` / ``sim_quality.md``; ``resume`` keeps
@@ -59,6 +61,14 @@ POLICIES = (
     ("auto, target 0.25", ("--exposure", "auto", "--exposure-target", "0.25")),
 )
 
+#: The budget study: each seed through the readings a demo of each exposure budget would store (``gonio trial
+#: --sensor default --exposure auto --exposure-budget B``, which reads the plan as the run reads it); the
+#: budgets are ratios of the fixed 10 ms plan's rig time, the first the default (target (b)'s bound).
+BUDGETS = (1.15, 1.5, 2.0, 3.0)
+BUDGET_MATERIALS = common.SEED_MATERIALS
+#: What a budget trial's JSON record keeps.
+_TRIAL_KEEP = ("render_psnr", "rig_hours", "exposures", "samples", "seconds", "method", "median_sigma")
+
 #: What a demo's JSON record keeps.
 _KEEP = ("material", "render_psnr", "paper_psnr", "log_rmse", "readings", "planned", "seconds",
          "acquisition_seconds", "readings_per_s", "final_reconstruction_seconds", "saturation_retries",
@@ -77,6 +87,25 @@ def demo_run(material, rate, seed=0, options=(), workdir=None) -> dict:
                                     f"{done.returncode}): " + " | ".join(tail))
         record = json.loads(done.stdout.strip().splitlines()[-1])
     return {key: record.get(key) for key in _KEEP}
+
+
+def budget_trial(material, rate, budget, seed=0) -> dict:
+    """One ``gonio trial`` of ``material`` with the sensor model at auto exposure within ``budget``, ``--json``.
+
+    The readings are what ``gonio demo --material MATERIAL --exposure-budget BUDGET`` stores (the same plan,
+    exposure policy, lamp references and simulator noise, run in-process:
+    :mod:`gonio.acquisition.offline_run`), reconstructed by the default method: a demo's Metric 1 at a
+    tenth of its wall time (dark-red-paint at the default budget: 56.87 dB here, 56.93 by ``gonio demo``).
+    """
+    command = gonio_command("trial", str(material), "--rate", rate, "--seed", seed, "--sensor", "default",
+                            "--exposure", "auto", "--exposure-budget", budget, "--json")
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+        raise common.BenchError(f"gonio trial on {material} at budget {budget:g} failed (status "
+                                f"{done.returncode}): " + " | ".join(tail))
+    record = json.loads(done.stdout.strip().splitlines()[-1])
+    return {key: record.get(key) for key in _TRIAL_KEEP}
 
 
 def plan_seconds(rate, options=(), seed=0) -> float:
@@ -129,7 +158,8 @@ def _source(name, merl_dir):
 def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.DEFAULT_OUT,
         command="gonio bench sim-quality", resume=False, runner=demo_run,
         reach=reachable_only, planner=plan_seconds, demo_runs=DEFAULT_DEMO_RUNS, drift_materials=DRIFT_MATERIALS,
-        tradeoff_material=TRADEOFF_MATERIAL, policies=POLICIES, prepare=None) -> dict:
+        tradeoff_material=TRADEOFF_MATERIAL, policies=POLICIES, budgets=BUDGETS, budget_materials=BUDGET_MATERIALS,
+        trialer=budget_trial, prepare=None) -> dict:
     """Every part of the bench (module docstring) in order; returns the data written.
 
     ``prepare`` is called first (default: build the default prior if it is
@@ -142,13 +172,16 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.
     data = {"bench": "sim-quality", "runs": [header],
             "config": {"rate": rate, "materials": materials, "demo_runs": int(demo_runs), "drift": DRIFT,
                        "drift_materials": list(drift_materials), "tradeoff_material": tradeoff_material,
-                       "policies": [label for label, _ in policies]},
-            "results": [], "drift": [], "policies": [], "demo_timing": []}
+                       "policies": [label for label, _ in policies], "budgets": [float(b) for b in budgets],
+                       "budget_materials": list(budget_materials)},
+            "results": [], "drift": [], "policies": [], "budgets": [], "demo_timing": []}
     if resume and (old := files.load()) is not None:
         data["runs"] = list(old.get("runs", [])) + [header]
         for part, key, wanted in (("results", "material", materials), ("drift", "material", drift_materials),
                                   ("policies", "policy", data["config"]["policies"])):
             data[part] = [r for r in old.get(part, []) if r.get(key) in wanted and r.get("rate") == rate]
+        data["budgets"] = [r for r in old.get("budgets", []) if r.get("rate") == rate
+                           and r.get("material") in budget_materials and r.get("budget") in data["config"]["budgets"]]
         data["demo_timing"] = [r for r in old.get("demo_timing", []) if r.get("rate") == rate][:demo_runs]
 
     def save():
@@ -184,6 +217,15 @@ def run(*, merl_dir, rate=DEFAULT_RATE, materials=DEFAULT_MATERIALS, out=common.
             plan_seconds=planner(rate, options))))
         common.log(f"{label}: metric 1 {common.fmt(record['render_psnr'])} dB")
         save()
+    done = {(r["material"], r["budget"]) for r in data["budgets"]}
+    for name in budget_materials:
+        for budget in data["config"]["budgets"]:
+            if (name, budget) in done:
+                continue
+            record = trialer(_source(name, merl_dir), rate, budget)
+            data["budgets"].append(common.restore_trial(dict(record, material=name, budget=budget, rate=rate)))
+            common.log(f"{name} at exposure budget {budget:g}x: metric 1 {common.fmt(record['render_psnr'])} dB")
+            save()
     # The README's own command, timed in fresh processes one after another (nothing else of the bench runs).
     while len(data["demo_timing"]) < demo_runs:
         record = dict(runner(None, rate), rate=rate)

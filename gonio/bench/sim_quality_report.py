@@ -142,6 +142,38 @@ def _dim_share(record):
     return fmt(exposures.get("dim_share") if isinstance(exposures, dict) else None, ".1%")
 
 
+def budget_table(data):
+    """``(headers, rows, lines)`` of the budget study: per seed its Metric 1 and gap to the noise-free ceiling
+    at each budget, the rig hours each budget took, and per budget how many seeds are within the gap target."""
+    budgets = data["config"].get("budgets") or []
+    ceiling = {r["material"]: r.get("reachable_only_psnr") for r in data.get("results", [])}
+    cell = {(r["material"], r["budget"]): r for r in data.get("budgets", [])}
+    names = [m for m in data["config"].get("budget_materials", []) if any((m, b) in cell for b in budgets)]
+
+    def shown(name, budget):
+        record = cell.get((name, budget))
+        if record is None:
+            return "–"
+        g = gap({"render_psnr": record["render_psnr"], "reachable_only_psnr": ceiling.get(name)})
+        return fmt(record["render_psnr"]) + ("" if g is None else f" ({g:+.2f})")
+
+    rows = [(name, fmt(ceiling.get(name)), *(shown(name, b) for b in budgets)) for name in names]
+    hours = [common.median([r["rig_hours"] for (_, b), r in cell.items() if b == budget and r.get("rig_hours")])
+             for budget in budgets]
+    rows.append(("rig hours", "–", *(fmt(h, ".2f") if h is not None else "–" for h in hours)))
+    lines = []
+    for budget in budgets:
+        gaps = [gap({"render_psnr": cell[(n, budget)]["render_psnr"], "reachable_only_psnr": ceiling.get(n)})
+                for n in names if (n, budget) in cell]
+        known = [g for g in gaps if g is not None]
+        if known:
+            within = sum(g <= TARGET_GAP_DB for g in known)
+            lines.append(f"- budget {budget:g}x: {within} of {len(known)} within {TARGET_GAP_DB:g} dB of the "
+                         f"ceiling; worst gap {max(known):+.2f} dB, mean {common.mean(known):+.2f} dB.")
+    headers = ["material", "noise-free, reachable only", *(f"budget {b:g}x: Metric 1 (gap)" for b in budgets)]
+    return headers, rows, lines
+
+
 def _worst_and_mean(check, unit="dB"):
     if check["value"] is None:
         return "not measured"
@@ -181,6 +213,7 @@ def render_markdown(data) -> str:
                    for n, r in enumerate(data.get("demo_timing", []))]
     ratio, drift = targets["time_ratio"], targets["drift"]
     dark_red = targets["dark_red"]
+    budget_headers, budget_rows, budget_lines = budget_table(data)
     return "\n".join([
         "# The pipeline on measured and built-in materials, against the truth",
         "",
@@ -231,6 +264,19 @@ def render_markdown(data) -> str:
                         "estimate (dB)"], policy_rows),
         "",
         f"Target {ratio['target']}: {common.verdict(ratio['passed'], fmt(ratio['value'], '.3f') + 'x')}.",
+        "",
+        "## Exposure budget and the gap to the noise-free ceiling",
+        "",
+        "Each seed read as `gonio demo --exposure-budget B` would read it (`gonio trial --sensor default "
+        "--exposure auto --exposure-budget B`: the same plan, policy, lamp references and simulator noise, run "
+        "in-process) and reconstructed by the default method; in brackets the gap to the noise-free reachable "
+        "ceiling of the first table, as in target (a). The budget is the plan's rig time over the fixed 10 ms "
+        "plan's: the default is target (b)'s bound. Rig hours: the median over the seeds of what the run would "
+        "take.",
+        "",
+        markdown_table(budget_headers, budget_rows) if budget_rows[:-1] else "(not measured)",
+        "",
+        *budget_lines,
         "",
         "## How long `gonio demo` takes",
         "",
