@@ -229,9 +229,9 @@ def test_the_command_resumes_a_finished_sweep_without_starting_a_cluster(tmp_pat
 
 
 def test_the_solver_threads_follow_gonio_threads(monkeypatch):
-    from gonio.reconstruction import fast
+    from gonio.reconstruction import parallel
 
-    monkeypatch.setenv(fast.THREADS_VAR, "1")
-    assert fast._workers() == 1
-    monkeypatch.setenv(fast.THREADS_VAR, "not a number")
-    assert fast._workers() == max(1, min(len(__import__("os").sched_getaffinity(0)), 8))
+    monkeypatch.setenv(parallel.THREADS_VAR, "1")
+    assert parallel.workers() == 1
+    monkeypatch.setenv(parallel.THREADS_VAR, "not a number")
+    assert parallel.workers() == max(1, min(len(__import__("os").sched_getaffinity(0)), 8))

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..reconstruction.fast import THREADS_VAR
+from ..reconstruction.parallel import THREADS_VAR
 from ..reconstruction.prior import train_prior
 from ..reconstruction.prior_store import load_cached
 from . import common

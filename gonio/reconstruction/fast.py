@@ -27,16 +27,16 @@ cannot drag the fit.  Why each of these choices: docs/reconstruction.md.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.fft
 from scipy import ndimage
 
 from .geometry import geometric_valid_mask
 from .grid import GRID_SHAPE
+from .parallel import RowPool
+from .parallel import dct as _dct
+from .parallel import idct as _idct
 from .solve_progress import SolveProgress, is_weighted
 
 
@@ -142,56 +142,8 @@ class FastSettings:
 
 #: Share of the stability bound of the over-relaxed step that is used.
 _STABLE_SHARE = 0.95
-_AXES = (1, 2, 3)
 #: Boundary modes of the grid axes in filters: theta_h and theta_d end, phi_d wraps by reciprocity.
 EDGE_MODES = ("nearest", "nearest", "wrap")
-
-
-#: Environment variable capping the solver's threads (e.g. 1 in each worker process of a cluster).
-THREADS_VAR = "GONIO_THREADS"
-
-
-def _workers():
-    cap = os.environ.get(THREADS_VAR, "")
-    cap = int(cap) if cap.isdigit() and int(cap) > 0 else 8
-    return max(1, min(len(os.sched_getaffinity(0)), 8, cap))
-
-
-def _dct(x):
-    return scipy.fft.dctn(x, axes=_AXES, norm="ortho", workers=_workers(), overwrite_x=True)
-
-
-def _idct(c):
-    return scipy.fft.idctn(c, axes=_AXES, norm="ortho", workers=_workers(), overwrite_x=True)
-
-
-class _RowPool:
-    """Runs an in-place elementwise pass on bands of theta_h rows in parallel.
-
-    numpy releases the GIL in its loops, so the memory-bound passes between
-    the transforms (a third of the solver's time in one thread) use every
-    core as the transforms already do.
-    """
-
-    def __init__(self, rows=GRID_SHAPE[0]):
-        workers = _workers()
-        edges = np.linspace(0, rows, workers + 1).round().astype(int)
-        self._bands = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
-        self._pool = ThreadPoolExecutor(workers) if workers > 1 else None
-
-    def map(self, function, *args):
-        if self._pool is None:
-            function(self._bands[0], *args)
-            return
-        for done in [self._pool.submit(function, band, *args) for band in self._bands]:
-            done.result()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self._pool is not None:
-            self._pool.shutdown()
 
 
 def frequency_weights(weight, shape=GRID_SHAPE, step=1):
@@ -470,7 +422,7 @@ def _solve(measured, logs, first, noise, settings, progress=None, sigma=None, st
         old *= -f
         old += new_estimate[:, rows]
 
-    with _RowPool(measured.shape[0]) as rows:
+    with RowPool(measured.shape[0]) as rows:
         for n, penalty in enumerate(penalties, start=1):
             at_cells = momentum_point.reshape(channels, -1)
             step_length = min(relaxation, np.float32(1 + _STABLE_SHARE / (1 + 2 * momentum)))
