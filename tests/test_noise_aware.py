@@ -101,3 +101,25 @@ def test_the_worker_process_weighs_as_the_calling_thread_does(noisy_readings):
     np.testing.assert_allclose(there, here, atol=1e-5)
     unweighted, _ = solve_preview(cells, values, PREVIEW_SETTINGS)
     assert not np.allclose(unweighted, here, atol=1e-3)
+
+
+def test_the_data_step_floors_each_spread_so_precise_readings_do_not_starve_the_rest():
+    """A reading's share of the data step is its spread's inverse variance relative to the median's, each spread
+    with ``sigma_floor`` in quadrature: a reading four times noisier than very precise ones still moves most of
+    the way (without the floor a sixteenth), an exact one keeps its full step and no clip, and the penalty
+    still follows the readings' own noise."""
+    from gonio.reconstruction.fast import _weighted_data
+
+    settings = FastSettings()
+    floor = settings.sigma_floor
+    assert floor == 0.01
+    sigma = np.zeros((3,) + GRID_SHAPE, dtype=np.float32)
+    flat = np.array([10, 11, 12, 13])
+    sigma.reshape(3, -1)[:, flat] = np.array([0.001, 0.001, 0.004, 0.0], dtype=np.float32)
+    share, threshold, level = _weighted_data(sigma, flat, 0.0, settings)
+    np.testing.assert_allclose(share[:, 2], (np.hypot(0.001, floor) / np.hypot(0.004, floor)) ** 2, rtol=1e-5)
+    np.testing.assert_allclose(threshold[:, 0], settings.huber * np.hypot(0.001, floor), rtol=1e-5)
+    assert np.all(share[:, 3] == 1) and np.all(np.isinf(threshold[:, 3]))
+    assert level == pytest.approx(0.001, rel=1e-5)
+    unfloored, _, _ = _weighted_data(sigma, flat, 0.0, FastSettings(sigma_floor=0.0))
+    np.testing.assert_allclose(unfloored[:, 2], 1 / 16, rtol=1e-5)

@@ -104,6 +104,14 @@ class FastSettings:
     #: continuation, so the coarse early iterations still reach real peaks.
     #: On readings without glitches it costs at most 0.15 dB against no clip.
     huber: float = 3.0
+    #: A reading's log sd in the data step (its share and Huber threshold, not the penalty) is at least
+    #: about this: it is added in quadrature, for what a reading's sigma leaves out (its pose's cell, the
+    #: lamp between references, the solver's own representation error).  Without it precise readings
+    #: starved the step of slightly noisier ones, and more exposure gave a worse table: on the 16
+    #: calibration materials of docs/error-estimate.md (``gonio trial --sensor default --exposure auto``, 5 %)
+    #: 0.01 gained 0.16 dB mean at the default budget (worst -0.33, best +0.94; 0.005 +0.09, 0.02 +0.13)
+    #: and at 3x the budget 0.87 dB mean on the first eight (brass +1.92, alum-bronze +1.55; blue-acrylic -0.32).
+    sigma_floor: float = 0.01
     #: Where readings leave a blind region (a rig's reach, a sparse draw),
     #: the solve starts there from a solve on a grid ``coarse_factor`` times
     #: coarser in each axis, run for ``coarse_iterations``: FISTA fills
@@ -197,6 +205,9 @@ def warm_start(measured, logs, sigma, nearest=None):
 def _weighted_data(sigma, flat_measured, noise, settings):
     """``(step share (3, m), Huber threshold (3, m), noise level)`` of the weighted data step.
 
+    The share and the threshold see each noisy reading's sd with :attr:`FastSettings.sigma_floor` added in
+    quadrature; the noise level (which sets the final penalty) is the readings' own.
+
     ``None`` when every reading is exact (the data step of today).
     """
     channels = sigma.shape[0]
@@ -207,8 +218,10 @@ def _weighted_data(sigma, flat_measured, noise, settings):
     noisy = s > 0
     if not noisy.any():
         return None
-    level, full = np.quantile(s[noisy], [settings.sigma_quantile, settings.share_quantile])
-    share = np.where(noisy, np.minimum(1.0, (full / np.where(noisy, s, 1.0)) ** 2), 1.0)
+    level = np.quantile(s[noisy], settings.sigma_quantile)
+    s = np.where(noisy, np.sqrt(s * s + settings.sigma_floor ** 2), 1.0)
+    full = np.quantile(s[noisy], settings.share_quantile)
+    share = np.where(noisy, np.minimum(1.0, (full / s) ** 2), 1.0)
     threshold = np.where(noisy, settings.huber * s, np.inf)
     return share.astype(np.float32), threshold.astype(np.float32), float(level)
 
