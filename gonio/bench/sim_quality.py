@@ -79,14 +79,18 @@ def demo_run(material, rate, seed=0, options=(), workdir=None) -> dict:
     """One ``gonio demo --json`` on ``material`` (a table path or a built-in name; None: the default)."""
     with tempfile.TemporaryDirectory(dir=workdir) as out:
         chosen = [] if material is None else ["--material", str(material)]
-        command = gonio_command("demo", *chosen, "--rate", rate, "--seed", seed, *options, "--out", out, "--json")
-        done = subprocess.run(command, capture_output=True, text=True)
-        if done.returncode != 0:
-            tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-            raise common.BenchError(f"gonio demo on {material} {' '.join(options)} failed (status "
-                                    f"{done.returncode}): " + " | ".join(tail))
-        record = json.loads(done.stdout.strip().splitlines()[-1])
+        record = _json_record(gonio_command("demo", *chosen, "--rate", rate, "--seed", seed, *options, "--out", out,
+                                            "--json"), f"gonio demo on {material} {' '.join(options)}")
     return {key: record.get(key) for key in _KEEP}
+
+
+def _json_record(command, what) -> dict:
+    """The last stdout line of ``command`` as JSON; a BenchError naming ``what`` and its output's tail if it fails."""
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+        raise common.BenchError(f"{what} failed (status {done.returncode}): " + " | ".join(tail))
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def budget_trial(material, rate, budget, seed=0) -> dict:
@@ -99,12 +103,7 @@ def budget_trial(material, rate, budget, seed=0) -> dict:
     """
     command = gonio_command("trial", str(material), "--rate", rate, "--seed", seed, "--sensor", "default",
                             "--exposure", "auto", "--exposure-budget", budget, "--json")
-    done = subprocess.run(command, capture_output=True, text=True)
-    if done.returncode != 0:
-        tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-        raise common.BenchError(f"gonio trial on {material} at budget {budget:g} failed (status "
-                                f"{done.returncode}): " + " | ".join(tail))
-    record = json.loads(done.stdout.strip().splitlines()[-1])
+    record = _json_record(command, f"gonio trial on {material} at budget {budget:g}")
     return {key: record.get(key) for key in _TRIAL_KEEP}
 
 
