@@ -149,23 +149,21 @@ def budget_table(data):
     ceiling = {r["material"]: r.get("reachable_only_psnr") for r in data.get("results", [])}
     cell = {(r["material"], r["budget"]): r for r in data.get("budgets", [])}
     names = [m for m in data["config"].get("budget_materials", []) if any((m, b) in cell for b in budgets)]
+    gaps = {key: gap({"render_psnr": r["render_psnr"], "reachable_only_psnr": ceiling.get(key[0])})
+            for key, r in cell.items()}
 
-    def shown(name, budget):
-        record = cell.get((name, budget))
-        if record is None:
+    def shown(key):
+        if key not in cell:
             return "–"
-        g = gap({"render_psnr": record["render_psnr"], "reachable_only_psnr": ceiling.get(name)})
-        return fmt(record["render_psnr"]) + ("" if g is None else f" ({g:+.2f})")
+        return fmt(cell[key]["render_psnr"]) + ("" if gaps[key] is None else f" ({gaps[key]:+.2f})")
 
-    rows = [(name, fmt(ceiling.get(name)), *(shown(name, b) for b in budgets)) for name in names]
+    rows = [(name, fmt(ceiling.get(name)), *(shown((name, b)) for b in budgets)) for name in names]
     hours = [common.median([r["rig_hours"] for (_, b), r in cell.items() if b == budget and r.get("rig_hours")])
              for budget in budgets]
     rows.append(("rig hours", "–", *(fmt(h, ".2f") if h is not None else "–" for h in hours)))
     lines = []
     for budget in budgets:
-        gaps = [gap({"render_psnr": cell[(n, budget)]["render_psnr"], "reachable_only_psnr": ceiling.get(n)})
-                for n in names if (n, budget) in cell]
-        known = [g for g in gaps if g is not None]
+        known = [gaps[(n, budget)] for n in names if gaps.get((n, budget)) is not None]
         if known:
             within = sum(g <= TARGET_GAP_DB for g in known)
             lines.append(f"- budget {budget:g}x: {within} of {len(known)} within {TARGET_GAP_DB:g} dB of the "
