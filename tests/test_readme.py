@@ -48,7 +48,7 @@ SOURCES = {
     "generalisation": ("generalisation",),
     "rig-report": ("gonio rig", "gonio rig --json", "gonio plan --rate 0.05"),
     "rig-bench": ("rig",),
-    "service-bench": ("service", "service_before"),
+    "service-bench": ("service", "service_before", "service_previous"),
     "sim-quality": ("sim_quality", "sim_quality_before", "sim_quality_previous", "gonio rig", "gonio rig --json"),
     "prior-bench": ("prior", "prior_tiny", "prior_speed", "prior_previous", "prior_speed_previous"),
     "bluesky-bench": ("bluesky",),
