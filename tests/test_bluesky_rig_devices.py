@@ -21,6 +21,7 @@ from gonio.bluesky.errors import RigFaultError, RigRejectedError, RigTimeoutErro
 from gonio.bluesky.rig_devices import connect_rig
 from gonio.devices.base import DeviceFault, DeviceTimeout, Pose
 from gonio.devices.kinematics import cell_of_pose
+from gonio.devices.serial_rig import POLL_INTERVAL_S
 from gonio.devices.urls import DeviceUrlError
 from gonio.reconstruction.materials import load_material
 from gonio.sim.launch import simulator
@@ -202,14 +203,18 @@ def test_a_bluesky_runengine_drives_the_devices(sim_url):
 
 
 def test_a_stop_during_a_move_ends_it_where_the_axes_stopped():
-    """A rig in real time (``--speed 1``), polled every 10 ms as on hardware: the STOP goes out mid-move."""
+    """A rig in real time (``--speed 1``) on a serial terminal, as hardware is: by default the exchanges run
+    in the link's thread and a move is polled no faster than every 10 ms; the STOP goes out mid-move."""
     from ophyd_async.core import StoppedError
 
-    with simulator(MATERIAL, "--speed", "1", "--no-noise") as (_, url):
+    with simulator(MATERIAL, "--speed", "1", "--no-noise", pty=True) as (_, path):
         async def main():
-            devices = await connect_rig(url, poll_interval=0.01)  # homing takes 2 s in real time
+            devices = await connect_rig(path)  # homing takes 2 s in real time
             try:
-                assert devices.link.io == "thread"
+                assert devices.link.io == "thread" and devices.link.driver.poll_interval == POLL_INTERVAL_S
+                polls = []
+                real_status = devices.link.driver.status
+                devices.link.driver.status = lambda: polls.append(1) or real_status()
                 la = devices.axes.light_azimuth
                 t0 = asyncio.get_running_loop().time()
                 status = la.set(170.0)  # about 2.4 s at 90 degrees/s
@@ -217,7 +222,9 @@ def test_a_stop_during_a_move_ends_it_where_the_axes_stopped():
                 await la.stop()
                 with pytest.raises(StoppedError, match="was stopped"):
                     await status
-                assert asyncio.get_running_loop().time() - t0 < 1.5, "the move was not cut short"
+                elapsed = asyncio.get_running_loop().time() - t0
+                assert elapsed < 1.5, "the move was not cut short"
+                assert 1 <= len(polls) <= elapsed / POLL_INTERVAL_S + 2, "polled faster than the protocol allows"
                 stopped_at = (await devices.link.position_deg())[0]
                 assert 0.0 < stopped_at < 170.0
                 assert await la.readback.get_value() == stopped_at

@@ -49,3 +49,14 @@ def test_the_link_checks_the_url_when_built_and_a_path_when_opened(bait):
     loop.open()
     assert loop.is_open
     loop.close()
+
+
+@pytest.mark.parametrize(("url", "local"), [
+    ("socket://127.0.0.1:7777", True), ("socket://localhost:7777", True), ("socket://[::1]:7777", True),
+    ("loop://", True), ("socket://10.0.0.2:7777", False), ("socket://rig.lab.example:7777", False),
+    ("rfc2217://127.0.0.1:7777", False), ("/dev/ttyUSB0", False), ("/dev/pts/3", False)])
+def test_a_rig_on_this_machine_is_told_from_a_serial_line_or_the_network(url, local):
+    """connect_rig runs the exchanges inline only where they return at once (the simulator on loopback)."""
+    from gonio.devices.urls import is_on_this_machine
+
+    assert is_on_this_machine(url) is local

@@ -38,8 +38,8 @@ devices share that link:
 Every exchange runs under the link's lock, so the link is shared safely by
 the devices and by other threads (:meth:`RigLink.sync`): on hardware in the
 link's one I/O thread (the serial driver blocks; the event loop does not),
-on the simulator (``poll_interval`` 0) in the event loop itself, where a
-hand-over to a thread would cost more than the exchange (``io``).  A
+on a rig at a loopback socket (gonio's simulator) in the event loop itself,
+where a hand-over to a thread would cost more than the exchange (``io``).  A
 ``MOVE`` returns at once and the settling is polled with ``STATUS`` from the
 loop, so a ``stop()`` during a move sends ``STOP`` between two polls and
 ends the move where the axes stopped.  A device error surfaces as
@@ -69,8 +69,8 @@ except ImportError as error:  # the optional extra is not installed
 
 from ..devices.base import AXES, DeviceError, DeviceTimeout, Pose
 from ..devices.rig_model import RigModel
-from ..devices.serial_rig import SerialRig
-from ..devices.urls import check_device_url
+from ..devices.serial_rig import POLL_INTERVAL_S, SerialRig
+from ..devices.urls import check_device_url, is_on_this_machine
 from .detector import BrdfDetector, Lamp
 from .errors import RigRejectedError, surface
 from .flyer import RigFlyer
@@ -437,7 +437,7 @@ class RigDevices:
             self.link.close()
 
 
-async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", poll_interval=0.0,
+async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", poll_interval=POLL_INTERVAL_S,
                       reply_timeout=0.5, transcript=None, io="auto") -> RigDevices:
     """Connect to the protocol-v1 rig at ``url`` and return its ophyd-async devices (module docstring).
 
@@ -454,11 +454,17 @@ async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", po
     name_prefix : str
         Prefix of the device names (``light_azimuth``, ..., ``detector``, ``lamp``).
     poll_interval, reply_timeout, transcript
-        :class:`~gonio.devices.serial_rig.SerialRig` options (0.01 s polling on hardware).
+        :class:`~gonio.devices.serial_rig.SerialRig` options; the default polls
+        a move's ``STATUS`` at once, then every 10 ms while the rig is busy
+        (the protocol's minimum on hardware; the simulator at ``--speed 0`` is
+        idle by the first poll, so it never waits).
     io : str
         Where the exchanges run (:class:`RigLink`): ``"thread"``, ``"inline"``,
-        or ``"auto"`` (default): inline with ``poll_interval`` 0 (the
-        simulator, whose exchanges return at once), else in the I/O thread.
+        or ``"auto"`` (default): inline where the exchanges return at once,
+        on ``loop://`` and a ``socket://`` on this machine (the simulator),
+        else in the I/O thread: on a serial line or a rig on the network, an
+        exposure must not hold up the event loop
+        (:func:`~gonio.devices.urls.is_on_this_machine`).
 
     Must be awaited in the event loop the devices will be used in (Bluesky's:
     ``call_in_bluesky_event_loop(connect_rig(url))``).  A URL that is not a
@@ -470,7 +476,7 @@ async def connect_rig(url, *, rig=None, home=True, lamp=True, name_prefix="", po
     driver = SerialRig(url, rig=model, poll_interval=poll_interval, reply_timeout=reply_timeout,
                        transcript=transcript)
     if io == "auto":
-        io = "inline" if poll_interval == 0 else "thread"
+        io = "inline" if is_on_this_machine(url) else "thread"
     link = RigLink(driver, model, io=io)
     try:
         await link.call(driver.connect)

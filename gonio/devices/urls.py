@@ -173,4 +173,22 @@ def check_device_url(url, *, allow_test_schemes=False, check_path=True) -> str:
     return _check_path(url)
 
 
-__all__ = ["ACCEPTED", "DeviceUrlError", "MAX_URL_LENGTH", "TEST_SCHEMES", "check_device_url"]
+def is_on_this_machine(url) -> bool:
+    """Whether the rig at ``url`` answers from this machine: ``loop://``, or ``socket://`` to a loopback
+    address or ``localhost`` (where gonio's simulator listens).  Not a serial line, ``rfc2217://`` or a
+    rig elsewhere on the network, whose exchanges take milliseconds and exposures as long as they last."""
+    scheme, sep, rest = str(url).partition("://")
+    if not sep or scheme.lower() not in ("socket", "loop"):
+        return False
+    if scheme.lower() == "loop":
+        return True
+    host = rest.rpartition(":")[0].strip("[]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+__all__ = ["ACCEPTED", "DeviceUrlError", "MAX_URL_LENGTH", "TEST_SCHEMES", "check_device_url", "is_on_this_machine"]
