@@ -49,7 +49,8 @@ def test_a_tiny_sweep_on_two_workers_records_every_trial_and_resumes(tmp_path, m
                 for method in ("fast", "pca", "prior")}
     got = [(str(t["fold"]), t["material"], t["budget"], t["reach"], t["method"], t["seed"]) for t in data["trials"]]
     assert sorted(got) == sorted(expected) and not data["failures"]
-    assert data["runs"][-1]["trials_run"] == 6 and data["runs"][-1]["priors_trained"] == 2
+    assert data["runs"][-1]["trials_run"] == data["runs"][-1]["trials_planned"] == 6
+    assert data["runs"][-1]["priors_trained"] == 2
     assert {t["samples"] for t in data["trials"]} == {20}
     assert all((t["prior"] is None) == (t["method"] == "fast") for t in data["trials"])
     for t in data["trials"]:  # every prior held its fold's materials out

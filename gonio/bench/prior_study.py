@@ -308,7 +308,7 @@ def run(*, folds=DEFAULT_FOLDS, budgets=DEFAULT_BUDGETS, methods=METHODS, reache
         data["set_aside"] = [t for t in recorded if _key(t) not in wanted]
     done = {_key(t) for t in data["trials"]}
     todo = [s for s in specs if _key(s) not in done]
-    header["trials_run"] = 0
+    header["trials_planned"] = header["trials_run"] = 0
     header["priors_trained"] = 0
 
     def save():
@@ -366,13 +366,14 @@ def _sweep(client, the_plan, todo, data, header, loader, prior_cache, components
         future = client.submit(tasks.trial_task, spec, loader, prior, cells, threads, pure=False,
                                key="trial-" + "-".join(str(k) for k in _key(spec)))
         futures[future] = spec
-    header["trials_run"] = len(futures)
+    header["trials_planned"] = len(futures)  # and trials_run counts those that ended, so a stopped run says so
     common.log(f"prior study: {len(futures)} trials, {header['priors_trained']} priors to train, "
                f"{len(designs)} optimal designs")
     last = time.monotonic()
     with common.progress_bar(total=len(futures), desc="prior", unit="trial") as bar:
         for future in as_completed(list(futures)):
             spec = futures[future]
+            header["trials_run"] += 1
             label = (f"fold {spec['fold']} {spec['db']}/{spec['material']} {spec['budget']} {spec['reach']} "
                      f"{spec['method']} seed {spec['seed']}")
             if future.status == "error":
