@@ -177,12 +177,12 @@ def is_on_this_machine(url) -> bool:
     """Whether the rig at ``url`` answers from this machine: ``loop://``, or ``socket://`` to a loopback
     address or ``localhost`` (where gonio's simulator listens).  Not a serial line, ``rfc2217://`` or a
     rig elsewhere on the network, whose exchanges take milliseconds and exposures as long as they last."""
-    scheme, sep, rest = str(url).partition("://")
-    if not sep or scheme.lower() not in ("socket", "loop"):
-        return False
-    if scheme.lower() == "loop":
+    if str(url).lower().startswith("loop://"):
         return True
-    host = rest.rpartition(":")[0].strip("[]").lower()
+    match = _NETWORK.match(str(url))
+    if match is None or match["scheme"] != "socket":
+        return False
+    host = match["host"].strip("[]").lower()
     if host == "localhost":
         return True
     try:
