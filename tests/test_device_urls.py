@@ -53,10 +53,23 @@ def test_the_link_checks_the_url_when_built_and_a_path_when_opened(bait):
 
 @pytest.mark.parametrize(("url", "local"), [
     ("socket://127.0.0.1:7777", True), ("socket://localhost:7777", True), ("socket://[::1]:7777", True),
-    ("loop://", True), ("socket://10.0.0.2:7777", False), ("socket://rig.lab.example:7777", False),
+    ("loop://", True), ("SOCKET://LocalHost:7777", True), ("socket://10.0.0.2:7777", False),
+    ("socket://rig.lab.example:7777", False),
     ("rfc2217://127.0.0.1:7777", False), ("/dev/ttyUSB0", False), ("/dev/pts/3", False)])
 def test_a_rig_on_this_machine_is_told_from_a_serial_line_or_the_network(url, local):
     """connect_rig runs the exchanges inline only where they return at once (the simulator on loopback)."""
     from gonio.devices.urls import is_on_this_machine
 
     assert is_on_this_machine(url) is local
+
+
+def test_a_scheme_in_capitals_is_read_as_pyserial_reads_it():
+    """``SOCKET://`` opens a socket in pyserial: the allow-list checks it as a socket URL, not as garbage."""
+    from gonio.devices.urls import check_device_url
+
+    assert check_device_url("SOCKET://127.0.0.1:7777") == "SOCKET://127.0.0.1:7777"
+    assert check_device_url("Rfc2217://rig.lab.example:2217") == "Rfc2217://rig.lab.example:2217"
+    with pytest.raises(DeviceUrlError, match="port 0"):
+        check_device_url("SOCKET://127.0.0.1:0")
+    with pytest.raises(DeviceUrlError, match="nothing after the port"):
+        check_device_url("SOCKET://127.0.0.1:7777/?logging=debug")

@@ -45,7 +45,8 @@ ACCEPTED = ("accepted: socket://HOST:PORT, rfc2217://HOST:PORT (port 1-65535, no
 TEST_SCHEMES = ("loop", "spy")
 
 _HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
-_NETWORK = re.compile(r"^(?P<scheme>socket|rfc2217)://(?P<host>\[[^\]/?#@]*\]|[^:/?#@\[\]]*):(?P<port>[0-9]{1,5})$")
+#: The scheme in any case, as pyserial's serial_for_url reads it.
+_NETWORK = re.compile(r"^(?P<scheme>(?i:socket|rfc2217))://(?P<host>\[[^\]/?#@]*\]|[^:/?#@\[\]]*):(?P<port>[0-9]{1,5})$")
 _PTY_MAJORS = range(136, 144)  # Unix98 pty slaves (/dev/pts/N)
 _NOT_A_PORT_MAJOR = 5  # /dev/tty, /dev/console, /dev/ptmx: the service's own terminal, not a rig
 
@@ -180,7 +181,7 @@ def is_on_this_machine(url) -> bool:
     if str(url).lower().startswith("loop://"):
         return True
     match = _NETWORK.match(str(url))
-    if match is None or match["scheme"] != "socket":
+    if match is None or match["scheme"].lower() != "socket":
         return False
     host = match["host"].strip("[]").lower()
     if host == "localhost":
