@@ -50,7 +50,8 @@ SOURCES = {
     "rig-bench": ("rig",),
     "service-bench": ("service", "service_before", "service_previous"),
     "sim-quality": ("sim_quality", "sim_quality_before", "sim_quality_previous", "gonio rig", "gonio rig --json"),
-    "prior-bench": ("prior", "prior_test_dbs", "prior_reduced", "prior_tiny", "prior_speed", "prior_previous", "prior_speed_previous"),
+    "prior-bench": ("prior", "prior_test_dbs", "prior_reduced", "prior_tiny", "prior_speed", "prior_previous",
+                    "prior_speed_previous"),
     "bluesky-bench": ("bluesky",),
 }
 

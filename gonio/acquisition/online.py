@@ -453,7 +453,7 @@ class OnlineReconstruction:
                 self.update()
         t0, details = time.perf_counter(), {}
         table = reconstruct(cells, values, method=self.method, noise=self.noise, sigma=sigma, prior=self.prior,
-                            details=details)
+                            details=details, reach=self._reach)
         self.final_seconds = time.perf_counter() - t0
         table.setflags(write=False)
         last = self.history[-1] if self._history else {}

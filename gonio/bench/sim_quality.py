@@ -135,8 +135,10 @@ def reachable_only(material, rate, seed=0) -> dict:
 
     reference = load_material(str(material))
     valid, cells, values = sample_reference(reference, rate, seed=seed)
-    keep = RigModel.default().reachable_mask().ravel()[cells]
-    prior_table = reconstruct(cells[keep], values[keep], valid=valid, method="prior", prior=default_prior())
+    reach = RigModel.default().reachable_mask()
+    keep = reach.ravel()[cells]
+    prior_table = reconstruct(cells[keep], values[keep], valid=valid, method="prior", prior=default_prior(),
+                              reach=reach)
     return {"all_cells_psnr": render_psnr(reference, reconstruct(cells, values, valid=valid)),
             "reachable_only_psnr": render_psnr(reference, reconstruct(cells[keep], values[keep], valid=valid)),
             "prior_reachable_only_psnr": render_psnr(reference, prior_table),

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .blind_band import band_readings, coarse_blocks
+from .edge_trend import EdgeSettings, blend_edge_trend
 from .fast import FastSettings, decide_coarse_fill, reconstruct_fast_log
 from .grid import GRID_SHAPE
 from .prior import Prior, PriorError, _valid_flat, cosine_weights, valid_position
@@ -182,7 +183,8 @@ def prior_log_table(prior, coefficients, eps):
 
 
 def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, noise=0.0, sigma_log=None,
-                          sigma=None, settings=PriorSettings(), fast_settings=None, progress=None, details=None):
+                          sigma=None, settings=PriorSettings(), fast_settings=None, progress=None, details=None,
+                          reach=None, edge_settings=None):
     """``fast``'s log table ``(3, *GRID_SHAPE)`` by the combined method.
 
     ``measured``, ``logs`` (the readings in ``fast``'s log domain) and
@@ -206,7 +208,10 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     hardly any valid cell is that far from a reading
     (:attr:`PriorSettings.min_blended_share`) the result is ``fast``'s.
     ``progress`` is called with the fraction of ``fast``'s work done
-    (:class:`~.solve_progress.SolveProgress`).
+    (:class:`~.solve_progress.SolveProgress`).  With the rig's ``reach``
+    (bool ``(*GRID_SHAPE)``), the cells just out of it then get the
+    readings' local trend carried past the edge (:mod:`.edge_trend`,
+    ``edge_settings``).
 
     ``details``: a dict to receive what the two estimates say of the
     table's error where they are blended: ``"blended"`` (the flat cells),
@@ -216,6 +221,7 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     and ``"top_share"`` (the share used far from every reading): the error
     estimate's measure of the cells no reading shows
     (:mod:`gonio.acquisition.error_model`).  Empty arrays where nothing is blended.
+    ``"edge_trend"``: the flat cells the local trend went into (empty without a reach).
     """
     from .fast import nearest_samples
 
@@ -228,8 +234,9 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     if blended.size <= settings.min_blended_share * ramp.size:
         if details is not None:
             details.update(blended=np.zeros(0, np.int64), share=np.zeros(0), disagreement=np.zeros((3, 0), np.float32))
-        return reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
-                                    sigma=sigma_log, nearest=nearest, distance=distance)
+        estimate = reconstruct_fast_log(measured, logs, noise=noise, settings=fast_settings, progress=progress,
+                                        sigma=sigma_log, nearest=nearest, distance=distance)
+        return _past_the_edge(estimate, cells, logs, eps, reach, edge_settings, details)
     targets = _valid_flat()[blended]
     cells = np.asarray(cells, dtype=np.int64)
     # The prior's two fits need nothing of fast's: on a second core they are ready when its solve is.  Only
@@ -255,6 +262,16 @@ def reconstruct_prior_log(prior: Prior, cells, values, measured, logs, eps, *, n
     if details is not None:
         details.update(blended=targets, share=share, disagreement=np.abs(base - here).astype(np.float32),
                        band_share=measured_share, top_share=top)
+    return _past_the_edge(estimate, cells, logs, eps, reach, edge_settings, details)
+
+
+def _past_the_edge(estimate, cells, logs, eps, reach, edge_settings, details):
+    """``estimate`` with the readings' local trend past the reach's edge (:mod:`.edge_trend`), if a reach is known."""
+    changed = np.zeros(0, dtype=np.int64)
+    if reach is not None:
+        changed = blend_edge_trend(estimate, cells, logs, eps, reach, _valid_flat(), edge_settings or EdgeSettings())
+    if details is not None:
+        details["edge_trend"] = changed
     return estimate
 
 

@@ -73,7 +73,7 @@ def _check(cells, values, valid, method, noise):
 
 
 def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, valid=None,
-                progress=None, sigma=None, prior=None, details=None, **options):
+                progress=None, sigma=None, prior=None, details=None, reach=None, **options):
     """Full table ``(90, 90, 180, 3)`` from readings of some of its cells.
 
     Parameters
@@ -112,6 +112,10 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
         With ``prior``: filled with where the prior's fit was blended in and
         how far it disagreed with ``fast`` there
         (:func:`~.prior_fit.reconstruct_prior_log`); other methods leave it empty.
+    reach : bool array ``(90, 90, 180)``, optional
+        The cells the rig can reach.  With ``prior``, the cells just out of
+        reach then get the readings' local trend carried past the edge
+        (:mod:`.edge_trend`); other methods do not use it.
     **options
         For ``paper``: ``block``.  For ``pca`` and ``prior``: ``prior_settings``
         (a :class:`~gonio.reconstruction.prior_fit.PriorSettings`).  For ``fast``: ``settings`` (a
@@ -130,7 +134,7 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
                                         progress=progress, sigma=log_sigma_table(cells, values, sigma, eps))
     elif method in PRIOR_METHODS:
         estimate = _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress,
-                                       options, details)
+                                       options, details, reach)
     else:
         block = tuple(options.pop("block", DEFAULT_PAPER_BLOCK))
         total = block_count(block)
@@ -144,7 +148,7 @@ def reconstruct(cells, values, *, method=DEFAULT_METHOD, noise=DEFAULT_NOISE, va
 
 
 def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise, sigma, progress, options,
-                        details=None):
+                        details=None, reach=None):
     """The log estimate ``(3, *GRID_SHAPE)`` of the methods that use a learned prior (``pca``, ``prior``)."""
     from .prior_fit import PriorSettings, pca_coefficients, prior_log_table, reconstruct_prior_log
 
@@ -158,7 +162,7 @@ def _prior_log_estimate(method, prior, cells, values, measured, logs, eps, noise
     else:
         estimate = reconstruct_prior_log(prior, cells, values, measured, logs, eps, noise=float(noise),
                                          sigma_log=log_sigma_table(cells, values, sigma, eps), sigma=sigma,
-                                         settings=settings, progress=progress, details=details)
+                                         settings=settings, progress=progress, details=details, reach=reach)
     return estimate
 
 

@@ -221,7 +221,7 @@ def run_trial(reference, rate, seed=0, method=DEFAULT_METHOD, noise=DEFAULT_NOIS
         extra = dict(extra, weighted=bool(weigh))
     start = time.perf_counter()
     table = reconstruct(cells, values, method=method, noise=float(noise), valid=valid,
-                        progress=progress, sigma=sigma if weigh else None, **options)
+                        progress=progress, sigma=sigma if weigh else None, reach=measurable, **options)
     seconds = time.perf_counter() - start
     record = dict(evaluate(reference, table))
     record.update(
