@@ -56,7 +56,7 @@ class EdgeSettings:
     #: the mean; 0.7 the safest on the materials that gained least.
     share: float = 0.7
     #: Below this share of the reachable valid cells read, the trend is not fitted: at 5 % it gained on every
-    #: tuning material, at 1 % it lost 2.5-4.4 dB on each (too few readings under the Gaussian to fix a
+    #: tuning material, at 1 % it lost 1.7-4.4 dB on each (too few readings under the Gaussian to fix a
     #: gradient); between the two it is not measured.
     min_density: float = 0.04
 
