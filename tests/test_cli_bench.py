@@ -388,3 +388,12 @@ def test_service_bench_fails_on_a_median_under_the_target(tmp_path):
                "loaded_poll_p99_ms": 12.0}
     verdict = service.median_verdicts(pairs, medians)
     assert verdict["ratio_passed"] is False and verdict["target_f_passed"] is False and verdict["poll_passed"]
+
+
+def test_a_failing_demo_run_names_its_material_and_options(tmp_path):
+    """demo_run's options may hold numbers (the drift): a failure still says what was run."""
+    from gonio.bench import common, sim_quality
+
+    missing = tmp_path / "missing.binary"
+    with pytest.raises(common.BenchError, match=r"gonio demo on .*missing\.binary --drift 0\.05 failed \(status"):
+        sim_quality.demo_run(missing, 0.05, options=("--drift", 0.05), workdir=tmp_path)

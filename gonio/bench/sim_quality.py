@@ -80,7 +80,7 @@ def demo_run(material, rate, seed=0, options=(), workdir=None) -> dict:
     with tempfile.TemporaryDirectory(dir=workdir) as out:
         chosen = [] if material is None else ["--material", str(material)]
         record = _json_record(gonio_command("demo", *chosen, "--rate", rate, "--seed", seed, *options, "--out", out,
-                                            "--json"), f"gonio demo on {material} {' '.join(options)}")
+                                            "--json"), f"gonio demo on {material} {' '.join(map(str, options))}")
     return {key: record.get(key) for key in _KEEP}
 
 
