@@ -50,9 +50,9 @@ class EdgeSettings:
     #: every tuning material, 4 less, 2 lost (too few readings to fix a gradient).
     width: float = 3.0
     #: Cells out of reach up to this distance (grid steps) from the reachable ones get the trend: 6 and 8
-    #: gained about as much, 10 lost it all with a width of 3 (the fit runs away that far out).
+    #: gained about as much, 10 lost most of it with a width of 3 (the fit runs away that far out).
     stop: float = 8.0
-    #: Share of the trend in those cells, the rest the table's own value: 0.7, 0.85 and 1 within 0.1 dB on
+    #: Share of the trend in those cells, the rest the table's own value: 0.7, 0.85 and 1 within 0.15 dB on
     #: the mean; 0.7 the safest on the materials that gained least.
     share: float = 0.7
     #: Below this share of the reachable valid cells read, the trend is not fitted: at 5 % it gained on every
