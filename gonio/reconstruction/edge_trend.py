@@ -47,7 +47,7 @@ class EdgeSettings:
     """
 
     #: Standard deviation (grid steps) of the Gaussian that weighs the readings around a cell: 3 gained on
-    #: every tuning material, 4 less, 2 lost (too few readings to fix a gradient).
+    #: every tuning material, 4 less, 2 lost on seven of the eight (too few readings to fix a gradient).
     width: float = 3.0
     #: Cells out of reach up to this distance (grid steps) from the reachable ones get the trend: 6 and 8
     #: gained about as much, 10 lost most of it with a width of 3 (the fit runs away that far out).
