@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gonio.devices.rig_model import RigModel
-from gonio.reconstruction.edge_trend import EdgeSettings, blend_edge_trend, distance_out_of_reach, local_linear_log
-from gonio.reconstruction.geometry import geometric_valid_mask
+from gonio.reconstruction.edge_trend import EdgeSettings, blend_edge_trend, local_linear_log
+from gonio.reconstruction.geometry import distance_to_reach, geometric_valid_mask
 from gonio.reconstruction.grid import GRID_SHAPE
 from gonio.reconstruction.materials import builtin_table
 from gonio.reconstruction.metrics import render_psnr
@@ -65,7 +65,7 @@ def test_the_trend_goes_only_into_the_valid_cells_just_out_of_reach():
     before = estimate.copy()
     settings = EdgeSettings()
     changed = blend_edge_trend(estimate, cells, logs, eps, reach, _valid_flat(), settings)
-    distance = distance_out_of_reach(reach).reshape(-1)
+    distance = distance_to_reach(reach)
     expected = _valid_flat()[(distance[_valid_flat()] > 0) & (distance[_valid_flat()] <= settings.stop)]
     np.testing.assert_array_equal(changed, expected)
     flat, old = estimate.reshape(3, -1), before.reshape(3, -1)

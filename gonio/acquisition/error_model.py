@@ -40,7 +40,7 @@ import functools
 
 import numpy as np
 
-from ..reconstruction.geometry import geometric_valid_mask
+from ..reconstruction.geometry import distance_to_reach, geometric_valid_mask
 from ..reconstruction.metrics import EXPOSURE_PERCENTILE, GAMMA, sphere_geometry
 from ..reconstruction.transforms import floored, to_log
 
@@ -91,24 +91,6 @@ def log_sigma(values, sigma, eps):
     sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
     out = sigma / (floored(values, eps) + eps)
     return np.where(np.isfinite(out), out, 0.0)
-
-
-def distance_to_reach(reach):
-    """Flat ``(N_CELLS,)`` read-only grid distances of every cell to the bool mask ``reach`` (0 inside it).
-
-    Cached per mask: a run asks it of the same rig's reach at every table.
-    """
-    return _distance_to_reach(np.ascontiguousarray(reach, dtype=bool).tobytes())
-
-
-@functools.lru_cache(maxsize=4)
-def _distance_to_reach(reach_bytes):
-    from scipy.ndimage import distance_transform_edt
-
-    reach = np.frombuffer(reach_bytes, dtype=bool).reshape(geometric_valid_mask().shape)
-    distance = distance_transform_edt(~reach).reshape(-1) if reach.any() else np.zeros(reach.size)
-    distance.setflags(write=False)
-    return distance
 
 
 @functools.lru_cache(maxsize=4)

@@ -26,9 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import distance_to_reach
 from .grid import GRID_SHAPE
 
-__all__ = ["EdgeSettings", "blend_edge_trend", "distance_out_of_reach", "local_linear_log"]
+__all__ = ["EdgeSettings", "blend_edge_trend", "local_linear_log"]
 
 #: The grid's edges: nothing is read beyond theta_h's and theta_d's (a padded copy of the edge readings would
 #: stand at the wrong coordinates for a linear fit); phi_d wraps, as in ``fast``'s filters.
@@ -115,14 +116,6 @@ def local_linear_log(cells, log_values, targets, width):
     return out, support
 
 
-def distance_out_of_reach(reach):
-    """Grid distance of every cell ``(*GRID_SHAPE)`` to the nearest reachable one (0 in reach)."""
-    from scipy import ndimage
-
-    reach = np.asarray(reach, dtype=bool)
-    return ndimage.distance_transform_edt(~reach) if reach.any() else np.full(reach.shape, np.inf)
-
-
 def blend_edge_trend(estimate, cells, logs, eps, reach, valid_flat, settings=EdgeSettings()):
     """Mix the local trend into ``estimate`` ``(3, *GRID_SHAPE)`` in place; returns the flat cells changed.
 
@@ -139,7 +132,7 @@ def blend_edge_trend(estimate, cells, logs, eps, reach, valid_flat, settings=Edg
     reachable = np.count_nonzero(reach.reshape(-1)[valid_flat])
     if reachable == 0 or cells.size < settings.min_density * reachable:
         return np.zeros(0, dtype=np.int64)
-    d = distance_out_of_reach(reach).reshape(-1)[valid_flat]
+    d = distance_to_reach(reach)[valid_flat]
     targets = valid_flat[(d > 0) & (d <= settings.stop)]
     if targets.size == 0:
         return targets

@@ -151,6 +151,25 @@ def _geometric_valid_mask():
     return mask
 
 
+def distance_to_reach(reach):
+    """Flat ``(N_CELLS,)`` read-only grid distances of every cell to the bool mask ``reach`` (0 inside it).
+
+    Cached per mask: a run asks it of the same rig's reach at every table, and the final table's
+    reconstruction (:mod:`.edge_trend`) and error estimate both ask it.
+    """
+    return _distance_to_reach(np.ascontiguousarray(reach, dtype=bool).tobytes())
+
+
+@lru_cache(maxsize=4)
+def _distance_to_reach(reach_bytes):
+    from scipy.ndimage import distance_transform_edt
+
+    reach = np.frombuffer(reach_bytes, dtype=bool).reshape(GRID_SHAPE)
+    distance = distance_transform_edt(~reach).reshape(-1) if reach.any() else np.zeros(reach.size)
+    distance.setflags(write=False)
+    return distance
+
+
 def valid_mask(table):
     """Cells of a table whose three channel values are all >= 0 (measured)."""
     return np.all(np.asarray(table) >= 0, axis=-1)
